@@ -1,0 +1,359 @@
+"""The direct model: pixel-integrated fixed-dipole PSF with exact derivatives.
+
+Implements physics.md §5–§6. The image field is a matrix DFT of the pupil field,
+evaluated on any output grid (an equivalent of the chirp-z transform for the small,
+arbitrary-pitch grids used here); the emitter position enters as a phase ramp folded
+into the DFT matrices, defocus as a pupil phase. Derivatives in x, y and d multiply the
+pupil by the derivative of the phase; θ and φ go through the dipole basis. No finite
+differences anywhere.
+
+Normalisation: a pixel value is ``pixel_area · mean over q×q sub-samples of the
+intensity density``, and the density integrates to 1 over the whole image plane (one
+period of the DFT, by Parseval the pupil power μᵀPμ).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from numbers import Integral
+
+import numpy as np
+
+from .errors import InputError
+from .optics import OpticalSystem
+from .orientation import BASIS_NAMES, BASIS_PAIRS, basis_weights, dipole_vector
+from .pupil import AXIAL_TERMS, defocus_phase_per_nm, dipole_pupil_fields, pupil_grid
+
+__all__ = ["DirectPSF", "DERIVATIVE_KEYS", "check_roi_size", "subsample_offsets"]
+
+#: Keys of the derivative dict, in this order: per nm for x, y, d, per rad for θ, φ.
+DERIVATIVE_KEYS = ("x", "y", "d", "theta", "phi")
+
+# Emitters evaluated per batched matrix product; bounds the scratch memory.
+_CHUNK = 16
+
+
+def check_roi_size(roi, name: str = "roi") -> int:
+    """Validate an odd positive ROI size in pixels and return it as int."""
+    if isinstance(roi, bool) or not isinstance(roi, Integral) or roi < 1 or roi % 2 == 0:
+        raise InputError(f"{name} must be an odd positive integer (pixels), got {roi!r}")
+    return int(roi)
+
+
+def _check_oversampling(q) -> int:
+    if isinstance(q, bool) or not isinstance(q, Integral) or q < 1:
+        raise InputError(f"oversampling must be a positive integer, got {q!r}")
+    return int(q)
+
+
+def subsample_offsets(roi: int, oversampling: int, pixel_nm: float) -> np.ndarray:
+    """Sub-sample centres of a ROI along one axis, nm from the central pixel's centre.
+
+    Returns
+    -------
+    (roi * oversampling,) ndarray
+        Pixel i (0-based) owns entries ``i*q … i*q+q-1``.
+    """
+    m = roi * oversampling
+    return (np.arange(m) - (m - 1) / 2.0) * (pixel_nm / oversampling)
+
+
+def _finite(name, value):
+    arr = np.asarray(value, float)
+    if not np.all(np.isfinite(arr)):
+        raise InputError(f"{name} must be finite, got {value!r}")
+    return arr
+
+
+class DirectPSF:
+    """Exact vectorial PSF of a fixed dipole (physics.md §3–§6).
+
+    Parameters
+    ----------
+    optics : OpticalSystem, optional
+        Defaults to ``OpticalSystem()`` (the paper's system).
+    axial_term : {"exact", "hinterer2022"}
+        ``"hinterer2022"`` reproduces the published code's axial term (× n_sample).
+
+    Examples
+    --------
+    >>> from psflut import DirectPSF
+    >>> model = DirectPSF()
+    >>> img = model.roi(theta=1.0, phi=0.5, d_nm=-200.0, roi=17, oversampling=3)
+    >>> img.shape
+    (17, 17)
+    >>> bool(0.8 < img.sum() < 1.0)
+    True
+    """
+
+    def __init__(self, optics: OpticalSystem | None = None, axial_term: str = "exact"):
+        if axial_term not in AXIAL_TERMS:
+            raise InputError(f"axial_term must be one of {', '.join(AXIAL_TERMS)}, "
+                             f"got {axial_term!r}")
+        self.optics = OpticalSystem() if optics is None else optics
+        self.axial_term = axial_term
+        self.grid = pupil_grid(self.optics)
+        self._fields = dipole_pupil_fields(self.optics, self.grid, axial_term)  # (3,2,N,N)
+        self._kdef = defocus_phase_per_nm(self.optics, self.grid)  # (N,N) rad/nm
+        n_in = int(self.grid.mask.sum())
+        f = self._fields.reshape(3, -1)
+        half = f.shape[1] // 2
+        # P_ab = Re Σ_c Σ_k E^a_c conj(E^b_c), divided by the number of pupil samples so
+        # that it does not depend on the sampling density.
+        raw = np.real(f[:, :half] @ f[:, :half].conj().T + f[:, half:] @ f[:, half:].conj().T)
+        self._P = raw / n_in
+        # Continuous Parseval over one period L = 2π/dk: pixel value =
+        # (p·dk/2π)² · mean(|E_img|²) / Σ_k |E_k|².
+        p = self.optics.pixel_size_nm
+        self._scale = (p * self.grid.dk_per_nm / (2 * math.pi)) ** 2 / n_in
+        self._k = self.grid.k_per_nm
+
+    # -- public API -----------------------------------------------------------------
+    def pupil_power(self) -> np.ndarray:
+        """The 3×3 pupil-power matrix P (physics.md §6), symmetric positive definite.
+
+        ``μᵀPμ`` is the power collected from dipole μ, in units of the mean pupil
+        intensity; only ratios and the pairing with :meth:`basis_roi` carry meaning.
+
+        Returns
+        -------
+        (3, 3) ndarray
+        """
+        return self._P.copy()
+
+    @property
+    def period_nm(self) -> float:
+        """Period of the sampled image plane, 2π/dk, nm (the 'whole plane')."""
+        return 2 * math.pi / self.grid.dk_per_nm
+
+    def roi(self, theta, phi, x_nm=0.0, y_nm=0.0, d_nm=0.0, roi: int = 17,
+            oversampling: int = 9, derivatives: bool = False, normalize: str = "plane"):
+        """Pixel-integrated, normalised PSF of a ROI.
+
+        Parameters
+        ----------
+        theta, phi : float or (n,) array_like
+            Dipole inclination and azimuth, rad.
+        x_nm, y_nm : float or (n,) array_like
+            Emitter position relative to the centre of the central pixel, nm
+            (x along columns, y along rows).
+        d_nm : float or (n,) array_like
+            Defocus, nm (negative: focus into the sample).
+        roi : int
+            Odd ROI size, pixels.
+        oversampling : int
+            Sub-samples per pixel and axis (q); the pixel value is their mean times the
+            pixel area.
+        derivatives : bool
+            Also return the derivatives.
+        normalize : {"plane", "roi"}
+            ``"plane"`` (default): the PSF integrates to 1 over the whole image plane.
+            ``"roi"``: renormalised to sum to 1 over the ROI (the paper's convention);
+            derivatives follow by the quotient rule.
+
+        Returns
+        -------
+        img : (roi, roi) or (n, roi, roi) ndarray
+        grads : dict, only if ``derivatives``
+            Keys :data:`DERIVATIVE_KEYS`, arrays shaped like ``img``; per nm for x, y,
+            d and per rad for θ, φ.
+        """
+        want = DERIVATIVE_KEYS if derivatives else ()
+        img, grads = self._roi(theta, phi, x_nm, y_nm, d_nm, roi, oversampling, want,
+                               normalize)
+        return (img, grads) if derivatives else img
+
+    def basis_roi(self, x_nm=0.0, y_nm=0.0, d_nm=0.0, roi: int = 17, oversampling: int = 9):
+        """The six pixel-integrated basis images B_ab (physics.md §6).
+
+        ``PSF(μ) = Σ_k w_k(μ) B_k / (μᵀPμ)`` with the weights of
+        :func:`psflut.orientation.basis_weights` and ``P = pupil_power()``.
+
+        Parameters
+        ----------
+        x_nm, y_nm, d_nm : float
+            Emitter position and defocus, nm.
+        roi, oversampling : int
+
+        Returns
+        -------
+        (6, roi, roi) ndarray, order :data:`psflut.orientation.BASIS_NAMES`.
+        """
+        roi = check_roi_size(roi)
+        q = _check_oversampling(oversampling)
+        xs = subsample_offsets(roi, q, self.optics.pixel_size_nm)
+        b = self.basis_samples(xs, xs, d_nm, x_nm, y_nm)
+        return b.reshape(6, roi, q, roi, q).mean(axis=(2, 4))
+
+    def basis_samples(self, xs_nm, ys_nm, d_nm=0.0, x_nm=0.0, y_nm=0.0) -> np.ndarray:
+        """The six basis images at arbitrary image points (point samples).
+
+        Scaled like :meth:`samples`: the mean over a pixel's sub-samples is that
+        pixel's basis value.
+
+        Parameters
+        ----------
+        xs_nm : (mx,) array_like
+            Image x coordinates (columns), nm.
+        ys_nm : (my,) array_like
+            Image y coordinates (rows), nm.
+        d_nm, x_nm, y_nm : float
+
+        Returns
+        -------
+        (6, my, mx) ndarray
+        """
+        xs, ys = _finite("xs_nm", xs_nm).ravel(), _finite("ys_nm", ys_nm).ravel()
+        x0, y0, d = (float(_finite(n, v)) for n, v in
+                     (("x_nm", x_nm), ("y_nm", y_nm), ("d_nm", d_nm)))
+        pupils = self._fields * np.exp(1j * d * self._kdef)  # (3, 2, N, N)
+        ay, axt = self._dft(ys, y0), self._dft(xs, x0).T
+        e = ay @ pupils.reshape(6, *pupils.shape[2:]) @ axt
+        e = e.reshape(3, 2, ys.size, xs.size)
+        out = np.empty((6, ys.size, xs.size))
+        for k, (a, b) in enumerate(BASIS_PAIRS):
+            out[k] = np.real(e[a, 0] * e[b, 0].conj() + e[a, 1] * e[b, 1].conj())
+        return out * self._scale
+
+    def samples(self, theta, phi, xs_nm, ys_nm, d_nm=0.0, x_nm=0.0, y_nm=0.0) -> np.ndarray:
+        """Normalised intensity at arbitrary image points (point samples).
+
+        Values are the intensity density times the pixel area, so the mean over a
+        pixel's sub-samples is the pixel value of :meth:`roi`.
+
+        Parameters
+        ----------
+        theta, phi : float
+            Orientation, rad.
+        xs_nm : (mx,) array_like
+        ys_nm : (my,) array_like
+            Image coordinates, nm (relative to the same origin as x_nm, y_nm).
+        d_nm, x_nm, y_nm : float
+
+        Returns
+        -------
+        (my, mx) ndarray
+        """
+        xs, ys = _finite("xs_nm", xs_nm).ravel(), _finite("ys_nm", ys_nm).ravel()
+        vals = self._evaluate(*self._broadcast(theta, phi, x_nm, y_nm, d_nm), xs, ys, ())[0]
+        if vals.shape[0] != 1:
+            raise InputError("samples() takes a single emitter (scalar arguments)")
+        return vals[0]
+
+    # -- internals ------------------------------------------------------------------
+    def _broadcast(self, theta, phi, x_nm, y_nm, d_nm):
+        names = ("theta", "phi", "x_nm", "y_nm", "d_nm")
+        arrs = [_finite(n, v) for n, v in zip(names, (theta, phi, x_nm, y_nm, d_nm))]
+        try:
+            b = np.broadcast_arrays(*arrs)
+        except ValueError:
+            raise InputError("theta, phi, x_nm, y_nm, d_nm must be scalars or arrays of "
+                             "one common length") from None
+        if b[0].ndim > 1:
+            raise InputError("theta, phi, x_nm, y_nm, d_nm must be scalars or 1-D arrays")
+        return [np.atleast_1d(a).astype(float) for a in b]
+
+    def _roi(self, theta, phi, x_nm, y_nm, d_nm, roi, oversampling, want, normalize):
+        if normalize not in ("plane", "roi"):
+            raise InputError(f"normalize must be 'plane' or 'roi', got {normalize!r}")
+        roi = check_roi_size(roi)
+        q = _check_oversampling(oversampling)
+        scalar = all(np.ndim(v) == 0 for v in (theta, phi, x_nm, y_nm, d_nm))
+        args = self._broadcast(theta, phi, x_nm, y_nm, d_nm)
+        xs = subsample_offsets(roi, q, self.optics.pixel_size_nm)
+        vals, grads = self._evaluate(*args, xs, xs, want)
+        n = vals.shape[0]
+
+        def pix(a):
+            return a.reshape(n, roi, q, roi, q).mean(axis=(2, 4))
+
+        img = pix(vals)
+        g = {k: pix(v) for k, v in grads.items()}
+        if normalize == "roi":
+            total = img.sum(axis=(1, 2))[:, None, None]
+            img = img / total
+            g = {k: v / total - img * v.sum(axis=(1, 2))[:, None, None] / total
+                 for k, v in g.items()}
+        if scalar:
+            img = img[0]
+            g = {k: v[0] for k, v in g.items()}
+        return img, g
+
+    @functools.lru_cache(maxsize=32)
+    def _dft_base(self, coords: tuple) -> np.ndarray:
+        return np.exp(-1j * np.asarray(coords)[:, None] * self._k[None, :])
+
+    def _dft(self, coords: np.ndarray, shift: float) -> np.ndarray:
+        """DFT matrix (m, N) for output coordinates ``coords`` of an emitter at ``shift``."""
+        base = self._dft_base(tuple(coords.tolist())) if coords.size <= 4096 else \
+            np.exp(-1j * coords[:, None] * self._k[None, :])
+        return base * np.exp(1j * shift * self._k)[None, :]
+
+    def _evaluate(self, theta, phi, x0, y0, d, xs, ys, want):
+        """Point samples (n, my, mx) and the requested derivatives, batched over emitters."""
+        mu, mu_t, mu_p = dipole_vector(theta, phi)
+        quad = np.einsum("na,ab,nb->n", mu, self._P, mu)
+        n = theta.size
+        vals = np.empty((n, ys.size, xs.size))
+        grads = {k: np.empty_like(vals) for k in want}
+        ik = 1j * self._k
+        for lo in range(0, n, _CHUNK):
+            sl = slice(lo, min(lo + _CHUNK, n))
+            defocus = np.exp(1j * d[sl, None, None] * self._kdef)[:, None]
+            stack = [np.einsum("na,acij->ncij", mu[sl], self._fields) * defocus]
+            if "d" in want:
+                stack.append(1j * self._kdef * stack[0])
+            if "theta" in want:
+                stack.append(np.einsum("na,acij->ncij", mu_t[sl], self._fields) * defocus)
+            if "phi" in want:
+                stack.append(np.einsum("na,acij->ncij", mu_p[sl], self._fields) * defocus)
+            pupils = np.concatenate(stack, axis=1)  # (m, F, N, N)
+            ay = np.stack([self._dft(ys, v) for v in y0[sl]])       # (m, my, N)
+            axt = np.stack([self._dft(xs, v).T for v in x0[sl]])    # (m, N, mx)
+            t = ay[:, None] @ pupils                                # (m, F, my, N)
+            e_all = t @ axt[:, None]                                # (m, F, my, mx)
+            e = e_all[:, :2]
+            scale = self._scale / quad[sl, None, None]
+            vals[sl] = (np.abs(e[:, 0]) ** 2 + np.abs(e[:, 1]) ** 2) * scale
+
+            def dint(de):
+                return 2.0 * np.real(e[:, 0].conj() * de[:, 0] + e[:, 1].conj() * de[:, 1])
+
+            if "x" in want:
+                grads["x"][sl] = dint(t[:, :2] @ (axt * ik[None, :, None])[:, None]) * scale
+            if "y" in want:
+                grads["y"][sl] = dint((ay * ik[None, None, :])[:, None] @ pupils[:, :2]
+                                      @ axt[:, None]) * scale
+            f = 2
+            if "d" in want:
+                grads["d"][sl] = dint(e_all[:, f:f + 2]) * scale
+                f += 2
+            for key, dmu in (("theta", mu_t), ("phi", mu_p)):
+                if key in want:
+                    dquad = 2.0 * np.einsum("na,ab,nb->n", mu[sl], self._P, dmu[sl])
+                    grads[key][sl] = (dint(e_all[:, f:f + 2]) * scale
+                                      - vals[sl] * (dquad / quad[sl])[:, None, None])
+                    f += 2
+        return vals, grads
+
+
+def basis_to_psf(basis: np.ndarray, P: np.ndarray, theta: float, phi: float) -> np.ndarray:
+    """Combine six basis images into the normalised PSF of one orientation.
+
+    Parameters
+    ----------
+    basis : (6, ...) ndarray
+    P : (3, 3) ndarray
+    theta, phi : float, rad
+
+    Returns
+    -------
+    (...) ndarray
+    """
+    mu = dipole_vector(theta, phi)[0]
+    w = basis_weights(mu)
+    return np.tensordot(w, basis, axes=1) / (mu @ P @ mu)
+
+
+__all__ += ["basis_to_psf", "BASIS_NAMES"]

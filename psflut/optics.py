@@ -1,0 +1,233 @@
+"""The optical system: one frozen dataclass, the single source of defaults.
+
+Every number of physics.md §1 that affects image formation is a field of
+:class:`OpticalSystem`; nothing downstream hard-codes optics. Its canonical JSON
+(sorted keys, full float precision) is what table metadata hashes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import tomllib
+from pathlib import Path
+from types import MappingProxyType
+from numbers import Integral, Real
+from typing import Any, Mapping
+
+from .errors import ConfigError
+
+__all__ = ["OpticalSystem", "RECIPE_SECTIONS"]
+
+#: Top-level sections a recipe TOML may hold. ``optics`` is read here; ``table``
+#: belongs to the table builder and is ignored by :meth:`OpticalSystem.from_toml`.
+RECIPE_SECTIONS = ("optics", "table")
+
+
+def _default_zernike() -> Mapping[int, float]:
+    # Z6 (vertical astigmatism) 0.7 rad RMS ~ 0.11 lambda ~ 75 nm at 680 nm (paper).
+    return {6: 0.7}
+
+
+@dataclasses.dataclass(frozen=True)
+class OpticalSystem:
+    """Objective, sample stack, camera pixel and aberrations (physics.md §1).
+
+    Parameters
+    ----------
+    wavelength_nm : float
+        Emission wavelength in vacuum, nm.
+    na : float
+        Numerical aperture of the objective; must be below ``n_immersion``.
+    n_sample : float
+        Refractive index of the medium holding the dipole (medium 1).
+    n_intermediate : float
+        Refractive index of the intermediate layer (medium 2).
+    d_intermediate_nm : float
+        Thickness of the intermediate layer, nm; 0 means no layer.
+    n_immersion : float
+        Refractive index of the immersion medium (medium 3; 1.0 for air).
+    z_dipole_nm : float
+        Distance of the dipole from the sample/intermediate interface, nm (>= 0).
+    pixel_size_nm : float
+        Camera pixel size in object space, nm.
+    pupil_samples : int
+        Pupil samples across the pupil diameter (odd, >= 15).
+    zernike : mapping of int to float
+        Noll index -> RMS-normalised Zernike coefficient in radians of pupil phase.
+        Noll 1 (piston) and 4 (defocus, its own parameter) are rejected; tilt
+        (2, 3) is allowed but shifts the image, position is a separate parameter.
+
+    Examples
+    --------
+    >>> from psflut import OpticalSystem
+    >>> OpticalSystem().na
+    0.7
+    >>> OpticalSystem(zernike={}).zernike
+    mappingproxy({})
+    """
+
+    wavelength_nm: float = 680.0
+    na: float = 0.7
+    n_sample: float = 1.33
+    n_intermediate: float = 1.46
+    d_intermediate_nm: float = 0.0
+    n_immersion: float = 1.0
+    z_dipole_nm: float = 0.0
+    pixel_size_nm: float = 108.0
+    pupil_samples: int = 129
+    zernike: Mapping[int, float] = dataclasses.field(default_factory=_default_zernike)
+
+    def __post_init__(self) -> None:
+        for name in ("wavelength_nm", "na", "n_sample", "n_intermediate", "n_immersion",
+                     "pixel_size_nm"):
+            _check_real(name, getattr(self, name), positive=True)
+        for name in ("d_intermediate_nm", "z_dipole_nm"):
+            _check_real(name, getattr(self, name), positive=False)
+            if getattr(self, name) < 0:
+                raise ConfigError(f"optics: {name} must be >= 0, got {getattr(self, name)}")
+        if self.na >= self.n_immersion:
+            raise ConfigError(
+                f"optics: na ({self.na}) must be below n_immersion ({self.n_immersion})")
+        if self.na >= self.n_sample:
+            # Supercritical (near-field) collection is not modelled by physics.md §3.
+            raise ConfigError(
+                f"optics: na ({self.na}) must be below n_sample ({self.n_sample})")
+        ps = self.pupil_samples
+        if isinstance(ps, bool) or not isinstance(ps, Integral) or ps < 15 or ps % 2 == 0:
+            raise ConfigError(f"optics: pupil_samples must be an odd integer >= 15, got {ps!r}")
+        object.__setattr__(self, "pupil_samples", int(ps))
+        zern = {}
+        for key, value in dict(self.zernike).items():
+            try:
+                j = int(key)
+            except (TypeError, ValueError):
+                raise ConfigError(f"optics: zernike key {key!r} is not a Noll index") from None
+            if j < 1 or str(j) != str(key).strip():
+                raise ConfigError(f"optics: zernike key {key!r} is not a Noll index >= 1")
+            if j in (1, 4):
+                raise ConfigError(
+                    f"optics: zernike Noll {j} ({'piston' if j == 1 else 'defocus'}) is not "
+                    "allowed; defocus is the parameter d_nm")
+            _check_real(f"zernike[{j}]", value, positive=False)
+            if value != 0.0:
+                zern[j] = float(value)
+        # Frozen and read-only: the dataclass is hashable through its canonical JSON.
+        object.__setattr__(self, "zernike", MappingProxyType(dict(sorted(zern.items()))))
+        for name in ("wavelength_nm", "na", "n_sample", "n_intermediate", "n_immersion",
+                     "pixel_size_nm", "d_intermediate_nm", "z_dipole_nm"):
+            object.__setattr__(self, name, float(getattr(self, name)))
+
+    # -- identity ---------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict of all fields (zernike keys as strings, as in TOML and JSON)."""
+        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        out["zernike"] = {str(k): v for k, v in self.zernike.items()}
+        return out
+
+    def canonical_json(self) -> str:
+        """Canonical JSON (sorted keys, repr floats); hashed into table metadata."""
+        return json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+
+    def sha256(self) -> str:
+        """SHA-256 hex digest of :meth:`canonical_json`."""
+        return hashlib.sha256(self.canonical_json().encode()).hexdigest()
+
+    def __hash__(self) -> int:
+        return hash(self.canonical_json())
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, OpticalSystem):
+            return NotImplemented
+        return self.canonical_json() == other.canonical_json()
+
+    def replace(self, **changes: Any) -> "OpticalSystem":
+        """A copy with some fields changed (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+    # -- derived quantities -----------------------------------------------------------
+    @property
+    def k0_per_nm(self) -> float:
+        """Vacuum wavenumber 2π/λ in rad/nm."""
+        return 2.0 * math.pi / self.wavelength_nm
+
+    # -- TOML -------------------------------------------------------------------------
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any], source: str = "optics") -> "OpticalSystem":
+        """Build from a mapping of field names; unknown keys are an error naming ``source``."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ConfigError(f"{source}: unknown optics key(s) {', '.join(unknown)}; "
+                              f"known: {', '.join(sorted(known))}")
+        kwargs = dict(data)
+        if "zernike" in kwargs and not isinstance(kwargs["zernike"], Mapping):
+            raise ConfigError(f"{source}: zernike must be a table of Noll index = radians")
+        try:
+            return cls(**kwargs)
+        except ConfigError as exc:
+            raise ConfigError(f"{source}: {exc}") from None
+        except TypeError as exc:
+            raise ConfigError(f"{source}: {exc}") from None
+
+    @classmethod
+    def from_toml(cls, path: str | Path) -> "OpticalSystem":
+        """Read the ``[optics]`` section of a recipe (or a bare optics TOML).
+
+        Unknown keys, in ``[optics]`` or at the top level, are rejected with an
+        error naming the file.
+        """
+        path = Path(path)
+        try:
+            with path.open("rb") as fh:
+                data = tomllib.load(fh)
+        except FileNotFoundError:
+            raise ConfigError(f"{path}: no such file") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+        if "optics" in data:
+            unknown = sorted(set(data) - set(RECIPE_SECTIONS))
+            if unknown:
+                raise ConfigError(f"{path}: unknown section(s) {', '.join(unknown)}; "
+                                  f"known: {', '.join(RECIPE_SECTIONS)}")
+            data = data["optics"]
+            if not isinstance(data, dict):
+                raise ConfigError(f"{path}: [optics] must be a table")
+        return cls.from_dict(data, source=str(path))
+
+    def to_toml_text(self) -> str:
+        """The ``[optics]`` section as TOML text (round-trips through :meth:`from_toml`)."""
+        lines = ["[optics]"]
+        for f in dataclasses.fields(self):
+            if f.name == "zernike":
+                continue
+            lines.append(f"{f.name} = {_toml_value(getattr(self, f.name))}")
+        lines.append("")
+        lines.append("[optics.zernike]  # Noll index = RMS coefficient in radians")
+        for j, w in self.zernike.items():
+            lines.append(f'"{j}" = {_toml_value(w)}')
+        return "\n".join(lines) + "\n"
+
+    def to_toml(self, path: str | Path) -> None:
+        """Write :meth:`to_toml_text` to ``path`` (overwrites)."""
+        Path(path).write_text(self.to_toml_text())
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, Integral):
+        return str(int(value))
+    text = repr(float(value))
+    return text if ("." in text or "e" in text or "n" in text) else text + ".0"
+
+
+def _check_real(name: str, value: Any, positive: bool) -> None:
+    if isinstance(value, bool) or not isinstance(value, Real):
+        raise ConfigError(f"optics: {name} must be a number, got {value!r}")
+    if not math.isfinite(value):
+        raise ConfigError(f"optics: {name} must be finite, got {value!r}")
+    if positive and value <= 0:
+        raise ConfigError(f"optics: {name} must be > 0, got {value!r}")
