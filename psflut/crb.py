@@ -1,0 +1,137 @@
+"""Poisson Fisher information and Cramér-Rao bounds (physics.md §8).
+
+The expected count in pixel k is ``μ_k = N · PSF_k + bg``. With ``photons_in_roi=True``
+the PSF is renormalised over the ROI (the paper's convention: N counts the photons
+inside the ROI). Derivatives are the direct model's exact ones.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .errors import InputError
+from .params import PARAM_NAMES, param_indices
+
+__all__ = ["crb_direct", "poisson_fisher", "crb_from_fisher", "expected_counts"]
+
+
+def expected_counts(model, theta, phi, x_nm, y_nm, d_nm, photons, background, roi=17,
+                    oversampling=9, photons_in_roi=False, params=None):
+    """Expected counts and their Jacobian for one or many emitters.
+
+    Parameters
+    ----------
+    model : DirectPSF
+    theta, phi, x_nm, y_nm, d_nm, photons, background : float or (n,) array_like
+        Orientation (rad), position and defocus (nm), photons N and mean background per
+        pixel (photons, b²).
+    roi, oversampling : int
+    photons_in_roi : bool
+        Renormalise the PSF over the ROI.
+    params : str or None
+        Parameter set of :data:`psflut.params.PARAM_SETS`; None for values only.
+
+    Returns
+    -------
+    mu : (n, roi, roi) ndarray
+    jac : (n, n_params, roi, roi) ndarray or None
+    """
+    want = params is not None
+    norm = "roi" if photons_in_roi else "plane"
+    out = model.roi(np.atleast_1d(theta), phi, x_nm, y_nm, d_nm, roi=roi,
+                    oversampling=oversampling, derivatives=want, normalize=norm)
+    psf, grads = out if want else (out, None)
+    n = psf.shape[0]
+    photons = np.broadcast_to(np.asarray(photons, float), (n,))[:, None, None]
+    background = np.broadcast_to(np.asarray(background, float), (n,))[:, None, None]
+    mu = photons * psf + background
+    if not want:
+        return mu, None
+    cols = []
+    for i in param_indices(params):
+        name = PARAM_NAMES[i]
+        if name == "photons":
+            cols.append(psf)
+        elif name == "background":
+            cols.append(np.ones_like(psf))
+        else:
+            cols.append(photons * grads[name])
+    return mu, np.stack(cols, axis=1)
+
+
+def poisson_fisher(jac: np.ndarray, mu: np.ndarray) -> np.ndarray:
+    """Fisher information Σ_k ∂μ_k/∂ξ_i ∂μ_k/∂ξ_j / μ_k.
+
+    Parameters
+    ----------
+    jac : (n, p, ...) ndarray
+    mu : (n, ...) ndarray, all > 0
+
+    Returns
+    -------
+    (n, p, p) ndarray
+    """
+    n, p = jac.shape[:2]
+    j = jac.reshape(n, p, -1)
+    w = 1.0 / mu.reshape(n, -1)
+    return np.einsum("npk,nqk,nk->npq", j, j, w)
+
+
+def crb_from_fisher(fisher: np.ndarray) -> np.ndarray:
+    """Square roots of the diagonal of the inverse Fisher matrix, (n, p)."""
+    inv = np.linalg.inv(fisher)
+    return np.sqrt(np.diagonal(inv, axis1=1, axis2=2))
+
+
+def crb_direct(model, theta, phi, x_nm, y_nm, d_nm, photons, background, roi=17,
+               params="xyd", oversampling=9, photons_in_roi=False):
+    """Cramér-Rao bound from the direct model's exact derivatives.
+
+    Parameters
+    ----------
+    model : DirectPSF
+    theta, phi : float or (n,) array_like
+        Orientation, rad.
+    x_nm, y_nm, d_nm : float or (n,) array_like
+        Position and defocus, nm.
+    photons : float or (n,) array_like
+        N, all photons collected from the emitter (or, with ``photons_in_roi``, those
+        inside the ROI).
+    background : float or (n,) array_like
+        Mean background per pixel, photons (= b² for the paper's b). Must be >= 0.
+    roi, oversampling : int
+    params : str
+        ``"xyd"`` (N and bg known), ``"xydNb"``, ``"xydNb+theta"`` or
+        ``"xydNb+thetaphi"``.
+    photons_in_roi : bool
+
+    Returns
+    -------
+    dict
+        Parameter name -> standard deviation (nm for x, y, d; photons for ``photons``;
+        photons/pixel for ``background``; rad for θ, φ): floats for scalar input,
+        (n,) arrays otherwise.
+
+    Examples
+    --------
+    >>> from psflut import DirectPSF
+    >>> from psflut.crb import crb_direct
+    >>> crb = crb_direct(DirectPSF(), 1.5708, 0.785, 0, 0, -300, 5e5, 1e4, roi=17,
+    ...                  oversampling=3)
+    >>> bool(0.5 < crb["x"] < 1.5)
+    True
+    """
+    if np.any(np.asarray(photons, float) <= 0):
+        raise InputError("photons must be > 0")
+    if np.any(np.asarray(background, float) < 0):
+        raise InputError("background must be >= 0 (mean photons per pixel)")
+    idx = param_indices(params)
+    mu, jac = expected_counts(model, theta, phi, x_nm, y_nm, d_nm, photons, background,
+                              roi, oversampling, photons_in_roi, params)
+    if np.any(mu <= 0):
+        raise InputError("expected counts must be > 0 in every pixel (raise background)")
+    sd = crb_from_fisher(poisson_fisher(jac, mu))
+    scalar = all(np.ndim(v) == 0 for v in (theta, phi, x_nm, y_nm, d_nm, photons,
+                                           background))
+    return {PARAM_NAMES[i]: (float(sd[0, k]) if scalar else sd[:, k])
+            for k, i in enumerate(idx)}

@@ -1,0 +1,84 @@
+"""``psflut demo``: the main job as it stands.
+
+Simulates the paper's system (NA 0.7, Z6 = 0.7 rad, N = 5·10⁵, φ = π/4) for the four
+inclinations at two defocus values, fits every ROI with the direct-model MLE
+(``xydNb``, robust defocus-scan start), and prints bias and precision against the CRB
+and the fitting speed. Writes a figure of example PSFs like the paper's Fig. 1.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .crb import crb_direct
+from .direct import DirectPSF
+from .errors import InputError
+from .fit import fit_direct
+from .optics import OpticalSystem
+from .plots import THETAS, plot_example_psfs
+from .simulate import simulate_rois
+from .status import FitStatus
+
+DEFOCUS_NM = (-300.0, 300.0)
+PHOTONS = 5e5
+PHI = math.pi / 4
+
+
+def run_demo(n_per_point: int = 30, b: float = 100.0, out_dir="psflut-demo", seed: int = 0,
+             echo=print) -> int:
+    """Run the demo; returns the exit status (0 when every fit converged)."""
+    from tqdm import tqdm
+
+    if n_per_point < 2:
+        raise InputError(f"--n must be >= 2 (fits per point), got {n_per_point}")
+    if not (math.isfinite(b) and b >= 0):
+        raise InputError(f"--b must be >= 0, got {b}")
+    optics = OpticalSystem()
+    model = DirectPSF(optics)
+    rng = np.random.default_rng(seed)
+    echo(f"psflut demo: NA {optics.na}, λ {optics.wavelength_nm:g} nm, pixel "
+         f"{optics.pixel_size_nm:g} nm, Z6 = {optics.zernike.get(6, 0):g} rad, "
+         f"N = {PHOTONS:.0e}, b = {b:g} (bg {b * b:g} photons/px), φ = π/4")
+    echo("direct-model MLE (xydNb, defocus-scan start); a table fitter comes next\n")
+    rows = []
+    fit_time = 0.0
+    n_fits = 0
+    points = [(t, d) for t in THETAS for d in DEFOCUS_NM]
+    for (tlabel, theta), d in tqdm(points, desc="simulate + fit", unit="point", leave=False):
+        rois, truth = simulate_rois(optics, n_per_point, theta, PHI, d, PHOTONS, b,
+                                    rng=rng, model=model)
+        t0 = time.perf_counter()
+        res = fit_direct(model, rois, theta, PHI, params="xydNb")
+        fit_time += time.perf_counter() - t0
+        n_fits += n_per_point
+        crb = crb_direct(model, theta, PHI, 0.0, 0.0, d, PHOTONS, b * b, params="xydNb")
+        ok = res.status == FitStatus.CONVERGED
+        ex = res.x_nm[ok] - truth.x_nm[ok]
+        ey = res.y_nm[ok] - truth.y_nm[ok]
+        ed = res.d_nm[ok] - truth.d_nm[ok]
+        rows.append((tlabel, d, ex.mean(), ex.std(), crb["x"], ey.mean(), ey.std(), crb["y"],
+                     ed.mean(), ed.std(), crb["d"], ok.mean()))
+    head = (f"{'θ':>5} {'d/nm':>6} | {'μx':>6} {'σx':>6} {'CRBx':>6} | {'μy':>6} {'σy':>6} "
+            f"{'CRBy':>6} | {'μd':>6} {'σd':>6} {'CRBd':>6} | conv")
+    echo(head)
+    echo("-" * len(head))
+    for r in rows:
+        echo(f"{r[0]:>5} {r[1]:>6.0f} | {r[2]:6.2f} {r[3]:6.2f} {r[4]:6.2f} | {r[5]:6.2f} "
+             f"{r[6]:6.2f} {r[7]:6.2f} | {r[8]:6.2f} {r[9]:6.2f} {r[10]:6.2f} | {r[11]:4.0%}")
+    ratio = np.array([[r[3] / r[4], r[6] / r[7]] for r in rows])
+    echo(f"\nall values in nm; μ bias, σ precision over {n_per_point} fits per point.")
+    echo(f"precision / CRB (x, y): median {np.median(ratio):.2f}, range "
+         f"{ratio.min():.2f}–{ratio.max():.2f} (sampling error ±{1 / math.sqrt(2 * n_per_point):.0%})")
+    echo(f"speed: {n_fits / fit_time:.1f} fits/s ({1e3 * fit_time / n_fits:.0f} ms per fit, "
+         f"direct model; the paper's MATLAB code needs ~500 ms)")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    png = out / "example_psfs.png"
+    plot_example_psfs(png, {"no astigmatism": DirectPSF(optics.replace(zernike={})),
+                            "astigmatism Z6 0.7 rad": model})
+    echo(f"figure: {png}")
+    return 0 if all(r[11] == 1.0 for r in rows) else 1

@@ -1,0 +1,184 @@
+"""Noisy ROIs with ground truth, following the paper's protocol.
+
+For one parameter set (orientation, defocus) the normalised intensity is evaluated once
+on a fine grid whose pitch δ (≤ 1 nm) divides the sub-sample spacing p/q; true
+positions are drawn uniformly on the lattice of pitch δ inside the central 2 × 2
+pixels (±p), so every ROI is the mean of q × q fine-grid samples per pixel: exact to the
+direct model with q sub-samples, at the cost of one image evaluation.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from .direct import DirectPSF, check_roi_size
+from .errors import InputError
+from .optics import OpticalSystem
+
+__all__ = ["GroundTruth", "simulate_rois", "MAX_LATTICE_PITCH_NM"]
+
+#: Largest pitch of the lattice on which true positions are drawn, nm.
+MAX_LATTICE_PITCH_NM = 1.0
+
+
+@dataclasses.dataclass(frozen=True)
+class GroundTruth:
+    """Ground truth of simulated ROIs; every array has shape (n,).
+
+    Attributes
+    ----------
+    x_nm, y_nm : ndarray
+        True emitter position relative to the centre of the central pixel, nm.
+    d_nm : ndarray
+        True defocus, nm.
+    photons : ndarray
+        Photons N: all collected photons, or the photons inside the ROI when simulated
+        with ``photons_in_roi=True``.
+    background : ndarray
+        Mean background per pixel, photons (b²).
+    theta, phi : ndarray
+        True orientation, rad.
+    theta_fit, phi_fit : ndarray
+        Orientation handed to the fitter (true plus Normal(0, σ) noise), rad.
+    """
+
+    x_nm: np.ndarray
+    y_nm: np.ndarray
+    d_nm: np.ndarray
+    photons: np.ndarray
+    background: np.ndarray
+    theta: np.ndarray
+    phi: np.ndarray
+    theta_fit: np.ndarray
+    phi_fit: np.ndarray
+
+    def to_dict(self) -> dict[str, np.ndarray]:
+        """Field name -> array."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+
+
+def simulate_rois(optics: OpticalSystem | None, n: int, theta: float, phi: float,
+                  d_nm: float, photons: float, b: float, roi: int = 17,
+                  oversampling: int = 9, rng=None, reduced_excitation: bool = False,
+                  angle_noise_deg=(0.0, 0.0), axial_term: str = "exact",
+                  photons_in_roi: bool = False, model: DirectPSF | None = None):
+    """Simulate ``n`` noisy ROIs of one fixed dipole configuration.
+
+    Parameters
+    ----------
+    optics : OpticalSystem or None
+        None means ``OpticalSystem()``.
+    n : int
+        Number of ROIs.
+    theta, phi : float
+        True orientation, rad.
+    d_nm : float
+        Defocus, nm.
+    photons : float
+        N (or N_max under ``reduced_excitation``), photons.
+    b : float
+        Background standard deviation of the paper: Poisson background of mean b² per
+        pixel.
+    roi : int
+        Odd ROI size, pixels.
+    oversampling : int
+        Sub-samples per pixel and axis (≥ 9 recommended: exact to the model).
+    rng : numpy.random.Generator, int or None
+        Random generator or seed.
+    reduced_excitation : bool
+        Polarised excitation: N = photons · sin²θ.
+    angle_noise_deg : (float, float)
+        Standard deviations of the orientation error handed to the fitter, θ and φ, degrees.
+    axial_term : {"exact", "hinterer2022"}
+    photons_in_roi : bool
+        N counts the photons inside the ROI (the paper's code) instead of all collected.
+    model : DirectPSF, optional
+        Reuse a model (its optics and axial term win over ``optics`` and ``axial_term``).
+
+    Returns
+    -------
+    rois : (n, roi, roi) ndarray
+        Photon counts (integers stored as float64).
+    truth : GroundTruth
+
+    Notes
+    -----
+    True positions are uniform on a lattice of pitch δ = p / (q · ceil(p / (q · 1 nm)))
+    ≤ 1 nm covering [−p, p] in x and y (p = pixel size): the central 2 × 2 pixels.
+    """
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise InputError(f"n must be a positive integer, got {n!r}")
+    roi = check_roi_size(roi)
+    if isinstance(oversampling, bool) or not isinstance(oversampling, (int, np.integer)) \
+            or oversampling < 1:
+        raise InputError(f"oversampling must be a positive integer, got {oversampling!r}")
+    q = int(oversampling)
+    for name, value in (("theta", theta), ("phi", phi), ("d_nm", d_nm)):
+        if not np.isfinite(value):
+            raise InputError(f"{name} must be finite, got {value!r}")
+    if not (np.isfinite(photons) and photons > 0):
+        raise InputError(f"photons must be > 0, got {photons!r}")
+    if not (np.isfinite(b) and b >= 0):
+        raise InputError(f"b must be >= 0 (background std), got {b!r}")
+    noise = np.asarray(angle_noise_deg, float)
+    if noise.shape != (2,) or np.any(noise < 0) or not np.all(np.isfinite(noise)):
+        raise InputError(f"angle_noise_deg must be two standard deviations >= 0, "
+                         f"got {angle_noise_deg!r}")
+    rng = np.random.default_rng(rng)
+    if model is None:
+        model = DirectPSF(optics, axial_term=axial_term)
+    kx, ky, delta, psf = lattice_psfs(model, n, theta, phi, d_nm, roi, q, rng)
+    if photons_in_roi:
+        psf /= psf.sum(axis=(1, 2))[:, None, None]
+    n_photons = photons * (math.sin(theta) ** 2 if reduced_excitation else 1.0)
+    bg = float(b) ** 2
+    rois = rng.poisson(n_photons * psf + bg).astype(float)
+
+    ones = np.ones(n)
+    theta_fit = theta + rng.normal(0.0, math.radians(noise[0]), n) if noise[0] else theta * ones
+    phi_fit = phi + rng.normal(0.0, math.radians(noise[1]), n) if noise[1] else phi * ones
+    truth = GroundTruth(x_nm=kx * delta, y_nm=ky * delta, d_nm=d_nm * ones,
+                        photons=n_photons * ones, background=bg * ones,
+                        theta=theta * ones, phi=phi * ones,
+                        theta_fit=np.asarray(theta_fit, float),
+                        phi_fit=np.asarray(phi_fit, float))
+    return rois, truth
+
+
+def lattice_psfs(model: DirectPSF, n: int, theta: float, phi: float, d_nm: float,
+                 roi: int, q: int, rng: np.random.Generator):
+    """Noise-free PSFs of ``n`` emitters at random lattice positions in the central 2×2 px.
+
+    Returns
+    -------
+    kx, ky : (n,) int ndarray
+        Positions in lattice units (x = kx·δ, y = ky·δ).
+    delta : float
+        Lattice pitch δ, nm.
+    psf : (n, roi, roi) ndarray
+        Pixel-integrated, plane-normalised PSFs (q × q sub-samples per pixel).
+    """
+    p = model.optics.pixel_size_nm
+    m = int(math.ceil(p / (q * MAX_LATTICE_PITCH_NM)))  # fine samples per sub-sample
+    delta = p / (q * m)
+    big_k = q * m  # lattice half-range in units of delta: exactly one pixel
+    # Sub-sample centres of the ROI in units of delta, relative to an emitter at 0.
+    sub = (np.arange(roi * q) - (roi * q - 1) / 2.0) * m
+    lo = sub[0] - big_k
+    n_fine = int(round(sub[-1] - sub[0])) + 2 * big_k + 1
+    fine_coords = (lo + np.arange(n_fine)) * delta
+    fine = model.samples(theta, phi, fine_coords, fine_coords, d_nm)  # (n_fine, n_fine)
+
+    kx = rng.integers(-big_k, big_k + 1, size=n)
+    ky = rng.integers(-big_k, big_k + 1, size=n)
+    # For an emitter at k·delta the sub-sample at image point s·delta reads the centred
+    # PSF at (s - k)·delta, i.e. fine index s - lo - k.
+    base = np.rint(sub - lo).astype(np.int64)
+    psf = np.empty((n, roi, roi))
+    for i in range(n):
+        psf[i] = fine[np.ix_(base - ky[i], base - kx[i])].reshape(roi, q, roi, q).mean(
+            axis=(1, 3))
+    return kx, ky, delta, psf

@@ -1,0 +1,23 @@
+"""Tolerances in one place, each with its reason (style.md habit 8)."""
+
+#: Matrix DFT vs explicit quadrature: same sums in another order; float64 round-off.
+TWIN_REL = 1e-10
+#: Basis reconstruction is algebraically exact (physics.md §7.6).
+BASIS_REL = 1e-10
+#: Homogeneous-medium power ratio (§7.1). The discrete circular pupil's edge error falls
+#: as N^-2: measured 2.3e-3 at 129 samples, 5.4e-4 at 257, so the check runs at 257.
+HOMOGENEOUS_REL = 1e-3
+HOMOGENEOUS_PUPIL_SAMPLES = 257
+#: Exact derivatives vs central differences (§7.5); measured <= 1e-8 at these steps.
+DERIV_REL = 1e-4
+#: Airy encircled energy of an equal-area circle vs the square ROI (§7.2): "about 1 %";
+#: a square is not a circle and the dipole not a scalar point: measured 1.15 % at R = 17.
+AIRY_ABS = 0.015
+#: Integer-pixel translation (§7.4) is exact up to round-off in the DFT phases.
+SHIFT_REL = 1e-10
+#: Monte-Carlo: bias within 3 standard errors, sigma/CRB within the issue's window.
+BIAS_SIGMAS = 3.0
+SIGMA_OVER_CRB = (0.85, 1.2)
+#: Fitting with q = 3 against data simulated at q = 9 shifts d by ~0.2 nm (measured:
+#: 0.33 nm at q = 3, 0.12 nm at q = 9 on the same 200 ROIs), the paper's Fig. S1 effect.
+Q3_DEFOCUS_BIAS_NM = 0.3
