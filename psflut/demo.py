@@ -57,11 +57,14 @@ def run_demo(n_per_point: int = 30, b: float = 100.0, out_dir="psflut-demo", see
         n_fits += n_per_point
         crb = crb_direct(model, theta, PHI, 0.0, 0.0, d, PHOTONS, b * b, params="xydNb")
         ok = res.status == FitStatus.CONVERGED
+        conv = ok.mean()
+        if ok.sum() < 2:  # too few converged to summarise: use all, the conv column warns
+            ok = np.ones(n_per_point, bool)
         ex = res.x_nm[ok] - truth.x_nm[ok]
         ey = res.y_nm[ok] - truth.y_nm[ok]
         ed = res.d_nm[ok] - truth.d_nm[ok]
         rows.append((tlabel, d, ex.mean(), ex.std(), crb["x"], ey.mean(), ey.std(), crb["y"],
-                     ed.mean(), ed.std(), crb["d"], ok.mean()))
+                     ed.mean(), ed.std(), crb["d"], conv))
     head = (f"{'θ':>5} {'d/nm':>6} | {'μx':>6} {'σx':>6} {'CRBx':>6} | {'μy':>6} {'σy':>6} "
             f"{'CRBy':>6} | {'μd':>6} {'σd':>6} {'CRBd':>6} | conv")
     echo(head)
