@@ -74,8 +74,9 @@ def run_demo(n_per_point: int = 30, b: float = 100.0, out_dir="psflut-demo", see
              f"{r[6]:6.2f} {r[7]:6.2f} | {r[8]:6.2f} {r[9]:6.2f} {r[10]:6.2f} | {r[11]:4.0%}")
     ratio = np.array([[r[3] / r[4], r[6] / r[7]] for r in rows])
     echo(f"\nall values in nm; μ bias, σ precision over {n_per_point} fits per point.")
+    sampling = 1 / math.sqrt(2 * n_per_point)
     echo(f"precision / CRB (x, y): median {np.median(ratio):.2f}, range "
-         f"{ratio.min():.2f}–{ratio.max():.2f} (sampling error ±{1 / math.sqrt(2 * n_per_point):.0%})")
+         f"{ratio.min():.2f}–{ratio.max():.2f} (sampling error ±{sampling:.0%})")
     echo(f"speed: {n_fits / fit_time:.1f} fits/s ({1e3 * fit_time / n_fits:.0f} ms per fit, "
          f"direct model; the paper's MATLAB code needs ~500 ms)")
     out = Path(out_dir)

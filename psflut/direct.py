@@ -14,7 +14,6 @@ period of the DFT, by Parseval the pupil power μᵀPμ).
 
 from __future__ import annotations
 
-import functools
 import math
 from numbers import Integral
 
@@ -25,7 +24,8 @@ from .optics import OpticalSystem
 from .orientation import BASIS_NAMES, BASIS_PAIRS, basis_weights, dipole_vector
 from .pupil import AXIAL_TERMS, defocus_phase_per_nm, dipole_pupil_fields, pupil_grid
 
-__all__ = ["DirectPSF", "DERIVATIVE_KEYS", "check_roi_size", "subsample_offsets"]
+__all__ = ["DirectPSF", "DERIVATIVE_KEYS", "check_roi_size", "subsample_offsets", "basis_to_psf",
+           "BASIS_NAMES"]
 
 #: Keys of the derivative dict, in this order: per nm for x, y, d, per rad for θ, φ.
 DERIVATIVE_KEYS = ("x", "y", "d", "theta", "phi")
@@ -108,6 +108,7 @@ class DirectPSF:
         p = self.optics.pixel_size_nm
         self._scale = (p * self.grid.dk_per_nm / (2 * math.pi)) ** 2 / n_in
         self._k = self.grid.k_per_nm
+        self._dft_cache: dict[bytes, np.ndarray] = {}
 
     # -- public API -----------------------------------------------------------------
     def pupil_power(self) -> np.ndarray:
@@ -280,14 +281,16 @@ class DirectPSF:
             g = {k: v[0] for k, v in g.items()}
         return img, g
 
-    @functools.lru_cache(maxsize=32)
-    def _dft_base(self, coords: tuple) -> np.ndarray:
-        return np.exp(-1j * np.asarray(coords)[:, None] * self._k[None, :])
-
     def _dft(self, coords: np.ndarray, shift: float) -> np.ndarray:
         """DFT matrix (m, N) for output coordinates ``coords`` of an emitter at ``shift``."""
-        base = self._dft_base(tuple(coords.tolist())) if coords.size <= 4096 else \
-            np.exp(-1j * coords[:, None] * self._k[None, :])
+        key = coords.tobytes()
+        base = self._dft_cache.get(key)
+        if base is None:
+            base = np.exp(-1j * coords[:, None] * self._k[None, :])
+            if coords.size <= 1024:  # ROI grids repeat; large one-off grids are not kept
+                if len(self._dft_cache) >= 32:
+                    self._dft_cache.clear()
+                self._dft_cache[key] = base
         return base * np.exp(1j * shift * self._k)[None, :]
 
     def _evaluate(self, theta, phi, x0, y0, d, xs, ys, want):
@@ -317,25 +320,27 @@ class DirectPSF:
             scale = self._scale / quad[sl, None, None]
             vals[sl] = (np.abs(e[:, 0]) ** 2 + np.abs(e[:, 1]) ** 2) * scale
 
-            def dint(de):
-                return 2.0 * np.real(e[:, 0].conj() * de[:, 0] + e[:, 1].conj() * de[:, 1])
-
             if "x" in want:
-                grads["x"][sl] = dint(t[:, :2] @ (axt * ik[None, :, None])[:, None]) * scale
+                grads["x"][sl] = _dint(e, t[:, :2] @ (axt * ik[None, :, None])[:, None]) * scale
             if "y" in want:
-                grads["y"][sl] = dint((ay * ik[None, None, :])[:, None] @ pupils[:, :2]
+                grads["y"][sl] = _dint(e, (ay * ik[None, None, :])[:, None] @ pupils[:, :2]
                                       @ axt[:, None]) * scale
             f = 2
             if "d" in want:
-                grads["d"][sl] = dint(e_all[:, f:f + 2]) * scale
+                grads["d"][sl] = _dint(e, e_all[:, f:f + 2]) * scale
                 f += 2
             for key, dmu in (("theta", mu_t), ("phi", mu_p)):
                 if key in want:
                     dquad = 2.0 * np.einsum("na,ab,nb->n", mu[sl], self._P, dmu[sl])
-                    grads[key][sl] = (dint(e_all[:, f:f + 2]) * scale
+                    grads[key][sl] = (_dint(e, e_all[:, f:f + 2]) * scale
                                       - vals[sl] * (dquad / quad[sl])[:, None, None])
                     f += 2
         return vals, grads
+
+
+def _dint(e, de):
+    """Derivative of |E_x|² + |E_y|² given the field derivative ``de`` (component axis 1)."""
+    return 2.0 * np.real(e[:, 0].conj() * de[:, 0] + e[:, 1].conj() * de[:, 1])
 
 
 def basis_to_psf(basis: np.ndarray, P: np.ndarray, theta: float, phi: float) -> np.ndarray:
@@ -355,5 +360,3 @@ def basis_to_psf(basis: np.ndarray, P: np.ndarray, theta: float, phi: float) -> 
     w = basis_weights(mu)
     return np.tensordot(w, basis, axes=1) / (mu @ P @ mu)
 
-
-__all__ += ["basis_to_psf", "BASIS_NAMES"]

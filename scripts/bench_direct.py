@@ -13,7 +13,8 @@ import argparse
 import os
 import sys
 
-ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+ap = argparse.ArgumentParser(description=__doc__,
+                             formatter_class=argparse.RawDescriptionHelpFormatter)
 ap.add_argument("--threads", type=int, default=1, help="BLAS threads (default 1: one core)")
 ap.add_argument("--repeat", type=int, default=5)
 args = ap.parse_args()

@@ -82,3 +82,20 @@ def test_zernike_orthonormal_on_the_disk():
     gram = np.einsum("iab,jab,ab->ij", z, z, w)
     assert np.allclose(gram, np.eye(15), atol=1e-4)
     assert np.allclose(zernike_noll(6, r, a), np.sqrt(6) * r**2 * np.cos(2 * a))
+
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+
+@settings(max_examples=50, deadline=None, derandomize=True)
+@given(na=st.floats(0.1, 0.99), wl=st.floats(300, 1200), pix=st.floats(20, 400),
+       zern=st.dictionaries(st.integers(5, 40), st.floats(-3, 3, allow_subnormal=False),
+                            max_size=4))
+def test_toml_round_trip_property(tmp_path_factory, na, wl, pix, zern):
+    o = OpticalSystem(na=na, wavelength_nm=wl, pixel_size_nm=pix, zernike=zern)
+    path = tmp_path_factory.mktemp("toml") / "o.toml"
+    o.to_toml(path)
+    back = OpticalSystem.from_toml(path)
+    assert back == o
+    assert back.to_dict() == o.to_dict()

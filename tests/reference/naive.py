@@ -24,7 +24,8 @@ def pupil_field(optics, mu, rho, az, axial_term="exact"):
 
     def coeffs(ni, ci, nj, cj):
         return (2 * ni * ci / (ni * cj + nj * ci), 2 * ni * ci / (ni * ci + nj * cj),
-                (nj * ci - ni * cj) / (ni * cj + nj * ci), (ni * ci - nj * cj) / (ni * ci + nj * cj))
+                (nj * ci - ni * cj) / (ni * cj + nj * ci),
+                (ni * ci - nj * cj) / (ni * ci + nj * cj))
 
     tp12, ts12, rp12, rs12 = coeffs(n1, c1, n2, c2)
     tp23, ts23, rp23, rs23 = coeffs(n2, c2, n3, c3)
@@ -56,8 +57,8 @@ def psf_roi(optics, theta, phi, x_nm, y_nm, d_nm, roi, q, axial_term="exact"):
     mu = (math.sin(theta) * math.cos(phi), math.sin(theta) * math.sin(phi), math.cos(theta))
     pts, fields, cos3 = [], [], []
     for j in range(n):
-        for l in range(n):
-            kx, ky = (l - (n - 1) / 2) * dk, (j - (n - 1) / 2) * dk
+        for col in range(n):
+            kx, ky = (col - (n - 1) / 2) * dk, (j - (n - 1) / 2) * dk
             rho = math.hypot(kx, ky) / (k0 * optics.na)
             if rho > 1:
                 continue
