@@ -160,7 +160,7 @@ def _scan_start(model, z, theta, phi, x0, y0, bg, n_fixed, roi, q, paper_mode):
 
 def fit_direct(model, rois, theta, phi, params: str = "xyd", background=None, photons=None,
                start: str = "scan", rng=None, oversampling: int = 3, max_iter: int = 100,
-               d_bounds_nm=(-1000.0, 1000.0)) -> FitResult:
+               d_bounds_nm=(-1000.0, 1000.0), progress: bool = False) -> FitResult:
     """Maximum-likelihood fit of ROIs with the direct model (reference and baseline).
 
     Parameters
@@ -190,6 +190,8 @@ def fit_direct(model, rois, theta, phi, params: str = "xyd", background=None, ph
     max_iter : int
     d_bounds_nm : (float, float)
         Estimates outside are flagged HIT_BOUND.
+    progress : bool
+        Show a progress bar (tqdm) over the ROIs.
 
     Returns
     -------
@@ -223,7 +225,9 @@ def fit_direct(model, rois, theta, phi, params: str = "xyd", background=None, ph
     status = np.full(n, int(FitStatus.BAD_INPUT), np.int64)
     yy, xx = np.mgrid[:roi, :roi] - (roi - 1) / 2.0
     pix = model.optics.pixel_size_nm
-    for i in range(n):
+    from tqdm import tqdm
+
+    for i in tqdm(range(n), desc="fit_direct", unit="ROI", disable=not progress):
         z = safe[i]
         bg = bg_all[i]
         signal = z.sum() - bg * z.size

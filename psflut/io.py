@@ -41,21 +41,25 @@ def write_rois(path, rois, truth=None, optics=None, axial_term="exact", settings
 
     path = Path(path)
     tmp = path.with_name(path.name + ".part")
-    with h5py.File(tmp, "w") as f:
-        f.attrs["format"] = ROIS_FORMAT
-        f.attrs["format_version"] = ROIS_FORMAT_VERSION
-        f.attrs["psflut_version"] = __version__
-        f.attrs["created"] = datetime.datetime.now(datetime.timezone.utc).isoformat()
-        f.attrs["axial_term"] = axial_term
-        if optics is not None:
-            f.attrs["optics"] = optics.canonical_json()
-            f.attrs["optics_sha256"] = optics.sha256()
-        f.attrs["simulation"] = json.dumps(settings or {}, sort_keys=True)
-        f.create_dataset("rois", data=np.asarray(rois, float), chunks=True)
-        if truth is not None:
-            g = f.create_group("truth")
-            for name, arr in truth.to_dict().items():
-                g.create_dataset(name, data=arr)
+    try:
+        with h5py.File(tmp, "w") as f:
+            f.attrs["format"] = ROIS_FORMAT
+            f.attrs["format_version"] = ROIS_FORMAT_VERSION
+            f.attrs["psflut_version"] = __version__
+            f.attrs["created"] = datetime.datetime.now(datetime.timezone.utc).isoformat()
+            f.attrs["axial_term"] = axial_term
+            if optics is not None:
+                f.attrs["optics"] = optics.canonical_json()
+                f.attrs["optics_sha256"] = optics.sha256()
+            f.attrs["simulation"] = json.dumps(settings or {}, sort_keys=True)
+            f.create_dataset("rois", data=np.asarray(rois, float), chunks=True)
+            if truth is not None:
+                g = f.create_group("truth")
+                for name, arr in truth.to_dict().items():
+                    g.create_dataset(name, data=arr)
+    except BaseException:
+        tmp.unlink(missing_ok=True)  # never leave a half-written file behind
+        raise
     os.replace(tmp, path)
 
 
