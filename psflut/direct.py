@@ -24,8 +24,8 @@ from .optics import OpticalSystem
 from .orientation import BASIS_NAMES, BASIS_PAIRS, basis_weights, dipole_vector
 from .pupil import AXIAL_TERMS, defocus_phase_per_nm, dipole_pupil_fields, pupil_grid
 
-__all__ = ["DirectPSF", "DERIVATIVE_KEYS", "check_roi_size", "subsample_offsets", "basis_to_psf",
-           "BASIS_NAMES"]
+__all__ = ["DirectPSF", "DERIVATIVE_KEYS", "check_roi_size", "check_oversampling",
+           "subsample_offsets", "basis_to_psf", "BASIS_NAMES"]
 
 #: Keys of the derivative dict, in this order: per nm for x, y, d, per rad for θ, φ.
 DERIVATIVE_KEYS = ("x", "y", "d", "theta", "phi")
@@ -41,7 +41,8 @@ def check_roi_size(roi, name: str = "roi") -> int:
     return int(roi)
 
 
-def _check_oversampling(q) -> int:
+def check_oversampling(q) -> int:
+    """Validate a positive sub-sample count per pixel and axis and return it as int."""
     if isinstance(q, bool) or not isinstance(q, Integral) or q < 1:
         raise InputError(f"oversampling must be a positive integer, got {q!r}")
     return int(q)
@@ -182,7 +183,7 @@ class DirectPSF:
         (6, roi, roi) ndarray, order :data:`psflut.orientation.BASIS_NAMES`.
         """
         roi = check_roi_size(roi)
-        q = _check_oversampling(oversampling)
+        q = check_oversampling(oversampling)
         xs = subsample_offsets(roi, q, self.optics.pixel_size_nm)
         b = self.basis_samples(xs, xs, d_nm, x_nm, y_nm)
         return b.reshape(6, roi, q, roi, q).mean(axis=(2, 4))
@@ -259,7 +260,7 @@ class DirectPSF:
         if normalize not in ("plane", "roi"):
             raise InputError(f"normalize must be 'plane' or 'roi', got {normalize!r}")
         roi = check_roi_size(roi)
-        q = _check_oversampling(oversampling)
+        q = check_oversampling(oversampling)
         scalar = all(np.ndim(v) == 0 for v in (theta, phi, x_nm, y_nm, d_nm))
         args = self._broadcast(theta, phi, x_nm, y_nm, d_nm)
         xs = subsample_offsets(roi, q, self.optics.pixel_size_nm)

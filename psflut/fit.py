@@ -17,11 +17,12 @@ import dataclasses
 import numpy as np
 import scipy.optimize
 from scipy.special import gammaln
+from tqdm import tqdm
 
 from .crb import crb_from_fisher, expected_counts, poisson_fisher
 from .direct import check_roi_size
 from .errors import InputError
-from .params import PARAM_NAMES, PARAM_SETS, param_indices
+from .params import PARAM_NAMES, param_indices
 from .status import FitStatus
 
 __all__ = ["FitResult", "fit_direct", "estimate_background", "SCAN_DEFOCUS_NM"]
@@ -100,12 +101,11 @@ def _as_per_roi(name, value, n):
 class _Problem:
     """Negative log-likelihood of one ROI in scaled parameters, with a one-point cache."""
 
-    def __init__(self, model, z, fixed, names, scales, roi, q, paper_mode):
+    def __init__(self, model, z, fixed, params, scales, roi, q, paper_mode):
         self.model, self.z, self.fixed = model, z, fixed
-        self.names, self.scales = names, scales
+        self.params, self.scales = params, scales
+        self.names = [PARAM_NAMES[i] for i in param_indices(params)]
         self.roi, self.q, self.paper_mode = roi, q, paper_mode
-        self.sub = "xydNb+thetaphi" if "phi" in names else \
-            "xydNb+theta" if "theta" in names else "xydNb"
         self._key = None
 
     def full(self, u):
@@ -120,12 +120,9 @@ class _Problem:
             p = self.full(u)
             mu, jac = expected_counts(self.model, p["theta"], p["phi"], p["x"], p["y"],
                                       p["d"], p["photons"], p["background"], self.roi,
-                                      self.q, self.paper_mode, self.sub)
-            mu, jac = mu[0], jac[0]
-            cols = [PARAM_NAMES[i] for i in PARAM_SETS[self.sub]]
-            jac = np.stack([jac[cols.index(n)] for n in self.names]) * \
-                np.asarray(self.scales)[:, None, None]
-            self._key, self._mu, self._jac = key, mu, jac
+                                      self.q, self.paper_mode, self.params)
+            jac = jac[0] * np.asarray(self.scales)[:, None, None]
+            self._key, self._mu, self._jac = key, mu[0], jac
         return self._mu, self._jac
 
     def nll(self, u):
@@ -225,8 +222,6 @@ def fit_direct(model, rois, theta, phi, params: str = "xyd", background=None, ph
     status = np.full(n, int(FitStatus.BAD_INPUT), np.int64)
     yy, xx = np.mgrid[:roi, :roi] - (roi - 1) / 2.0
     pix = model.optics.pixel_size_nm
-    from tqdm import tqdm
-
     for i in tqdm(range(n), desc="fit_direct", unit="ROI", disable=not progress):
         z = safe[i]
         bg = bg_all[i]
@@ -254,7 +249,7 @@ def fit_direct(model, rois, theta, phi, params: str = "xyd", background=None, ph
             fixed = {"x": sx, "y": sy, "d": sd, "photons": sn, "background": bg,
                      "theta": theta[i], "phi": phi[i]}
             scales = [_SCALES.get(k) or max(0.05 * fixed[k], 1.0) for k in names]
-            prob = _Problem(model, z, fixed, names, scales, roi, oversampling, paper_mode)
+            prob = _Problem(model, z, fixed, params, scales, roi, oversampling, paper_mode)
             u0 = np.array([fixed[k] / s for k, s in zip(names, scales)])
             if start == "paper":
                 u0 = _least_squares(prob, u0)

@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-from .direct import DirectPSF, check_roi_size
+from .direct import DirectPSF, check_oversampling, check_roi_size
 from .errors import InputError
 from .optics import OpticalSystem
 
@@ -112,10 +112,7 @@ def simulate_rois(optics: OpticalSystem | None, n: int, theta: float, phi: float
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
         raise InputError(f"n must be a positive integer, got {n!r}")
     roi = check_roi_size(roi)
-    if isinstance(oversampling, bool) or not isinstance(oversampling, (int, np.integer)) \
-            or oversampling < 1:
-        raise InputError(f"oversampling must be a positive integer, got {oversampling!r}")
-    q = int(oversampling)
+    q = check_oversampling(oversampling)
     for name, value in (("theta", theta), ("phi", phi), ("d_nm", d_nm)):
         if not np.isfinite(value):
             raise InputError(f"{name} must be finite, got {value!r}")
