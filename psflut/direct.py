@@ -24,9 +24,12 @@ from .optics import OpticalSystem
 from .orientation import BASIS_NAMES, BASIS_PAIRS, basis_weights, dipole_vector
 from .pupil import AXIAL_TERMS, defocus_phase_per_nm, dipole_pupil_fields, pupil_grid
 
-__all__ = ["DirectPSF", "DERIVATIVE_KEYS", "check_roi_size", "check_oversampling",
+__all__ = ["DirectPSF", "DERIVATIVE_KEYS", "NORMALIZATIONS", "check_roi_size",
+           "check_oversampling", "check_normalize", "broadcast_emitters", "finish_roi",
            "subsample_offsets", "basis_to_psf", "BASIS_NAMES"]
 
+#: Normalisations of a ROI: the whole image plane (default) or the ROI (the paper's).
+NORMALIZATIONS = ("plane", "roi")
 #: Keys of the derivative dict, in this order: per nm for x, y, d, per rad for θ, φ.
 DERIVATIVE_KEYS = ("x", "y", "d", "theta", "phi")
 
@@ -58,6 +61,51 @@ def subsample_offsets(roi: int, oversampling: int, pixel_nm: float) -> np.ndarra
     """
     m = roi * oversampling
     return (np.arange(m) - (m - 1) / 2.0) * (pixel_nm / oversampling)
+
+
+def check_normalize(normalize: str) -> None:
+    """Validate the ``normalize`` argument shared by the PSF models."""
+    if normalize not in NORMALIZATIONS:
+        raise InputError(f"normalize must be 'plane' or 'roi', got {normalize!r}")
+
+
+def broadcast_emitters(theta, phi, x_nm, y_nm, d_nm):
+    """Broadcast per-emitter arguments to (n,) float arrays; scalars give n = 1."""
+    names = ("theta", "phi", "x_nm", "y_nm", "d_nm")
+    arrs = [_finite(n, v) for n, v in zip(names, (theta, phi, x_nm, y_nm, d_nm))]
+    try:
+        b = np.broadcast_arrays(*arrs)
+    except ValueError:
+        raise InputError("theta, phi, x_nm, y_nm, d_nm must be scalars or arrays of "
+                         "one common length") from None
+    if b[0].ndim > 1:
+        raise InputError("theta, phi, x_nm, y_nm, d_nm must be scalars or 1-D arrays")
+    return [np.atleast_1d(a).astype(float) for a in b]
+
+
+def finish_roi(img, grads, normalize, scalar):
+    """Apply the ROI normalisation (quotient rule for derivatives) and drop n for scalars.
+
+    Parameters
+    ----------
+    img : (n, roi, roi) ndarray
+    grads : dict of str to (n, roi, roi) ndarray
+    normalize : {"plane", "roi"}
+    scalar : bool
+
+    Returns
+    -------
+    img, grads
+    """
+    if normalize == "roi":
+        total = img.sum(axis=(1, 2))[:, None, None]
+        img = img / total
+        grads = {k: v / total - img * v.sum(axis=(1, 2))[:, None, None] / total
+                 for k, v in grads.items()}
+    if scalar:
+        img = img[0]
+        grads = {k: v[0] for k, v in grads.items()}
+    return img, grads
 
 
 def _finite(name, value):
@@ -238,31 +286,18 @@ class DirectPSF:
         (my, mx) ndarray
         """
         xs, ys = _finite("xs_nm", xs_nm).ravel(), _finite("ys_nm", ys_nm).ravel()
-        vals = self._evaluate(*self._broadcast(theta, phi, x_nm, y_nm, d_nm), xs, ys, ())[0]
+        vals = self._evaluate(*broadcast_emitters(theta, phi, x_nm, y_nm, d_nm), xs, ys, ())[0]
         if vals.shape[0] != 1:
             raise InputError("samples() takes a single emitter (scalar arguments)")
         return vals[0]
 
     # -- internals ------------------------------------------------------------------
-    def _broadcast(self, theta, phi, x_nm, y_nm, d_nm):
-        names = ("theta", "phi", "x_nm", "y_nm", "d_nm")
-        arrs = [_finite(n, v) for n, v in zip(names, (theta, phi, x_nm, y_nm, d_nm))]
-        try:
-            b = np.broadcast_arrays(*arrs)
-        except ValueError:
-            raise InputError("theta, phi, x_nm, y_nm, d_nm must be scalars or arrays of "
-                             "one common length") from None
-        if b[0].ndim > 1:
-            raise InputError("theta, phi, x_nm, y_nm, d_nm must be scalars or 1-D arrays")
-        return [np.atleast_1d(a).astype(float) for a in b]
-
     def _roi(self, theta, phi, x_nm, y_nm, d_nm, roi, oversampling, want, normalize):
-        if normalize not in ("plane", "roi"):
-            raise InputError(f"normalize must be 'plane' or 'roi', got {normalize!r}")
+        check_normalize(normalize)
         roi = check_roi_size(roi)
         q = check_oversampling(oversampling)
         scalar = all(np.ndim(v) == 0 for v in (theta, phi, x_nm, y_nm, d_nm))
-        args = self._broadcast(theta, phi, x_nm, y_nm, d_nm)
+        args = broadcast_emitters(theta, phi, x_nm, y_nm, d_nm)
         xs = subsample_offsets(roi, q, self.optics.pixel_size_nm)
         vals, grads = self._evaluate(*args, xs, xs, want)
         n = vals.shape[0]
@@ -272,15 +307,7 @@ class DirectPSF:
 
         img = pix(vals)
         g = {k: pix(v) for k, v in grads.items()}
-        if normalize == "roi":
-            total = img.sum(axis=(1, 2))[:, None, None]
-            img = img / total
-            g = {k: v / total - img * v.sum(axis=(1, 2))[:, None, None] / total
-                 for k, v in g.items()}
-        if scalar:
-            img = img[0]
-            g = {k: v[0] for k, v in g.items()}
-        return img, g
+        return finish_roi(img, g, normalize, scalar)
 
     def _dft(self, coords: np.ndarray, shift: float) -> np.ndarray:
         """DFT matrix (m, N) for output coordinates ``coords`` of an emitter at ``shift``."""

@@ -1,6 +1,6 @@
 """Exceptions for bad user input; the CLI prints them as one line, without a traceback."""
 
-__all__ = ["InputError", "ConfigError"]
+__all__ = ["InputError", "ConfigError", "TableError"]
 
 
 class InputError(ValueError):
@@ -9,3 +9,7 @@ class InputError(ValueError):
 
 class ConfigError(InputError):
     """A configuration (optics, recipe) with an unknown key or an impossible value."""
+
+
+class TableError(InputError):
+    """A PSF table file that is missing, corrupted, of another format, or mismatched."""

@@ -19,7 +19,7 @@ from typing import Any, Mapping
 
 from .errors import ConfigError
 
-__all__ = ["OpticalSystem", "RECIPE_SECTIONS"]
+__all__ = ["OpticalSystem", "RECIPE_SECTIONS", "read_toml", "recipe_section"]
 
 #: Top-level sections a recipe TOML may hold. ``optics`` is read here; ``table``
 #: belongs to the table builder and is ignored by :meth:`OpticalSystem.from_toml`.
@@ -179,22 +179,9 @@ class OpticalSystem:
         Unknown keys, in ``[optics]`` or at the top level, are rejected with an
         error naming the file.
         """
-        path = Path(path)
-        try:
-            with path.open("rb") as fh:
-                data = tomllib.load(fh)
-        except FileNotFoundError:
-            raise ConfigError(f"{path}: no such file") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+        data = read_toml(path)
         if "optics" in data:
-            unknown = sorted(set(data) - set(RECIPE_SECTIONS))
-            if unknown:
-                raise ConfigError(f"{path}: unknown section(s) {', '.join(unknown)}; "
-                                  f"known: {', '.join(RECIPE_SECTIONS)}")
-            data = data["optics"]
-            if not isinstance(data, dict):
-                raise ConfigError(f"{path}: [optics] must be a table")
+            data = recipe_section(data, "optics", path)
         return cls.from_dict(data, source=str(path))
 
     def to_toml_text(self) -> str:
@@ -203,11 +190,11 @@ class OpticalSystem:
         for f in dataclasses.fields(self):
             if f.name == "zernike":
                 continue
-            lines.append(f"{f.name} = {_toml_value(getattr(self, f.name))}")
+            lines.append(f"{f.name} = {toml_value(getattr(self, f.name))}")
         lines.append("")
         lines.append("[optics.zernike]  # Noll index = RMS coefficient in radians")
         for j, w in self.zernike.items():
-            lines.append(f'"{j}" = {_toml_value(w)}')
+            lines.append(f'"{j}" = {toml_value(w)}')
         return "\n".join(lines) + "\n"
 
     def to_toml(self, path: str | Path) -> None:
@@ -215,7 +202,35 @@ class OpticalSystem:
         Path(path).write_text(self.to_toml_text())
 
 
-def _toml_value(value: Any) -> str:
+def read_toml(path: str | Path, text: str | None = None) -> dict[str, Any]:
+    """Parse a TOML file (or ``text``, reported as coming from ``path``)."""
+    path = Path(path)
+    try:
+        if text is not None:
+            return tomllib.loads(text)
+        with path.open("rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{path}: is a directory, not a TOML file") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+
+
+def recipe_section(data: Mapping[str, Any], name: str, path) -> dict[str, Any]:
+    """One section of a parsed recipe; unknown top-level sections are an error."""
+    unknown = sorted(set(data) - set(RECIPE_SECTIONS))
+    if unknown:
+        raise ConfigError(f"{path}: unknown section(s) {', '.join(unknown)}; "
+                          f"known: {', '.join(RECIPE_SECTIONS)}")
+    section = data.get(name, {})
+    if not isinstance(section, dict):
+        raise ConfigError(f"{path}: [{name}] must be a table")
+    return section
+
+
+def toml_value(value: Any) -> str:
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, Integral):

@@ -1,0 +1,13 @@
+"""The numba decorator options, defined once for every kernel.
+
+fastmath without the no-NaN / no-inf assumptions: a NaN must stay visible so the
+callers can turn it into a status code instead of a silently wrong number.
+"""
+
+FASTMATH = {"nsz", "arcp", "contract", "afn", "reassoc"}
+
+#: Options for serial kernels and helpers callable from other kernels (``njit``).
+JIT = dict(nogil=True, cache=True, fastmath=FASTMATH)
+
+#: Options for the batch kernels that run ``prange`` over emitters.
+PARALLEL_JIT = dict(JIT, parallel=True)

@@ -1,0 +1,228 @@
+"""Tensor-product cubic B-spline evaluation of whole ROIs from spline banks.
+
+The table holds B-spline coefficients ``coef[bank, d, v, u]`` on a regular grid. Every
+pixel of a ROI shares the fractional node position of the emitter, so one ROI needs one
+set of four weights per axis: pixel ``j`` (column) uses the nodes
+``base_u + s*j + (0, 1, 2, 3)`` with ``base_u = floor(tu) - 1``, where ``tu`` is the
+continuous node index of pixel 0 and ``s`` the nodes per pixel. The kernels work in node
+index units; the wrappers convert derivatives to physical units.
+
+Order of work (design.md "What sets the cost"): one pass over the coefficient rows the ROI
+touches on its 4 defocus planes applies the bank weights and the defocus weights together
+(the table traffic bounds the speed, so each row is read once), then columns, then rows
+are contracted, producing the value and the three first derivatives together.
+"""
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+from ._flags import JIT, PARALLEL_JIT
+
+#: ROIs per parallel work item; scratch is allocated once per item.
+CHUNK = 8
+
+#: Status codes of :func:`roi_eval`.
+OK = 0
+OUTSIDE = 1
+
+
+@njit(**JIT)
+def bspline_weights(f, w, dw):
+    """Cubic B-spline weights of nodes i-1 … i+2 at fraction ``f`` in [0, 1], and d/df."""
+    g = 1.0 - f
+    f2 = f * f
+    f3 = f2 * f
+    w[0] = g * g * g / 6.0
+    w[1] = (3.0 * f3 - 6.0 * f2 + 4.0) / 6.0
+    w[2] = (-3.0 * f3 + 3.0 * f2 + 3.0 * f + 1.0) / 6.0
+    w[3] = f3 / 6.0
+    dw[0] = -0.5 * g * g
+    dw[1] = 1.5 * f2 - 2.0 * f
+    dw[2] = -1.5 * f2 + f + 0.5
+    dw[3] = 0.5 * f2
+
+
+def node_map(s, roi):
+    """Nodes a ROI touches along one axis, relative to ``base``, and each pixel's four.
+
+    Returns
+    -------
+    offs : (m,) int64 ndarray
+        Sorted distinct node offsets ``s*j + a`` (j < roi, a < 4).
+    loc : (roi, 4) int64 ndarray
+        ``offs[loc[j, a]] == s*j + a``.
+    """
+    raw = s * np.arange(roi)[:, None] + np.arange(4)[None, :]
+    offs, inv = np.unique(raw, return_inverse=True)
+    return offs.astype(np.int64), inv.reshape(roi, 4).astype(np.int64)
+
+
+def scratch_shapes(m, roi, n_comb, k):
+    """Shapes of the scratch arrays ``pw, planes, lines`` of :func:`roi_eval` (k banks)."""
+    return (1 + n_comb, k, 4), (1 + n_comb, m, m), (2 + n_comb, m, roi)
+
+
+@njit(**JIT)
+def _accumulate(planes, n_planes, pw, coef, banks, bd, bv, bu, offs):
+    """``planes[p, rv, ru] = Σ_{b,z} pw[p, b, z] · coef[banks[b], bd+z, bv+offs[rv], bu+offs[ru]]``.
+
+    Each coefficient row is read once from the table and applied to every plane while it
+    sits in L1; rows are taken as slices so that the inner loop vectorises.
+    """
+    m = offs.shape[0]
+    contiguous = offs[m - 1] == m - 1  # s <= 4: every node of the span is used
+    for p in range(n_planes):
+        planes[p] = 0.0
+    for b in range(banks.shape[0]):
+        for z in range(4):
+            plane = coef[banks[b], bd + z]
+            for rv in range(m):
+                if contiguous:
+                    row = plane[bv + rv, bu:bu + m]
+                else:
+                    row = np.empty(m, coef.dtype)
+                    for ru in range(m):
+                        row[ru] = plane[bv + offs[rv], bu + offs[ru]]
+                for p in range(n_planes):
+                    w = pw[p, b, z]
+                    out = planes[p, rv]
+                    for ru in range(m):
+                        out[ru] += w * row[ru]
+
+
+@njit(**JIT)
+def _contract_cols(src, w, first, dst):
+    """``dst[r, j] = Σ_a w[a] · src[r, first[j] + a]``: (m, m) -> (m, roi)."""
+    w0, w1, w2, w3 = w[0], w[1], w[2], w[3]
+    for r in range(src.shape[0]):
+        row = src[r]
+        out = dst[r]
+        for j in range(first.shape[0]):
+            i = first[j]
+            out[j] = w0 * row[i] + w1 * row[i + 1] + w2 * row[i + 2] + w3 * row[i + 3]
+
+
+@njit(**JIT)
+def _contract_rows(src, w, first, dst):
+    """``dst[i, j] = Σ_a w[a] · src[first[i] + a, j]``: (m, roi) -> (roi, roi)."""
+    w0, w1, w2, w3 = w[0], w[1], w[2], w[3]
+    for i in range(first.shape[0]):
+        r = first[i]
+        r0, r1, r2, r3 = src[r], src[r + 1], src[r + 2], src[r + 3]
+        out = dst[i]
+        for j in range(dst.shape[1]):
+            out[j] = w0 * r0[j] + w1 * r1[j] + w2 * r2[j] + w3 * r3[j]
+
+
+@njit(**JIT)
+def roi_eval(coef, banks, wts, tu, tv, td, offs, loc, deriv, pw, planes, lines, out):
+    """One ROI: value, derivatives in tu, tv, td, and extra weight combinations.
+
+    Parameters
+    ----------
+    coef : (n_banks, n_d, n_v, n_u) float32
+    banks : (k,) int64, bank of each weight column
+    wts : (n_comb, k) float64
+        Row 0: the bank weights of the PSF; rows 1…: further combinations (for example
+        the θ and φ derivatives of the weights), evaluated as values only.
+    tu, tv, td : float
+        Continuous node index of pixel 0 along u (columns), v (rows), and of the defocus.
+    offs, loc : from :func:`node_map`
+    deriv : bool
+        Compute the tu, tv, td derivatives of combination 0.
+    pw, planes, lines : float64 scratch, shapes from :func:`scratch_shapes`
+    out : (3 + n_comb, roi, roi) float64
+        ``out[0]`` value, ``out[1:4]`` d/dtu, d/dtv, d/dtd (if ``deriv``), ``out[4:]`` the
+        further combinations.
+
+    Returns
+    -------
+    int
+        ``OK``, or ``OUTSIDE`` when the stencil leaves the stored grid (``out`` is then
+        zero and must not be used).
+    """
+    nd = coef.shape[1]
+    nv = coef.shape[2]
+    nu = coef.shape[3]
+    m = offs.shape[0]
+    n_comb = wts.shape[0]
+    k = banks.shape[0]
+    if not (math.isfinite(tu) and math.isfinite(tv) and math.isfinite(td)):
+        out[:] = 0.0
+        return OUTSIDE
+    iu = math.floor(tu)
+    iv = math.floor(tv)
+    idd = math.floor(td)
+    bu = iu - 1
+    bv = iv - 1
+    bd = idd - 1
+    last = offs[m - 1]
+    if bu < 0 or bv < 0 or bd < 0 or bu + last >= nu or bv + last >= nv or bd + 3 >= nd:
+        out[:] = 0.0
+        return OUTSIDE
+    wu = np.empty(4)
+    dwu = np.empty(4)
+    wv = np.empty(4)
+    dwv = np.empty(4)
+    wd = np.empty(4)
+    dwd = np.empty(4)
+    bspline_weights(tu - iu, wu, dwu)
+    bspline_weights(tv - iv, wv, dwv)
+    bspline_weights(td - idd, wd, dwd)
+
+    # Banks and defocus in one pass: plane 0 the value, plane 1 its d-derivative,
+    # planes 2… the further combinations.
+    for b in range(k):
+        for z in range(4):
+            pw[0, b, z] = wts[0, b] * wd[z]
+            pw[1, b, z] = wts[0, b] * dwd[z] if deriv else 0.0
+            for c in range(1, n_comb):
+                pw[1 + c, b, z] = wts[c, b] * wd[z]
+    n_planes = 1 + n_comb if (deriv or n_comb > 1) else 1
+    _accumulate(planes, n_planes, pw, coef, banks, bd, bv, bu, offs)
+    # Columns, then rows (each pixel's four nodes are consecutive in the compressed map).
+    first = loc[:, 0]
+    _contract_cols(planes[0], wu, first, lines[0])
+    if deriv:
+        _contract_cols(planes[0], dwu, first, lines[1])
+        _contract_cols(planes[1], wu, first, lines[2])
+    for c in range(1, n_comb):
+        _contract_cols(planes[1 + c], wu, first, lines[2 + c])
+    _contract_rows(lines[0], wv, first, out[0])
+    if deriv:
+        _contract_rows(lines[1], wv, first, out[1])
+        _contract_rows(lines[0], dwv, first, out[2])
+        _contract_rows(lines[2], wv, first, out[3])
+    else:
+        out[1:4] = 0.0
+    for c in range(1, n_comb):
+        _contract_rows(lines[2 + c], wv, first, out[3 + c])
+    return OK
+
+
+@njit(**PARALLEL_JIT)
+def roi_eval_batch(coef, banks, wts, tu, tv, td, offs, loc, deriv, out, status):
+    """:func:`roi_eval` for many ROIs in parallel; ROI ``i`` writes only ``out[i]``.
+
+    Parameters
+    ----------
+    banks : (n, k) int64
+    wts : (n, n_comb, k) float64
+    tu, tv, td : (n,) float64
+    out : (n, 3 + n_comb, roi, roi) float64
+    status : (n,) int8
+    """
+    n = tu.shape[0]
+    m = offs.shape[0]
+    roi = loc.shape[0]
+    n_comb = wts.shape[1]
+    n_items = (n + CHUNK - 1) // CHUNK
+    for item in prange(n_items):
+        pw = np.empty((1 + n_comb, banks.shape[1], 4))
+        planes = np.empty((1 + n_comb, m, m))
+        lines = np.empty((2 + n_comb, m, roi))
+        for i in range(item * CHUNK, min(n, (item + 1) * CHUNK)):
+            status[i] = roi_eval(coef, banks[i], wts[i], tu[i], tv[i], td[i], offs, loc,
+                                 deriv, pw, planes, lines, out[i])
