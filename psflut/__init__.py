@@ -7,7 +7,10 @@ The exact vectorial PSF of a fixed dipole behind a low-NA objective with astigma
 __version__ = "0.1.0"
 
 from .direct import DirectPSF
-from .errors import ConfigError, InputError
+from .errors import ConfigError, InputError, TableError
 from .optics import OpticalSystem
+from .recipe import Recipe, TableConfig
+from .table import PSFTable, build_table
 
-__all__ = ["OpticalSystem", "DirectPSF", "InputError", "ConfigError", "__version__"]
+__all__ = ["OpticalSystem", "DirectPSF", "Recipe", "TableConfig", "PSFTable", "build_table",
+           "InputError", "ConfigError", "TableError", "__version__"]

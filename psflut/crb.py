@@ -2,7 +2,8 @@
 
 The expected count in pixel k is ``μ_k = N · PSF_k + bg``. With ``photons_in_roi=True``
 the PSF is renormalised over the ROI (the paper's convention: N counts the photons
-inside the ROI). Derivatives are the direct model's exact ones.
+inside the ROI). :func:`crb_direct` uses the direct model's exact derivatives,
+:func:`crb_table` a table's spline derivatives; the table validation checks that they agree.
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ import numpy as np
 from .errors import InputError
 from .params import PARAM_NAMES, param_indices
 
-__all__ = ["crb_direct", "poisson_fisher", "crb_from_fisher", "expected_counts"]
+__all__ = ["crb_direct", "crb_table", "poisson_fisher", "crb_from_fisher", "expected_counts"]
 
 
 def expected_counts(model, theta, phi, x_nm, y_nm, d_nm, photons, background, roi=17,
@@ -21,11 +22,13 @@ def expected_counts(model, theta, phi, x_nm, y_nm, d_nm, photons, background, ro
 
     Parameters
     ----------
-    model : DirectPSF
+    model : DirectPSF or PSFTable
     theta, phi, x_nm, y_nm, d_nm, photons, background : float or (n,) array_like
         Orientation (rad), position and defocus (nm), photons N and mean background per
         pixel (photons, b²).
-    roi, oversampling : int
+    roi : int
+    oversampling : int or None
+        Sub-samples per pixel for a DirectPSF; None for a PSFTable.
     photons_in_roi : bool
         Renormalise the PSF over the ROI.
     params : str or None
@@ -38,8 +41,10 @@ def expected_counts(model, theta, phi, x_nm, y_nm, d_nm, photons, background, ro
     """
     want = params is not None
     norm = "roi" if photons_in_roi else "plane"
+    # A table integrates pixels as it was built; only the direct model takes q.
+    kw = {} if oversampling is None else {"oversampling": oversampling}
     out = model.roi(np.atleast_1d(theta), phi, x_nm, y_nm, d_nm, roi=roi,
-                    oversampling=oversampling, derivatives=want, normalize=norm)
+                    derivatives=want, normalize=norm, **kw)
     psf, grads = out if want else (out, None)
     n = psf.shape[0]
     photons = np.broadcast_to(np.asarray(photons, float), (n,))[:, None, None]
@@ -121,6 +126,35 @@ def crb_direct(model, theta, phi, x_nm, y_nm, d_nm, photons, background, roi=17,
     >>> bool(0.5 < crb["x"] < 1.5)
     True
     """
+    return _crb(model, theta, phi, x_nm, y_nm, d_nm, photons, background, roi, params,
+                oversampling, photons_in_roi)
+
+
+def crb_table(table, theta, phi, x_nm, y_nm, d_nm, photons, background, roi=17,
+              params="xyd", photons_in_roi=False):
+    """Cramér-Rao bound from a PSF table's spline derivatives (the fitter's own).
+
+    Same parameters and return value as :func:`crb_direct`, with a
+    :class:`psflut.PSFTable` instead of the direct model (no ``oversampling``: the table
+    integrates pixels as it was built). Queries outside the table's usable range raise
+    :class:`psflut.errors.InputError`.
+
+    Examples
+    --------
+    >>> from psflut import build_table
+    >>> from psflut.crb import crb_table
+    >>> t = build_table(progress=False, roi_max_px=9, emitter_max_px=0.5,
+    ...                 defocus_min_nm=-350, defocus_max_nm=-250, defocus_step_nm=25)
+    >>> crb = crb_table(t, 1.5708, 0.785, 0, 0, -300, 5e5, 1e4, roi=9)
+    >>> bool(0.5 < crb["x"] < 1.5)
+    True
+    """
+    return _crb(table, theta, phi, x_nm, y_nm, d_nm, photons, background, roi, params,
+                None, photons_in_roi)
+
+
+def _crb(model, theta, phi, x_nm, y_nm, d_nm, photons, background, roi, params,
+         oversampling, photons_in_roi):
     if np.any(np.asarray(photons, float) <= 0):
         raise InputError("photons must be > 0")
     if np.any(np.asarray(background, float) < 0):

@@ -1,0 +1,203 @@
+"""Table recipes: the optics plus the table grid, one typed TOML file.
+
+A recipe has two sections, ``[optics]`` (:class:`psflut.optics.OpticalSystem`) and
+``[table]`` (:class:`TableConfig`). Unknown keys or sections are rejected; the canonical
+JSON of both is hashed into every table built from it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+from numbers import Integral, Real
+from pathlib import Path
+from typing import Any, Mapping
+
+from .errors import ConfigError
+from .optics import OpticalSystem, read_toml, recipe_section, toml_value
+from .pupil import AXIAL_TERMS
+
+__all__ = ["LAYOUTS", "TableConfig", "Recipe"]
+
+#: Table layouts (design.md "Tables").
+LAYOUTS = ("dipole-basis", "orientation-grid")
+
+_UNITS = {
+    "layout": "dipole-basis (exact for every orientation) or orientation-grid",
+    "axial_term": "exact or hinterer2022 (the published code's axial term)",
+    "roi_max_px": "largest odd ROI size the table serves, px",
+    "emitter_max_px": "emitter anywhere within ± this of the central pixel centre, px",
+    "nodes_per_px": "spline nodes per pixel, s",
+    "defocus_min_nm": "smallest usable defocus, nm",
+    "defocus_max_nm": "largest usable defocus, nm",
+    "defocus_step_nm": "defocus node spacing, nm",
+    "subsamples_per_node": "pixel-integration sub-samples per node spacing, q "
+                           "(s*q per pixel and axis)",
+    "margin_nodes": "stored nodes beyond the usable range on every side (>= 3)",
+    "theta_step_deg": "orientation-grid θ node spacing, degrees (divides 90)",
+    "phi_step_deg": "orientation-grid φ node spacing, degrees (divides 180)",
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class TableConfig:
+    """The table grid and layout (the ``[table]`` section of a recipe).
+
+    Parameters
+    ----------
+    layout : {"dipole-basis", "orientation-grid"}
+    axial_term : {"exact", "hinterer2022"}
+    roi_max_px : int
+        Largest (odd) ROI size served, pixels.
+    emitter_max_px : float
+        Usable emitter offsets from the central pixel centre, ± pixels, for a ROI of
+        ``roi_max_px``; smaller ROIs allow larger offsets. The table's usable half-width
+        is ``U = (roi_max_px - 1)/2 + emitter_max_px`` pixels.
+    nodes_per_px : int
+        Spline nodes per pixel (s).
+    defocus_min_nm, defocus_max_nm, defocus_step_nm : float
+        Usable defocus range and node spacing, nm; the range must be a whole number of
+        steps.
+    subsamples_per_node : int
+        Pixel-integration sub-samples per node spacing (q); a pixel integral uses
+        ``s*q`` sub-samples per axis.
+    margin_nodes : int
+        Nodes stored beyond the usable range on every side of every axis (>= 3), so the
+        spline's boundary never touches usable values.
+    theta_step_deg, phi_step_deg : float
+        Orientation-grid node spacing, degrees; θ covers [0°, 90°], φ [0°, 360°). Unused
+        by the dipole basis.
+    """
+
+    layout: str = "dipole-basis"
+    axial_term: str = "exact"
+    roi_max_px: int = 17
+    emitter_max_px: float = 1.5
+    nodes_per_px: int = 4
+    defocus_min_nm: float = -600.0
+    defocus_max_nm: float = 600.0
+    defocus_step_nm: float = 10.0
+    subsamples_per_node: int = 3
+    margin_nodes: int = 3
+    theta_step_deg: float = 5.0
+    phi_step_deg: float = 10.0
+
+    def __post_init__(self) -> None:
+        if self.layout not in LAYOUTS:
+            raise ConfigError(f"table: layout must be one of {', '.join(LAYOUTS)}, "
+                              f"got {self.layout!r}")
+        if self.axial_term not in AXIAL_TERMS:
+            raise ConfigError(f"table: axial_term must be one of {', '.join(AXIAL_TERMS)}, "
+                              f"got {self.axial_term!r}")
+        for name, low in (("roi_max_px", 1), ("nodes_per_px", 1),
+                          ("subsamples_per_node", 1), ("margin_nodes", 3)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, Integral) or value < low:
+                raise ConfigError(f"table: {name} must be an integer >= {low}, got {value!r}")
+            object.__setattr__(self, name, int(value))
+        if self.roi_max_px % 2 == 0:
+            raise ConfigError(f"table: roi_max_px must be odd, got {self.roi_max_px}")
+        for name in ("emitter_max_px", "defocus_min_nm", "defocus_max_nm", "defocus_step_nm",
+                     "theta_step_deg", "phi_step_deg"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, Real) or not math.isfinite(value):
+                raise ConfigError(f"table: {name} must be a finite number, got {value!r}")
+            object.__setattr__(self, name, float(value))
+        for name in ("emitter_max_px", "defocus_step_nm", "theta_step_deg", "phi_step_deg"):
+            if getattr(self, name) <= 0:
+                raise ConfigError(f"table: {name} must be > 0, got {getattr(self, name)}")
+        if self.defocus_max_nm <= self.defocus_min_nm:
+            raise ConfigError(f"table: defocus_max_nm ({self.defocus_max_nm}) must exceed "
+                              f"defocus_min_nm ({self.defocus_min_nm})")
+        _whole("defocus range / defocus_step_nm",
+               (self.defocus_max_nm - self.defocus_min_nm) / self.defocus_step_nm)
+        _whole("90 / theta_step_deg", 90.0 / self.theta_step_deg)
+        _whole("180 / phi_step_deg", 180.0 / self.phi_step_deg)
+
+    @property
+    def usable_half_width_px(self) -> float:
+        """U: usable |pixel − emitter| offset along x and y, pixels."""
+        return (self.roi_max_px - 1) / 2.0 + self.emitter_max_px
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any], source: str = "table") -> "TableConfig":
+        """Build from a mapping; unknown keys are an error naming ``source``."""
+        known = [f.name for f in dataclasses.fields(cls)]
+        unknown = sorted(set(data) - set(known))
+        if unknown:
+            raise ConfigError(f"{source}: unknown table key(s) {', '.join(unknown)}; "
+                              f"known: {', '.join(known)}")
+        try:
+            return cls(**data)
+        except ConfigError as exc:
+            raise ConfigError(f"{source}: {exc}") from None
+
+    def to_toml_text(self) -> str:
+        """The ``[table]`` section as commented TOML text."""
+        lines = ["[table]"]
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            text = f'"{value}"' if isinstance(value, str) else toml_value(value)
+            lines.append(f"{f.name} = {text}  # {_UNITS[f.name]}")
+        return "\n".join(lines) + "\n"
+
+
+def _whole(what: str, ratio: float) -> None:
+    if abs(ratio - round(ratio)) > 1e-9 * max(1.0, abs(ratio)) or round(ratio) < 1:
+        raise ConfigError(f"table: {what} must be a whole number, got {ratio:g}")
+
+
+@dataclasses.dataclass(frozen=True)
+class Recipe:
+    """Everything a table is built from: optics and table grid.
+
+    Examples
+    --------
+    >>> from psflut.recipe import Recipe
+    >>> r = Recipe()
+    >>> r.table.nodes_per_px, r.optics.na
+    (4, 0.7)
+    >>> Recipe.from_toml_text(r.to_toml_text()) == r
+    True
+    """
+
+    optics: OpticalSystem = dataclasses.field(default_factory=OpticalSystem)
+    table: TableConfig = dataclasses.field(default_factory=TableConfig)
+
+    @classmethod
+    def from_toml(cls, path: str | Path) -> "Recipe":
+        """Read a recipe file; errors name the file and the key."""
+        return cls._from_data(read_toml(path), path)
+
+    @classmethod
+    def from_toml_text(cls, text: str, source: str = "recipe") -> "Recipe":
+        """Parse recipe TOML text (errors name ``source``)."""
+        return cls._from_data(read_toml(source, text=text), source)
+
+    @classmethod
+    def _from_data(cls, data, path) -> "Recipe":
+        optics = OpticalSystem.from_dict(recipe_section(data, "optics", path), source=str(path))
+        table = TableConfig.from_dict(recipe_section(data, "table", path), source=str(path))
+        return cls(optics, table)
+
+    def to_toml_text(self) -> str:
+        """Both sections as TOML text (round-trips through :meth:`from_toml_text`)."""
+        return self.optics.to_toml_text() + "\n" + self.table.to_toml_text()
+
+    def replace_table(self, **changes: Any) -> "Recipe":
+        """A copy with some table fields changed (validated again)."""
+        return Recipe(self.optics, dataclasses.replace(self.table, **changes))
+
+    def canonical_json(self) -> str:
+        """Canonical JSON of optics and table config (sorted keys)."""
+        return json.dumps({"optics": self.optics.to_dict(), "table": self.table.to_dict()},
+                          sort_keys=True, separators=(",", ":"))
+
+    def sha256(self) -> str:
+        """SHA-256 hex digest of :meth:`canonical_json`."""
+        return hashlib.sha256(self.canonical_json().encode()).hexdigest()

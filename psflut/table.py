@@ -1,0 +1,810 @@
+"""PSF tables: cubic B-spline banks of the pixel-integrated PSF, in HDF5.
+
+A table is a set of spline banks on one regular grid plus a weight rule that maps an
+orientation (θ, φ) to bank weights; every evaluation is ``PSF = Σ_b w_b(θ, φ) S_b(u, v, d)``
+(design.md "Tables"). Grid axes: ``u = x_pixel − x_emitter`` and ``v = y_pixel −
+y_emitter`` in pixels with ``s`` nodes per pixel, and defocus ``d`` in nm. Each node holds
+the pixel integral (``s·q`` sub-samples per axis) of the whole-plane-normalised PSF of
+physics.md §5.
+
+Layouts
+-------
+``dipole-basis``
+    Six banks B_xx … B_yz and the pupil-power matrix P (physics.md §6): exact for every
+    orientation, with closed-form θ, φ derivatives.
+``orientation-grid``
+    One bank per (θ, φ) node, each a normalised PSF; Catmull-Rom weights across nodes.
+
+Bounds policy
+-------------
+Queries outside the usable range (offsets beyond ``U`` pixels, defocus outside
+``[defocus_min_nm, defocus_max_nm]``) raise :class:`psflut.errors.InputError` naming the
+parameter and the range; nothing is clamped. The stored grid extends ``margin_nodes``
+beyond the usable range so that boundary handling never reaches usable values.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import hashlib
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ._kernels import spline as _spline
+from ._kernels import weights as _weights
+from .direct import (DERIVATIVE_KEYS, DirectPSF, broadcast_emitters, check_normalize,
+                     check_roi_size, finish_roi)
+from .errors import InputError, TableError
+from .optics import OpticalSystem
+from .orientation import BASIS_NAMES
+from .recipe import Recipe, TableConfig
+
+__all__ = ["PSFTable", "TableGrid", "build_table", "build_or_open", "update_manifest",
+           "TABLE_FORMAT", "TABLE_FORMAT_VERSION", "TOLERANCES"]
+
+TABLE_FORMAT = "psflut-table"
+TABLE_FORMAT_VERSION = 1
+
+# Extra nodes computed beyond the stored margin for the prefilter and then cropped: the
+# mirror boundary condition's error decays by 2 - √3 ≈ 0.27 per node, so after 6 nodes it
+# is 4e-4 of its size at the edge, before the stored margin even starts.
+_PREFILTER_PAD = 6
+
+
+@dataclasses.dataclass(frozen=True)
+class TableGrid:
+    """The stored node grid of a table.
+
+    Node ``k`` along u (and v) is at ``u0 + k·du`` pixels, ``du = 1/s``; defocus node
+    ``k`` at ``d0_nm + k·dd_nm``. Usable: ``|u|, |v| <= usable_px`` and
+    ``usable_d_min_nm <= d <= usable_d_max_nm``.
+    """
+
+    nodes_per_px: int
+    half_nodes: int
+    d0_nm: float
+    dd_nm: float
+    nd: int
+    usable_px: float
+    usable_d_min_nm: float
+    usable_d_max_nm: float
+
+    @classmethod
+    def from_config(cls, cfg: TableConfig) -> "TableGrid":
+        s = cfg.nodes_per_px
+        half = math.ceil(cfg.usable_half_width_px * s - 1e-9) + cfg.margin_nodes
+        steps = round((cfg.defocus_max_nm - cfg.defocus_min_nm) / cfg.defocus_step_nm)
+        return cls(nodes_per_px=s, half_nodes=half,
+                   d0_nm=cfg.defocus_min_nm - cfg.margin_nodes * cfg.defocus_step_nm,
+                   dd_nm=cfg.defocus_step_nm, nd=steps + 1 + 2 * cfg.margin_nodes,
+                   usable_px=cfg.usable_half_width_px,
+                   usable_d_min_nm=cfg.defocus_min_nm, usable_d_max_nm=cfg.defocus_max_nm)
+
+    @property
+    def nu(self) -> int:
+        """Nodes along u (and v)."""
+        return 2 * self.half_nodes + 1
+
+    @property
+    def u0(self) -> float:
+        """First node along u (and v), pixels."""
+        return -self.half_nodes / self.nodes_per_px
+
+    @property
+    def du(self) -> float:
+        """Node spacing along u (and v), pixels."""
+        return 1.0 / self.nodes_per_px
+
+    def attrs(self) -> dict:
+        """The HDF5 ``grid`` attributes: u0, du, nu, v0, dv, nv, d0, dd, nd, usable_*."""
+        return {"u0": self.u0, "du": self.du, "nu": self.nu, "v0": self.u0, "dv": self.du,
+                "nv": self.nu, "d0": self.d0_nm, "dd": self.dd_nm, "nd": self.nd,
+                "usable_u": self.usable_px, "usable_v": self.usable_px,
+                "usable_d_min": self.usable_d_min_nm, "usable_d_max": self.usable_d_max_nm}
+
+    def max_offset_px(self, roi: int) -> float:
+        """Largest usable |emitter offset| from the central pixel centre for a ROI, px."""
+        return self.usable_px - (roi - 1) / 2.0
+
+
+def orientation_nodes(cfg: TableConfig) -> tuple[np.ndarray, np.ndarray]:
+    """θ and φ nodes (rad) of the orientation grid: θ over [0, π/2], φ over [0, 2π)."""
+    n_theta = round(90.0 / cfg.theta_step_deg) + 1
+    n_phi = round(360.0 / cfg.phi_step_deg)
+    return (np.deg2rad(cfg.theta_step_deg) * np.arange(n_theta),
+            np.deg2rad(cfg.phi_step_deg) * np.arange(n_phi))
+
+
+def _as_recipe(recipe) -> Recipe:
+    if recipe is None:
+        return Recipe()
+    if isinstance(recipe, Recipe):
+        return recipe
+    if isinstance(recipe, OpticalSystem):
+        return Recipe(optics=recipe)
+    if isinstance(recipe, (str, os.PathLike)):
+        return Recipe.from_toml(recipe)
+    raise InputError(f"recipe must be a Recipe, an OpticalSystem or a TOML path, "
+                     f"got {type(recipe).__name__}")
+
+
+def _box_sum(samples: np.ndarray, q: int, width: int, n: int, axis: int) -> np.ndarray:
+    """Sum of ``width`` consecutive samples starting every ``q``-th, ``n`` results."""
+    sl = [slice(None)] * samples.ndim
+    out = 0.0
+    for a in range(width):
+        sl[axis] = slice(a, a + q * (n - 1) + 1, q)
+        out = out + samples[tuple(sl)]
+    return out
+
+
+def basis_node_values(model: DirectPSF, cfg: TableConfig, d_nm: float,
+                      pad: int = 0) -> np.ndarray:
+    """Pixel-integrated basis images at every (v, u) node of one defocus plane.
+
+    One matrix DFT on a grid of step ``pixel/(s·q)`` and a running box sum of ``s·q``
+    samples per axis (design.md "Fast generation").
+
+    Parameters
+    ----------
+    model : DirectPSF
+    cfg : TableConfig
+    d_nm : float
+    pad : int
+        Extra nodes on every side beyond the stored grid.
+
+    Returns
+    -------
+    (6, nu + 2·pad, nu + 2·pad) ndarray, order :data:`psflut.orientation.BASIS_NAMES`.
+    """
+    grid = TableGrid.from_config(cfg)
+    s, q = cfg.nodes_per_px, cfg.subsamples_per_node
+    sq = s * q
+    half = grid.half_nodes + pad
+    n = 2 * half + 1
+    p = model.optics.pixel_size_nm
+    step = p / sq
+    xs = -half / s * p - (sq - 1) / 2.0 * step + np.arange((n - 1) * q + sq) * step
+    samples = model.basis_samples(xs, xs, d_nm)
+    rows = _box_sum(samples, q, sq, n, axis=1)
+    return _box_sum(rows, q, sq, n, axis=2) / (sq * sq)
+
+
+def _prefilter(values: np.ndarray, pad: int) -> np.ndarray:
+    """B-spline coefficients of samples (n_d, n_v, n_u) padded by ``pad``, then cropped."""
+    from scipy.ndimage import spline_filter
+
+    coef = spline_filter(values, order=3, mode="mirror", output=np.float64)
+    return coef[pad:-pad, pad:-pad, pad:-pad] if pad else coef
+
+
+def build_table(recipe=None, layout: str | None = None, progress: bool = True,
+                **table_changes) -> "PSFTable":
+    """Tabulate the direct model into a :class:`PSFTable` (in memory; see :meth:`PSFTable.save`).
+
+    Parameters
+    ----------
+    recipe : Recipe, OpticalSystem, str or Path, optional
+        A recipe, optics (with the default table grid), or a recipe TOML file. Default:
+        the paper's system and grid.
+    layout : {"dipole-basis", "orientation-grid"}, optional
+        Overrides the recipe's layout.
+    progress : bool
+        Show a progress bar over defocus planes.
+    **table_changes
+        Further :class:`psflut.recipe.TableConfig` fields to override.
+
+    Returns
+    -------
+    PSFTable
+
+    Examples
+    --------
+    >>> from psflut import build_table
+    >>> t = build_table(progress=False, roi_max_px=5, emitter_max_px=0.5,
+    ...                 nodes_per_px=2, defocus_min_nm=-50, defocus_max_nm=50,
+    ...                 defocus_step_nm=25)
+    >>> t.coefficients.shape
+    (6, 11, 17, 17)
+    """
+    from tqdm import tqdm
+
+    rec = _as_recipe(recipe)
+    if layout is not None:
+        table_changes["layout"] = layout
+    if table_changes:
+        rec = rec.replace_table(**table_changes)
+    cfg = rec.table
+    grid = TableGrid.from_config(cfg)
+    t0 = time.perf_counter()
+    model = DirectPSF(rec.optics, cfg.axial_term)
+    pad = _PREFILTER_PAD
+    d_nodes = grid.d0_nm + (np.arange(grid.nd + 2 * pad) - pad) * grid.dd_nm
+    n_side = grid.nu + 2 * pad
+    values = np.empty((6, d_nodes.size, n_side, n_side))
+    for k, d in enumerate(tqdm(d_nodes, desc="tabulate", unit="plane", disable=not progress,
+                               leave=False)):
+        values[:, k] = basis_node_values(model, cfg, float(d), pad)
+    basis = np.stack([_prefilter(v, pad) for v in values])  # (6, nd, nv, nu) float64
+    del values
+    P = model.pupil_power()
+    if cfg.layout == "dipole-basis":
+        coef = basis.astype(np.float32)
+        banks = np.array(BASIS_NAMES, dtype="S2")
+    else:
+        thetas, phis = orientation_nodes(cfg)
+        tt, pp = (a.ravel() for a in np.meshgrid(thetas, phis, indexing="ij"))
+        w = np.empty((tt.size, 3, 6))
+        _weights.basis_bank_weights_batch(tt, pp, P, w)
+        coef = np.empty((tt.size,) + basis.shape[1:], np.float32)
+        flat = basis.reshape(6, -1)
+        for i in tqdm(range(tt.size), desc="orientations", unit="bank",
+                      disable=not progress, leave=False):
+            coef[i] = (w[i, 0] @ flat).reshape(basis.shape[1:])
+        banks = np.stack([tt, pp], axis=1)
+    meta = {"created": _now(), "build_seconds": time.perf_counter() - t0}
+    return PSFTable(rec, grid, coef, banks, P, meta)
+
+
+def _now() -> str:
+    return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+
+
+def _sha256(coef: np.ndarray) -> str:
+    return hashlib.sha256(np.ascontiguousarray(coef, dtype="<f4").data).hexdigest()
+
+
+#: Accuracy a table must reach against the direct model (issue 3, design.md):
+#: max |table − direct| per ROI relative to the ROI's peak; derivatives in x, y, d as the
+#: relative L2 norm over the ROI; CRB of x, y, d as |crb_table / crb_direct − 1|.
+TOLERANCES = {"value_max_rel": 1e-3, "deriv_x_max_rel": 1e-2, "deriv_y_max_rel": 1e-2,
+              "deriv_d_max_rel": 1e-2, "crb_x_max_dev": 1e-2, "crb_y_max_dev": 1e-2,
+              "crb_d_max_dev": 1e-2}
+#: Photons and mean backgrounds per pixel at which validation compares CRBs: N = 5e5 as
+#: in the paper; bg = 1 (nearly b = 0, where dim pixels weigh most) and bg = 1e4 (b = 100).
+VALIDATION_PHOTONS = 5e5
+VALIDATION_BACKGROUNDS = (1.0, 1e4)
+
+
+class PSFTable:
+    """A tabulated fixed-dipole PSF: spline banks, grid, weight rule and provenance.
+
+    Build one with :func:`build_table` or open a file with :meth:`open`. Evaluation is
+    :meth:`roi`, a thin wrapper over the numba kernels in ``psflut._kernels``.
+
+    Attributes
+    ----------
+    recipe : Recipe
+    optics : OpticalSystem
+    config : TableConfig
+    grid : TableGrid
+    coefficients : (n_banks, n_d, n_v, n_u) float32 ndarray, read-only
+    banks : (6,) bytes names (dipole basis) or (n_banks, 2) θ, φ nodes in rad (grid)
+    P : (3, 3) ndarray, pupil-power matrix
+    sha256 : str
+        SHA-256 of the coefficient bytes (the file's ``checksum`` attribute).
+    validation : dict
+        Figures of the last :meth:`validate` (empty if never validated).
+    path : Path or None
+    """
+
+    def __init__(self, recipe: Recipe, grid: TableGrid, coefficients: np.ndarray, banks,
+                 P: np.ndarray, meta: dict, path=None, validation=None):
+        self.recipe = recipe
+        self.optics = recipe.optics
+        self.config = recipe.table
+        self.grid = grid
+        coef = np.ascontiguousarray(coefficients, dtype=np.float32)
+        coef.setflags(write=False)
+        self.coefficients = coef
+        self.banks = banks
+        self.P = np.ascontiguousarray(P, dtype=float)
+        self.meta = dict(meta)
+        self.sha256 = self.meta.get("checksum") or _sha256(coef)
+        self.validation = dict(validation or {})
+        self.path = None if path is None else Path(path)
+        self._node_maps: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+    # -- description ------------------------------------------------------------------
+    @property
+    def layout(self) -> str:
+        return self.config.layout
+
+    @property
+    def axial_term(self) -> str:
+        return self.config.axial_term
+
+    @property
+    def n_banks(self) -> int:
+        return self.coefficients.shape[0]
+
+    @property
+    def nbytes(self) -> int:
+        """Size of the coefficients, bytes."""
+        return self.coefficients.nbytes
+
+    def max_offset_nm(self, roi: int = 17) -> float:
+        """Largest usable |x_nm|, |y_nm| of an emitter for a ROI of ``roi`` pixels, nm."""
+        roi = check_roi_size(roi)
+        return self.grid.max_offset_px(roi) * self.optics.pixel_size_nm
+
+    def __repr__(self) -> str:
+        cfg = self.config
+        return (f"PSFTable({self.layout}, {self.n_banks} banks, s={cfg.nodes_per_px}, "
+                f"d {cfg.defocus_min_nm:g}..{cfg.defocus_max_nm:g} step "
+                f"{cfg.defocus_step_nm:g} nm, ROI <= {cfg.roi_max_px} px, "
+                f"{self.nbytes / 1e6:.1f} MB)")
+
+    # -- evaluation -------------------------------------------------------------------
+    def check_query(self, x_nm, y_nm, d_nm, roi: int) -> None:
+        """Raise :class:`InputError` if a query leaves the usable range (bounds policy)."""
+        lim = self.max_offset_nm(roi)
+        if lim < 0:
+            raise InputError(f"roi {roi} exceeds this table's usable width (roi_max_px "
+                             f"{self.config.roi_max_px}, U = {self.grid.usable_px:g} px)")
+        eps = 1e-9 * self.optics.pixel_size_nm
+        for name, v in (("x_nm", x_nm), ("y_nm", y_nm)):
+            worst = float(np.max(np.abs(v))) if np.size(v) else 0.0
+            if worst > lim + eps:
+                raise InputError(f"{name} = {worst:g} outside the table's usable range "
+                                 f"±{lim:g} nm for a {roi} px ROI")
+        g = self.grid
+        lo, hi = float(np.min(d_nm)), float(np.max(d_nm))
+        if lo < g.usable_d_min_nm - 1e-9 or hi > g.usable_d_max_nm + 1e-9:
+            bad = lo if lo < g.usable_d_min_nm else hi
+            raise InputError(f"d_nm = {bad:g} outside the table's usable range "
+                             f"[{g.usable_d_min_nm:g}, {g.usable_d_max_nm:g}] nm")
+
+    def bank_weights(self, theta, phi, orientation_derivatives: bool = False):
+        """Banks and weights of each orientation.
+
+        Parameters
+        ----------
+        theta, phi : (n,) ndarray, rad
+        orientation_derivatives : bool
+            Also the θ and φ derivatives of the weights (rows 1 and 2).
+
+        Returns
+        -------
+        banks : (n, k) int64 ndarray
+        weights : (n, 1 or 3, k) float64 ndarray
+        """
+        theta = np.ascontiguousarray(theta, dtype=float)
+        phi = np.ascontiguousarray(phi, dtype=float)
+        n = theta.size
+        if self.layout == "dipole-basis":
+            w = np.empty((n, 3, 6))
+            _weights.basis_bank_weights_batch(theta, phi, self.P, w)
+            banks = np.broadcast_to(np.arange(6, dtype=np.int64), (n, 6))
+        else:
+            cfg = self.config
+            n_theta = round(90.0 / cfg.theta_step_deg) + 1
+            n_phi = round(360.0 / cfg.phi_step_deg)
+            w = np.empty((n, 3, 16))
+            banks = np.empty((n, 16), np.int64)
+            _weights.grid_bank_weights_batch(theta, phi, math.radians(cfg.theta_step_deg),
+                                             math.radians(cfg.phi_step_deg), n_theta, n_phi,
+                                             banks, w)
+        if not orientation_derivatives:
+            w = w[:, :1]
+        return np.ascontiguousarray(banks), np.ascontiguousarray(w)
+
+    def node_map(self, roi: int):
+        """Node offsets and per-pixel node positions of a ROI (see ``_kernels.spline``)."""
+        if roi not in self._node_maps:
+            self._node_maps[roi] = _spline.node_map(self.grid.nodes_per_px, roi)
+        return self._node_maps[roi]
+
+    def roi(self, theta, phi, x_nm=0.0, y_nm=0.0, d_nm=0.0, roi: int = 17,
+            derivatives: bool = False, normalize: str = "plane"):
+        """Pixel-integrated, normalised PSF of a ROI from the table.
+
+        Same conventions and return values as :meth:`psflut.DirectPSF.roi` (without
+        ``oversampling``: the table's pixel integral uses ``s·q`` sub-samples per axis).
+
+        Parameters
+        ----------
+        theta, phi : float or (n,) array_like
+            Orientation, rad (any value; mapped by the PSF's symmetries).
+        x_nm, y_nm : float or (n,) array_like
+            Emitter position from the centre of the central pixel, nm; at most
+            :meth:`max_offset_nm` in magnitude.
+        d_nm : float or (n,) array_like
+            Defocus, nm, within the table's usable range.
+        roi : int
+            Odd ROI size, pixels.
+        derivatives : bool
+            Also return the derivatives (keys ``x, y, d`` per nm, ``theta, phi`` per rad).
+        normalize : {"plane", "roi"}
+
+        Returns
+        -------
+        img : (roi, roi) or (n, roi, roi) ndarray
+        grads : dict, only if ``derivatives``
+
+        Raises
+        ------
+        InputError
+            A query outside the usable range (never clamped).
+        """
+        check_normalize(normalize)
+        roi = check_roi_size(roi)
+        scalar = all(np.ndim(v) == 0 for v in (theta, phi, x_nm, y_nm, d_nm))
+        theta, phi, x, y, d = broadcast_emitters(theta, phi, x_nm, y_nm, d_nm)
+        self.check_query(x, y, d, roi)
+        out = self._evaluate(theta, phi, x, y, d, roi, derivatives)
+        img = out[:, 0]
+        grads = {}
+        if derivatives:
+            s, p = self.grid.nodes_per_px, self.optics.pixel_size_nm
+            grads = {"x": out[:, 1] * (-s / p), "y": out[:, 2] * (-s / p),
+                     "d": out[:, 3] / self.grid.dd_nm, "theta": out[:, 4], "phi": out[:, 5]}
+        img, grads = finish_roi(img, grads, normalize, scalar)
+        return (img, grads) if derivatives else img
+
+    def _evaluate(self, theta, phi, x, y, d, roi, derivatives):
+        """Kernel call on validated (n,) arrays: (n, 3 + n_comb, roi, roi) in node units."""
+        banks, w = self.bank_weights(theta, phi, orientation_derivatives=derivatives)
+        g = self.grid
+        s, p = g.nodes_per_px, self.optics.pixel_size_nm
+        c = (roi - 1) / 2.0
+        tu = np.ascontiguousarray((-c - x / p) * s + g.half_nodes)
+        tv = np.ascontiguousarray((-c - y / p) * s + g.half_nodes)
+        td = np.ascontiguousarray((d - g.d0_nm) / g.dd_nm)
+        offs, loc = self.node_map(roi)
+        out = np.empty((theta.size, 3 + w.shape[1], roi, roi))
+        status = np.empty(theta.size, np.int8)
+        _spline.roi_eval_batch(self.coefficients, banks, w, tu, tv, td, offs, loc,
+                               derivatives, out, status)
+        if np.any(status != _spline.OK):  # unreachable after check_query; never silent
+            raise InputError("query outside the stored table grid")
+        return out
+
+    # -- validation -------------------------------------------------------------------
+    def validate(self, n: int = 500, seed: int = 0, roi: int | None = None,
+                 progress: bool = False) -> dict:
+        """Compare the table with the direct model at random (θ, φ, x, y, d).
+
+        The direct model integrates pixels with the table's ``s·q`` sub-samples, so the
+        difference is the table's interpolation error alone. For the orientation grid,
+        the checked figures come from orientations on grid nodes (spatial interpolation);
+        the ``orientation_*`` figures, at random orientations, add the orientation
+        interpolation and are reported, not checked.
+
+        Parameters
+        ----------
+        n : int
+            Random configurations (θ isotropic, φ, x, y uniform over the usable range for
+            ``roi``, d uniform over the usable defocus).
+        seed : int
+        roi : int, optional
+            ROI size, default the table's ``roi_max_px``.
+        progress : bool
+
+        Returns
+        -------
+        dict
+            Figures (see :data:`TOLERANCES`), ``min_value_rel`` (most negative value over
+            the peak), ``passed`` and the settings. Also stored in :attr:`validation`.
+        """
+        from tqdm import tqdm
+
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise InputError(f"n must be a positive integer, got {n!r}")
+        roi = self.config.roi_max_px if roi is None else check_roi_size(roi)
+        rng = np.random.default_rng(seed)
+        lim = self.max_offset_nm(roi)
+        g = self.grid
+        theta = np.arccos(rng.uniform(-1.0, 1.0, n))
+        phi = rng.uniform(0.0, 2 * math.pi, n)
+        x, y = rng.uniform(-lim, lim, (2, n))
+        d = rng.uniform(g.usable_d_min_nm, g.usable_d_max_nm, n)
+        sets = {"": (theta, phi)}
+        if self.layout == "orientation-grid":
+            pick = rng.integers(0, self.n_banks, n)
+            sets = {"": (self.banks[pick, 0], self.banks[pick, 1]),
+                    "orientation_": (theta, phi)}
+        model = DirectPSF(self.optics, self.axial_term)
+        q = self.config.nodes_per_px * self.config.subsamples_per_node
+        report = {}
+        chunk = 20
+        for prefix, (th, ph) in sets.items():
+            ref = np.empty((n, roi, roi))
+            ref_g = {k: np.empty((n, roi, roi)) for k in DERIVATIVE_KEYS}
+            for lo in tqdm(range(0, n, chunk), desc=f"validate {prefix or 'table'}".strip("_ "),
+                           unit="chunk", disable=not progress, leave=False):
+                sl = slice(lo, lo + chunk)
+                img, gr = model.roi(th[sl], ph[sl], x[sl], y[sl], d[sl], roi=roi,
+                                    oversampling=q, derivatives=True)
+                ref[sl] = img
+                for k in DERIVATIVE_KEYS:
+                    ref_g[k][sl] = gr[k]
+            img, gr = self.roi(th, ph, x, y, d, roi=roi, derivatives=True)
+            for key, value in _compare(img, gr, ref, ref_g, self.layout).items():
+                report[prefix + key] = value
+        checked = {k: report[k] for k in TOLERANCES}
+        report.update(passed=all(v <= TOLERANCES[k] for k, v in checked.items()),
+                      n=n, seed=seed, roi=roi, psflut_version=_version(), date=_now())
+        self.validation = report
+        return report
+
+    def validation_summary(self) -> str:
+        """Human-readable lines of :attr:`validation` against :data:`TOLERANCES`."""
+        v = self.validation
+        if not v:
+            return "not validated"
+        lines = [f"validation against the direct model: {v['n']} random configurations, "
+                 f"{v['roi']}x{v['roi']} px, seed {v['seed']}"]
+        for key, tol in TOLERANCES.items():
+            mark = "ok  " if v[key] <= tol else "FAIL"
+            lines.append(f"  {mark} {key:20s} {v[key]:.2e}  (tolerance {tol:.0e})")
+        for key in sorted(v):
+            if key.startswith(("value_rms", "min_value", "deriv_theta", "deriv_phi",
+                               "orientation_")) and isinstance(v[key], float):
+                lines.append(f"       {key:20s} {v[key]:.2e}")
+        lines.append("  PASSED" if v["passed"] else "  FAILED: out of tolerance")
+        return "\n".join(lines)
+
+    # -- files ------------------------------------------------------------------------
+    def save(self, path) -> Path:
+        """Write the table (HDF5 format version 1) atomically: a ``.part`` file renamed.
+
+        Returns
+        -------
+        Path
+        """
+        import h5py
+
+        path = Path(path)
+        if not path.parent.is_dir():
+            raise InputError(f"{path}: folder {path.parent} does not exist")
+        tmp = path.with_name(path.name + ".part")
+        try:
+            with h5py.File(tmp, "w") as f:
+                a = f.attrs
+                a["format"] = TABLE_FORMAT
+                a["format_version"] = TABLE_FORMAT_VERSION
+                a["layout"] = self.layout
+                a["psflut_version"] = _version()
+                a["created"] = self.meta.get("created", _now())
+                a["build_seconds"] = float(self.meta.get("build_seconds", math.nan))
+                a["recipe"] = self.recipe.to_toml_text()
+                a["recipe_sha256"] = self.recipe.sha256()
+                a["optics_sha256"] = self.optics.sha256()
+                a["axial_term"] = self.axial_term
+                a["checksum"] = self.sha256
+                nv, nu = self.coefficients.shape[2:]
+                f.create_dataset("coefficients", data=self.coefficients,
+                                 chunks=(1, 1, nv, nu))
+                f.create_group("grid").attrs.update(self.grid.attrs())
+                banks = f.create_dataset("banks", data=self.banks)
+                if self.layout == "dipole-basis":
+                    f.create_dataset("P", data=self.P)
+                else:
+                    banks.attrs["columns"] = "theta_rad,phi_rad"
+                _write_validation(f, self.validation)
+        except BaseException:
+            tmp.unlink(missing_ok=True)  # never leave a half-written table behind
+            raise
+        os.replace(tmp, path)
+        self.path = path
+        return path
+
+    def store_validation(self, path=None) -> None:
+        """Write :attr:`validation` into the table file (attributes only; checksum unchanged)."""
+        import h5py
+
+        path = Path(path or self.path)
+        with h5py.File(path, "r+") as f:
+            _write_validation(f, self.validation)
+
+    @classmethod
+    def open(cls, path, optics: OpticalSystem | None = None,
+             axial_term: str | None = None) -> "PSFTable":
+        """Open a table file read-only and verify it.
+
+        The whole table is read into memory and the file closed, so any number of
+        processes can share one file. Checked: format and version, the recipe against
+        the stored hashes and grid, the coefficient shape and the SHA-256 checksum.
+
+        Parameters
+        ----------
+        path : str or Path
+        optics : OpticalSystem, optional
+            Assert the table was built for these optics.
+        axial_term : str, optional
+            Assert the table holds this axial term.
+
+        Raises
+        ------
+        TableError
+            Naming the file and what is wrong.
+        """
+        import h5py
+
+        path = Path(path)
+        if not path.is_file():
+            raise TableError(f"{path}: no such table file")
+        try:
+            f = h5py.File(path, "r", locking=False)
+        except OSError as exc:
+            raise TableError(f"{path}: not a readable HDF5 file, truncated or corrupted "
+                             f"({exc})") from None
+        try:
+            with f:
+                table = cls._read(f, path)
+        except TableError:
+            raise
+        except (KeyError, OSError, ValueError, TypeError, AttributeError) as exc:
+            raise TableError(f"{path}: corrupted psflut table ({exc})") from None
+        if optics is not None and optics != table.optics:
+            mine, theirs = table.optics.to_dict(), optics.to_dict()
+            diff = ", ".join(f"{k} {mine[k]!r} (expected {theirs[k]!r})"
+                             for k in mine if mine[k] != theirs[k])
+            raise TableError(f"{path}: table built for other optics: {diff}")
+        if axial_term is not None and axial_term != table.axial_term:
+            raise TableError(f"{path}: table holds axial_term {table.axial_term!r}, "
+                             f"expected {axial_term!r}")
+        return table
+
+    @classmethod
+    def _read(cls, f, path) -> "PSFTable":
+        a = f.attrs
+        fmt = a.get("format")
+        if fmt != TABLE_FORMAT:
+            raise TableError(f"{path}: not a psflut table (format attribute {fmt!r})")
+        version = int(a.get("format_version", -1))
+        if version != TABLE_FORMAT_VERSION:
+            raise TableError(f"{path}: table format version {version}; this psflut reads "
+                             f"version {TABLE_FORMAT_VERSION} (rebuild with psflut build-tables)")
+        recipe = Recipe.from_toml_text(str(a["recipe"]), source=f"{path} (recipe attribute)")
+        problems = []
+        if a["optics_sha256"] != recipe.optics.sha256():
+            problems.append("optics_sha256 does not match the recipe")
+        if a["recipe_sha256"] != recipe.sha256():
+            problems.append("recipe_sha256 does not match the recipe")
+        for name in ("layout", "axial_term"):
+            if a[name] != getattr(recipe.table, name):
+                problems.append(f"{name} {a[name]!r} differs from the recipe's")
+        grid = TableGrid.from_config(recipe.table)
+        stored = dict(f["grid"].attrs)
+        for key, value in grid.attrs().items():
+            if key not in stored or not np.isclose(stored[key], value, rtol=1e-12, atol=0):
+                problems.append(f"grid attribute {key} {stored.get(key)!r} != {value!r}")
+        dset = f["coefficients"]
+        if recipe.table.layout == "dipole-basis":
+            n_banks = 6
+        else:
+            th, ph = orientation_nodes(recipe.table)
+            n_banks = th.size * ph.size
+        shape = (n_banks, grid.nd, grid.nu, grid.nu)
+        if dset.shape != shape or dset.dtype != np.float32:
+            problems.append(f"coefficients {dset.shape} {dset.dtype}, expected {shape} float32")
+        if problems:
+            raise TableError(f"{path}: inconsistent table metadata: {'; '.join(problems)}")
+        coef = dset[...]
+        checksum = _sha256(coef)
+        if checksum != a["checksum"]:
+            raise TableError(f"{path}: checksum mismatch, the coefficients are corrupted "
+                             "(rebuild the table)")
+        if not np.all(np.isfinite(coef)):
+            raise TableError(f"{path}: coefficients contain NaN or inf")
+        banks = f["banks"][...]
+        if recipe.table.layout == "dipole-basis":
+            P = f["P"][...]
+            if P.shape != (3, 3) or not np.all(np.isfinite(P)) or not np.allclose(P, P.T):
+                raise TableError(f"{path}: P must be a finite symmetric 3x3 matrix")
+            if tuple(b.decode() for b in banks) != BASIS_NAMES:
+                raise TableError(f"{path}: banks {banks!r}, expected {BASIS_NAMES}")
+        else:
+            P = np.full((3, 3), np.nan)
+            tt, pp = (v.ravel() for v in np.meshgrid(th, ph, indexing="ij"))
+            if banks.shape != (n_banks, 2) or not np.allclose(banks, np.stack([tt, pp], 1)):
+                raise TableError(f"{path}: orientation nodes differ from the recipe's grid")
+        meta = {"created": str(a["created"]), "build_seconds": float(a["build_seconds"]),
+                "psflut_version": str(a["psflut_version"]), "checksum": checksum}
+        validation = dict(f["validation"].attrs) if "validation" in f else {}
+        validation = {k: (v.item() if isinstance(v, np.generic) else v)
+                      for k, v in validation.items()}
+        return cls(recipe, grid, coef, banks, P, meta, path=path, validation=validation)
+
+
+def build_or_open(recipe, path, validate_n: int = 500, progress: bool = True,
+                  echo=print) -> tuple["PSFTable", bool]:
+    """Open the table at ``path`` if it was built from ``recipe``; otherwise build it.
+
+    A new table is validated with ``validate_n`` random configurations, saved atomically
+    and listed in the MANIFEST beside it.
+
+    Returns
+    -------
+    table : PSFTable
+    built : bool
+        True if the table was (re)built.
+    """
+    rec = _as_recipe(recipe)
+    path = Path(path)
+    if path.exists():
+        try:
+            table = PSFTable.open(path)
+        except TableError as exc:
+            echo(f"rebuilding {path}: {exc}")
+        else:
+            if table.recipe == rec:
+                return table, False
+            echo(f"rebuilding {path}: it was built from another recipe")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    table = build_table(rec, progress=progress)
+    if validate_n:
+        table.validate(n=validate_n, progress=progress)
+    table.save(path)
+    update_manifest(table, "built-in default" if recipe is None else str(recipe))
+    return table, True
+
+
+def _write_validation(f, report: dict) -> None:
+    if "validation" in f:
+        del f["validation"]
+    if report:
+        f.create_group("validation").attrs.update(report)
+
+
+def update_manifest(table: PSFTable, recipe_label: str, manifest=None) -> Path:
+    """Add or replace a table's line in ``MANIFEST`` beside it (tab-separated).
+
+    Columns: name, sha256 (of the coefficients, as in the file's ``checksum``), recipe,
+    psflut version, created.
+    """
+    if table.path is None:
+        raise InputError("save the table before adding it to a MANIFEST")
+    manifest = Path(manifest) if manifest else table.path.parent / "MANIFEST"
+    header = "# name\tsha256\trecipe\tpsflut_version\tcreated"
+    lines = []
+    if manifest.exists():
+        lines = [ln for ln in manifest.read_text().splitlines()
+                 if ln and not ln.startswith("#") and ln.split("\t")[0] != table.path.name]
+    lines.append("\t".join([table.path.name, table.sha256, recipe_label, _version(),
+                            table.meta.get("created", _now())]))
+    tmp = manifest.with_name(manifest.name + ".part")
+    tmp.write_text("\n".join([header, *sorted(lines)]) + "\n")
+    os.replace(tmp, manifest)
+    return manifest
+
+
+def _version() -> str:
+    from . import __version__
+    return __version__
+
+
+def _compare(img, grads, ref, ref_grads, layout) -> dict:
+    """Table-vs-direct figures for (n, R, R) images and their derivative dicts."""
+    from .crb import crb_from_fisher, poisson_fisher
+
+    n = img.shape[0]
+    peak = ref.max(axis=(1, 2))
+    rel = (img - ref) / peak[:, None, None]
+    out = {"value_max_rel": float(np.abs(rel).max()),
+           "value_rms_rel": float(np.sqrt(np.mean(rel ** 2))),
+           "min_value_rel": float((img.min(axis=(1, 2)) / peak).min())}
+    keys = ("x", "y", "d", "theta", "phi") if layout == "dipole-basis" else ("x", "y", "d")
+    for k in keys:
+        num = np.linalg.norm((grads[k] - ref_grads[k]).reshape(n, -1), axis=1)
+        den = np.linalg.norm(ref_grads[k].reshape(n, -1), axis=1)
+        out[f"deriv_{k}_max_rel"] = float((num / den).max())
+    dev = np.zeros(3)
+    for bg in VALIDATION_BACKGROUNDS:
+        crbs = []
+        for im, gr in ((img, grads), (ref, ref_grads)):
+            mu = VALIDATION_PHOTONS * im + bg
+            if np.any(mu <= 0):
+                return {**out, **{f"crb_{k}_max_dev": math.inf for k in "xyd"}}
+            jac = VALIDATION_PHOTONS * np.stack([gr["x"], gr["y"], gr["d"]], axis=1)
+            crbs.append(crb_from_fisher(poisson_fisher(jac, mu)))
+        dev = np.maximum(dev, np.abs(crbs[0] / crbs[1] - 1.0).max(axis=0))
+    out.update({f"crb_{k}_max_dev": float(v) for k, v in zip("xyd", dev)})
+    return out
