@@ -58,7 +58,60 @@ def _cmd_simulate(args) -> int:
 
 def _cmd_demo(args) -> int:
     from .demo import run_demo
-    return run_demo(n_per_point=args.n, b=args.b, out_dir=args.out_dir, seed=args.seed)
+    return run_demo(n_per_point=args.n, b=args.b, out_dir=args.out_dir, seed=args.seed,
+                    table_path=args.table)
+
+
+def _cmd_build_tables(args) -> int:
+    import time
+    from pathlib import Path
+
+    from .recipe import Recipe
+    from .table import TableGrid, build_table, orientation_nodes, update_manifest
+
+    src = Path(args.recipe)
+    recipe = Recipe.from_toml(src)
+    suffix = ""
+    if args.layout and args.layout != recipe.table.layout:
+        recipe = recipe.replace_table(layout=args.layout)
+        suffix = f"-{args.layout}"
+    out = Path(args.output) if args.output else src.with_name(src.stem + suffix + ".h5")
+    grid = TableGrid.from_config(recipe.table)
+    n_banks = (6 if recipe.table.layout == "dipole-basis"
+               else math.prod(a.size for a in orientation_nodes(recipe.table)))
+    size = n_banks * grid.nd * grid.nu ** 2 * 4
+    print(f"building {recipe.table.layout} table from {src}: {n_banks} banks x {grid.nd} "
+          f"defocus planes x {grid.nu}x{grid.nu} nodes ({size / 1e6:.1f} MB) -> {out}")
+    t0 = time.perf_counter()
+    table = build_table(recipe, progress=True)
+    t_build = time.perf_counter() - t0
+    if args.validate_n > 0:
+        t1 = time.perf_counter()
+        table.validate(n=args.validate_n, seed=args.seed, progress=True)
+        t_val = time.perf_counter() - t1
+    table.save(out)
+    manifest = update_manifest(table, str(src))
+    print(f"wrote {out}: {out.stat().st_size / 1e6:.1f} MB, built in {t_build:.1f} s; "
+          f"listed in {manifest}")
+    if args.validate_n > 0:
+        print(f"validated in {t_val:.1f} s")
+        print(table.validation_summary())
+        return 0 if table.validation["passed"] else 1
+    return 0
+
+
+def _cmd_validate(args) -> int:
+    from .table import PSFTable
+
+    table = PSFTable.open(args.table)
+    print(f"{args.table}: {table!r}")
+    table.validate(n=args.n, seed=args.seed, roi=args.roi, progress=True)
+    print(table.validation_summary())
+    try:
+        table.store_validation()
+    except OSError as exc:
+        print(f"note: could not store the figures in {args.table} ({exc})")
+    return 0 if table.validation["passed"] else 1
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -99,10 +152,36 @@ def build_parser() -> argparse.ArgumentParser:
                    help="N counts photons inside the ROI (the paper's code), not all collected")
     s.set_defaults(func=_cmd_simulate)
 
+    b = sub.add_parser("build-tables", help="tabulate the PSF of a recipe into an HDF5 table",
+                       description="Build a cubic B-spline PSF table from a recipe (optics + "
+                       "[table] grid), validate it against the direct model, write it "
+                       "atomically and list it in MANIFEST beside it. Exit 1 if the "
+                       "validation is out of tolerance (the table is still written).")
+    b.add_argument("recipe", help="recipe TOML ([optics] and [table] sections)")
+    b.add_argument("-o", "--output", help="output table (default: the recipe's name with "
+                   ".h5, plus -LAYOUT when --layout differs from the recipe's)")
+    b.add_argument("--layout", choices=("dipole-basis", "orientation-grid"),
+                   help="override the recipe's layout")
+    b.add_argument("--validate-n", type=int, default=500, metavar="N",
+                   help="random configurations for the validation (default 500; 0 skips)")
+    b.add_argument("--seed", type=int, default=0, help="validation seed (default 0)")
+    b.set_defaults(func=_cmd_build_tables)
+
+    v = sub.add_parser("validate", help="compare a table with the direct model",
+                       description="Report the table's error against the direct model "
+                       "(values, x/y/d derivatives, CRB), store the figures in the table "
+                       "and exit 1 if out of tolerance.")
+    v.add_argument("table", help="table HDF5 file")
+    v.add_argument("--n", type=int, default=500, help="random configurations (default 500)")
+    v.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    v.add_argument("--roi", type=int, help="ROI size, px (default: the table's largest)")
+    v.set_defaults(func=_cmd_validate)
+
     d = sub.add_parser("demo", help="the main job on the built-in default optics",
-                       description="Simulate the paper's system for four orientations, fit "
-                       "with the direct-model MLE, print bias and precision against the CRB "
-                       "and the speed, and save a figure of example PSFs.")
+                       description="Build or reuse the default PSF table and report its "
+                       "accuracy and speed; simulate the paper's system for four orientations, "
+                       "fit with the direct-model MLE, print bias and precision against the "
+                       "CRB and the speed, and save a figure of example PSFs.")
     d.add_argument("--n", type=int, default=30, help="fits per (orientation, defocus) point "
                    "(default 30)")
     d.add_argument("--b", type=float, default=100.0,
@@ -110,6 +189,9 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--out-dir", default="psflut-demo", help="folder for the figure "
                    "(default ./psflut-demo)")
     d.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    d.add_argument("--table", default="tables/paper-na07-astig75.h5",
+                   help="the default table, built here if missing or stale "
+                   "(default tables/paper-na07-astig75.h5)")
     d.set_defaults(func=_cmd_demo)
     return p
 

@@ -1,9 +1,11 @@
 """``psflut demo``: the main job as it stands.
 
-Simulates the paper's system (NA 0.7, Z6 = 0.7 rad, N = 5·10⁵, φ = π/4) for the four
-inclinations at two defocus values, fits every ROI with the direct-model MLE
-(``xydNb``, robust defocus-scan start), and prints bias and precision against the CRB
-and the fitting speed. Writes a figure of example PSFs like the paper's Fig. 1.
+Builds (or reuses) the default PSF table, ``tables/paper-na07-astig75.h5``, and reports its
+accuracy against the direct model and its evaluation speed. Then simulates the paper's
+system (NA 0.7, Z6 = 0.7 rad, N = 5·10⁵, φ = π/4) for the four inclinations at two
+defocus values, fits every ROI with the direct-model MLE (``xydNb``, robust defocus-scan
+start; the table fitter is the next step), and prints bias and precision against the
+table's CRB and the fitting speed. Writes a figure of example PSFs like the paper's Fig. 1.
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .crb import crb_direct
+from .crb import crb_table
 from .direct import DirectPSF
 from .errors import InputError
 from .fit import fit_direct
@@ -22,6 +24,7 @@ from .optics import OpticalSystem
 from .plots import THETAS, plot_example_psfs
 from .simulate import simulate_rois
 from .status import FitStatus
+from .table import build_or_open
 
 DEFOCUS_NM = (-300.0, 300.0)
 PHOTONS = 5e5
@@ -29,7 +32,7 @@ PHI = math.pi / 4
 
 
 def run_demo(n_per_point: int = 30, b: float = 100.0, out_dir="psflut-demo", seed: int = 0,
-             echo=print) -> int:
+             table_path="tables/paper-na07-astig75.h5", echo=print) -> int:
     """Run the demo; returns the exit status (0 when every fit converged)."""
     from tqdm import tqdm
 
@@ -43,7 +46,9 @@ def run_demo(n_per_point: int = 30, b: float = 100.0, out_dir="psflut-demo", see
     echo(f"psflut demo: NA {optics.na}, λ {optics.wavelength_nm:g} nm, pixel "
          f"{optics.pixel_size_nm:g} nm, Z6 = {optics.zernike.get(6, 0):g} rad, "
          f"N = {PHOTONS:.0e}, b = {b:g} (bg {b * b:g} photons/px), φ = π/4")
-    echo("direct-model MLE (xydNb, defocus-scan start); a table fitter comes next\n")
+    table = _table_report(table_path, model, rng, echo)
+    echo("direct-model MLE (xydNb, defocus-scan start); CRB from the table; a table fitter "
+         "comes next\n")
     rows = []
     fit_time = 0.0
     n_fits = 0
@@ -55,7 +60,7 @@ def run_demo(n_per_point: int = 30, b: float = 100.0, out_dir="psflut-demo", see
         res = fit_direct(model, rois, theta, PHI, params="xydNb")
         fit_time += time.perf_counter() - t0
         n_fits += n_per_point
-        crb = crb_direct(model, theta, PHI, 0.0, 0.0, d, PHOTONS, b * b, params="xydNb")
+        crb = crb_table(table, theta, PHI, 0.0, 0.0, d, PHOTONS, b * b, params="xydNb")
         ok = res.status == FitStatus.CONVERGED
         conv = ok.mean()
         if ok.sum() < 2:  # too few converged to summarise: use all, the conv column warns
@@ -86,3 +91,32 @@ def run_demo(n_per_point: int = 30, b: float = 100.0, out_dir="psflut-demo", see
                             "astigmatism Z6 0.7 rad": model})
     echo(f"figure: {png}")
     return 0 if all(r[11] == 1.0 for r in rows) else 1
+
+
+def _table_report(path, model, rng, echo):
+    """Build or reuse the default table; print its accuracy and speed against the direct model."""
+    t0 = time.perf_counter()
+    table, built = build_or_open(None, path, echo=echo)
+    v = table.validation
+    echo(f"table {path}: {'built' if built else 'reused'} in {time.perf_counter() - t0:.1f} s, "
+         f"{table.nbytes / 1e6:.0f} MB, {table.layout}")
+    if v:
+        deriv = max(v[f"deriv_{k}_max_rel"] for k in "xyd")
+        crb = max(v[f"crb_{k}_max_dev"] for k in "xyd")
+        echo(f"  vs direct model ({v['n']} random configurations): max error "
+             f"{v['value_max_rel']:.1e} of the peak, derivatives {deriv:.1e}, CRB {crb:.1e}: "
+             f"{'passed' if v['passed'] else 'FAILED'}")
+    n = 2000
+    lim = table.max_offset_nm(17)
+    q = (np.arccos(rng.uniform(-1, 1, n)), rng.uniform(0, 2 * math.pi, n),
+         *rng.uniform(-lim, lim, (2, n)), rng.uniform(-500, 500, n))
+    table.roi(*(a[:2] for a in q), derivatives=True)  # JIT warm-up
+    t0 = time.perf_counter()
+    table.roi(*q, derivatives=True)
+    t_table = (time.perf_counter() - t0) / n
+    t0 = time.perf_counter()
+    model.roi(*(a[:10] for a in q), oversampling=12, derivatives=True)
+    t_direct = (time.perf_counter() - t0) / 10
+    echo(f"  17x17 ROI with all derivatives: table {1e6 * t_table:.0f} µs, direct model "
+         f"{1e3 * t_direct:.1f} ms (same pixel integration): {t_direct / t_table:.0f}x\n")
+    return table
