@@ -18,3 +18,13 @@ def model():
 def model_noab():
     """No aberrations, otherwise the defaults."""
     return DirectPSF(OpticalSystem(zernike={}))
+
+
+@pytest.fixture(scope="session")
+def default_table_file(tmp_path_factory):
+    """The default recipe's table, validated at 500 configurations, saved once per session."""
+    from psflut import build_table
+
+    table = build_table(progress=False)
+    table.validate(n=500, seed=0)
+    return table.save(tmp_path_factory.mktemp("default") / "paper-na07-astig75.h5")

@@ -50,11 +50,13 @@ def test_bad_arguments_exit_2_with_one_line(tmp_path, args, message):
     assert "Traceback" not in out.stderr
 
 
-def test_demo_runs_and_writes_the_figure(tmp_path, capsys):
-    status = main(["demo", "--n", "2", "--out-dir", str(tmp_path / "demo")])
+def test_demo_runs_and_writes_the_figure(tmp_path, capsys, default_table_file):
+    status = main(["demo", "--n", "2", "--out-dir", str(tmp_path / "demo"),
+                   "--table", str(default_table_file)])
     out = capsys.readouterr().out
     assert status in (0, 1)  # 1 only if a fit did not converge; the table is printed anyway
     assert "fits/s" in out and "CRBx" in out
+    assert "reused" in out and "passed" in out  # the session table, not rebuilt
     assert (tmp_path / "demo" / "example_psfs.png").stat().st_size > 10_000
 
 
@@ -74,3 +76,62 @@ def test_read_rois_rejects_other_files(tmp_path):
     (tmp_path / "text.h5").write_text("hello")
     with pytest.raises(InputError, match="not an HDF5 file"):
         read_rois(tmp_path / "text.h5")
+
+
+SMALL_RECIPE = """[optics]
+pixel_size_nm = 108.0
+[table]
+roi_max_px = 7
+emitter_max_px = 1.0
+nodes_per_px = {s}
+subsamples_per_node = {q}
+defocus_min_nm = -200.0
+defocus_max_nm = 200.0
+defocus_step_nm = 50.0
+theta_step_deg = 30.0
+phi_step_deg = 60.0
+"""
+
+
+def test_build_tables_and_validate(tmp_path):
+    recipe = tmp_path / "small.toml"
+    recipe.write_text(SMALL_RECIPE.format(s=2, q=3))
+    out = run("build-tables", str(recipe), "--validate-n", "20")
+    assert out.returncode == 0, out.stderr
+    table = tmp_path / "small.h5"
+    assert "PASSED" in out.stdout and "MB" in out.stdout and "built in" in out.stdout
+    manifest = (tmp_path / "MANIFEST").read_text().splitlines()
+    from psflut import PSFTable
+    t = PSFTable.open(table)
+    assert manifest[1].split("\t")[:2] == ["small.h5", t.sha256]
+    assert t.validation["n"] == 20
+    out = run("build-tables", str(recipe), "--layout", "orientation-grid", "--validate-n", "10")
+    assert out.returncode == 0, out.stderr
+    assert (tmp_path / "small-orientation-grid.h5").exists()
+    assert len((tmp_path / "MANIFEST").read_text().splitlines()) == 3
+    out = run("validate", str(table), "--n", "15", "--seed", "4")
+    assert out.returncode == 0, out.stderr
+    assert PSFTable.open(table).validation["n"] == 15  # stored; the checksum still holds
+
+
+def test_build_tables_reports_a_failing_table(tmp_path):
+    """One node per pixel misses 1e-3 of the peak (measured 2.3e-3): exit status 1."""
+    recipe = tmp_path / "coarse.toml"
+    recipe.write_text(SMALL_RECIPE.format(s=1, q=12))
+    out = run("build-tables", str(recipe), "--validate-n", "30")
+    assert out.returncode == 1
+    assert "FAIL" in out.stdout and (tmp_path / "coarse.h5").exists()
+
+
+@pytest.mark.parametrize("args, message", [
+    (["build-tables", "missing.toml"], "no such file"),
+    (["validate", "missing.h5"], "no such table file"),
+    (["build-tables", "bad.toml"], "defocus_step_nm must be > 0"),
+    (["validate", "bad.toml"], "not a readable HDF5"),
+])
+def test_table_commands_bad_input(tmp_path, args, message):
+    (tmp_path / "bad.toml").write_text("[table]\ndefocus_step_nm = -5.0\n")
+    out = subprocess.run([sys.executable, "-m", "psflut.cli", *args], capture_output=True,
+                         text=True, timeout=300, cwd=tmp_path)
+    assert out.returncode == 2
+    assert message in out.stderr and len(out.stderr.strip().splitlines()) == 1

@@ -24,3 +24,20 @@ Q3_DEFOCUS_BIAS_NM = 0.3
 #: The same q = 3 mismatch biases the fitted photon count: measured -0.11 % of N at
 #: q = 3 and -0.02 % at q = 9 on the same 100 ROIs (b = 100, N = 5e5).
 Q3_PHOTON_BIAS_REL = 0.002
+#: Spline kernel vs the explicit-basis twin: same sums in another order (float64).
+TWIN_SPLINE_REL = 1e-12
+#: Cubic polynomials are reproduced exactly by cubic B-splines; float64 round-off.
+CUBIC_REL = 1e-10
+#: The table stores float32 coefficients: values at nodes carry ~6e-8 relative rounding
+#: of coefficients of both signs that sum to the value; 1e-6 of the peak bounds it.
+TABLE_FLOAT32_REL = 1e-6
+#: Integer-pixel shifts reuse the same nodes; only the float64 fraction differs.
+SHIFT_TABLE_REL = 1e-9
+#: Table vs direct on test-size tables (s = 4, Δd = 25 nm): the issue's 1e-3 of the peak
+#: (measured 7e-6 at s = 4), 1e-2 for derivatives and 1 % for CRBs.
+TABLE_VALUE_REL = 1e-3
+TABLE_DERIV_REL = 1e-2
+TABLE_CRB_REL = 1e-2
+#: "Table >= -(tiny)": the pixel-integrated PSF is > 9e-4 of the peak in a 9 px ROI and the
+#: interpolation error < 1e-5, so any negative value beyond 1e-6 of the peak is a defect.
+NONNEG_REL = 1e-6
