@@ -1,0 +1,121 @@
+#!/usr/bin/env python
+"""Benchmark PSF tables; prints JSON.
+
+Builds the default table (the paper's recipe) and times, after a warm-up and as the best
+of several repeats: the build; batched evaluation of random 17 x 17 ROIs (value only,
+with the x, y, d derivatives, and with the θ, φ derivatives as well) on all cores and on
+one; one ROI per call through the public wrapper (latency). The baseline, run in the
+same process, is the direct model for the same ROIs with the same pixel integration
+(q = s·q_node = 12) and with q = 3. A 2-nodes-per-pixel table is timed too, for the
+resolution study.
+"""
+
+import argparse
+import json
+import math
+import os
+import platform
+import time
+
+import numba
+import numpy as np
+
+from psflut import DirectPSF, __version__, build_table
+
+ap = argparse.ArgumentParser(description=__doc__,
+                             formatter_class=argparse.RawDescriptionHelpFormatter)
+ap.add_argument("--n", type=int, default=20000, help="ROIs per batch (default 20000)")
+ap.add_argument("--repeat", type=int, default=3)
+args = ap.parse_args()
+
+
+def best_time(fn, repeat=args.repeat):
+    fn()  # warm-up: JIT compilation, caches
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+def queries(table, n, seed=0, roi=17):
+    rng = np.random.default_rng(seed)
+    lim = table.max_offset_nm(roi)
+    g = table.grid
+    return (np.arccos(rng.uniform(-1, 1, n)), rng.uniform(0, 2 * math.pi, n),
+            *rng.uniform(-lim, lim, (2, n)), rng.uniform(g.usable_d_min_nm, g.usable_d_max_nm, n))
+
+
+def table_timings(table, n):
+    q = queries(table, n)
+    threads = numba.get_num_threads()
+    out = {}
+    for label, kw in (("value", {}), ("value+xyd", {"derivatives": True})):
+        t = best_time(lambda kw=kw: table.roi(*q, roi=17, **kw))
+        out[f"{label}_us_per_roi"] = 1e6 * t / n
+        out[f"{label}_rois_per_s"] = n / t
+        numba.set_num_threads(1)
+        t1 = best_time(lambda kw=kw: table.roi(*q, roi=17, **kw))
+        numba.set_num_threads(threads)
+        out[f"{label}_us_per_roi_1thread"] = 1e6 * t1 / n
+    # xyd derivatives without θ, φ: the kernel call the fitter makes (orientation fixed).
+    theta, phi, x, y, d = q
+    t = best_time(lambda: _xyd_only(table, theta, phi, x, y, d))
+    out["value+xyd_no_orientation_derivs_us_per_roi"] = 1e6 * t / n
+    one = tuple(a[:1] for a in q)
+    t = best_time(lambda: [table.roi(*one, roi=17, derivatives=True) for _ in range(200)])
+    out["single_call_with_derivatives_us"] = 1e6 * t / 200
+    return out
+
+
+def _xyd_only(table, theta, phi, x, y, d):
+    from psflut._kernels import spline
+    banks, w = table.bank_weights(theta, phi, orientation_derivatives=False)
+    g, s, p = table.grid, table.grid.nodes_per_px, table.optics.pixel_size_nm
+    tu = (-8 - x / p) * s + g.half_nodes
+    tv = (-8 - y / p) * s + g.half_nodes
+    td = (d - g.d0_nm) / g.dd_nm
+    offs, loc = table.node_map(17)
+    out = np.empty((x.size, 4, 17, 17))
+    st = np.empty(x.size, np.int8)
+    spline.roi_eval_batch(table.coefficients, banks, w, tu, tv, td, offs, loc, True, out, st)
+
+
+def main():
+    report = {"psflut": __version__, "python": platform.python_version(),
+              "machine": platform.machine(), "cpus": os.cpu_count(),
+              "numba_threads": numba.get_num_threads(), "n_rois": args.n}
+    t0 = time.perf_counter()
+    table = build_table(progress=False)
+    report["build_s_default_table"] = time.perf_counter() - t0  # includes JIT warm-up
+    report["size_mb_default_table"] = table.nbytes / 1e6
+    report["default_table"] = table_timings(table, args.n)
+
+    model = DirectPSF(table.optics)
+    q = [a[:20] for a in queries(table, 20)]
+    base = {}
+    for qq in (12, 3):
+        for label, kw in (("value", {}), ("value+xyd", {"derivatives": True})):
+            t = best_time(lambda qq=qq, kw=kw: model.roi(*q, roi=17, oversampling=qq, **kw),
+                          repeat=2)
+            base[f"q{qq}_{label}_us_per_roi"] = 1e6 * t / 20
+    report["direct_baseline"] = base
+    tab = report["default_table"]
+    report["speedup_vs_direct_same_integration"] = {
+        "value": base["q12_value_us_per_roi"] / tab["value_us_per_roi"],
+        "value+xyd": base["q12_value+xyd_us_per_roi"] / tab["value+xyd_us_per_roi"]}
+    report["speedup_vs_direct_q3"] = {
+        "value": base["q3_value_us_per_roi"] / tab["value_us_per_roi"],
+        "value+xyd": base["q3_value+xyd_us_per_roi"] / tab["value+xyd_us_per_roi"]}
+
+    t0 = time.perf_counter()
+    coarse = build_table(progress=False, nodes_per_px=2, subsamples_per_node=6)
+    report["build_s_s2_table"] = time.perf_counter() - t0
+    report["size_mb_s2_table"] = coarse.nbytes / 1e6
+    report["s2_table"] = table_timings(coarse, args.n)
+    print(json.dumps(report, indent=2))
+
+
+if __name__ == "__main__":
+    main()
