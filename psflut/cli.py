@@ -66,9 +66,12 @@ def _cmd_build_tables(args) -> int:
     import time
     from pathlib import Path
 
+    from .errors import InputError
     from .recipe import Recipe
-    from .table import TableGrid, build_table, orientation_nodes, update_manifest
+    from .table import TableGrid, build_table, table_nbytes, update_manifest
 
+    if args.validate_n < 0:
+        raise InputError(f"--validate-n must be >= 0, got {args.validate_n}")
     src = Path(args.recipe)
     recipe = Recipe.from_toml(src)
     suffix = ""
@@ -76,10 +79,11 @@ def _cmd_build_tables(args) -> int:
         recipe = recipe.replace_table(layout=args.layout)
         suffix = f"-{args.layout}"
     out = Path(args.output) if args.output else src.with_name(src.stem + suffix + ".h5")
+    if not out.parent.is_dir():
+        raise InputError(f"{out}: folder {out.parent} does not exist")
     grid = TableGrid.from_config(recipe.table)
-    n_banks = (6 if recipe.table.layout == "dipole-basis"
-               else math.prod(a.size for a in orientation_nodes(recipe.table)))
-    size = n_banks * grid.nd * grid.nu ** 2 * 4
+    size = table_nbytes(recipe.table)
+    n_banks = size // (4 * grid.nd * grid.nu ** 2)
     print(f"building {recipe.table.layout} table from {src}: {n_banks} banks x {grid.nd} "
           f"defocus planes x {grid.nu}x{grid.nu} nodes ({size / 1e6:.1f} MB) -> {out}")
     t0 = time.perf_counter()

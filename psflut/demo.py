@@ -24,7 +24,7 @@ from .optics import OpticalSystem
 from .plots import THETAS, plot_example_psfs
 from .simulate import simulate_rois
 from .status import FitStatus
-from .table import build_or_open
+from .table import TOLERANCES, build_or_open
 
 DEFOCUS_NM = (-300.0, 300.0)
 PHOTONS = 5e5
@@ -100,7 +100,7 @@ def _table_report(path, model, rng, echo):
     v = table.validation
     echo(f"table {path}: {'built' if built else 'reused'} in {time.perf_counter() - t0:.1f} s, "
          f"{table.nbytes / 1e6:.0f} MB, {table.layout}")
-    if v:
+    if all(k in v for k in (*TOLERANCES, "n", "passed")):
         deriv = max(v[f"deriv_{k}_max_rel"] for k in "xyd")
         crb = max(v[f"crb_{k}_max_dev"] for k in "xyd")
         echo(f"  vs direct model ({v['n']} random configurations): max error "

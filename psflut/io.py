@@ -8,9 +8,11 @@ Layout: dataset ``rois`` (n, roi, roi) float64 photon counts; group ``truth`` wi
 
 from __future__ import annotations
 
+import contextlib
 import datetime
 import json
 import os
+import tempfile
 from pathlib import Path
 
 import h5py
@@ -18,14 +20,43 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["ROIS_FORMAT", "ROIS_FORMAT_VERSION", "write_rois", "read_rois"]
+__all__ = ["ROIS_FORMAT", "ROIS_FORMAT_VERSION", "write_rois", "read_rois", "atomic_path"]
 
 ROIS_FORMAT = "psflut-rois"
 ROIS_FORMAT_VERSION = 1
 
 
+@contextlib.contextmanager
+def atomic_path(path):
+    """A unique temporary file beside ``path``, renamed onto it when the block succeeds.
+
+    The file is flushed to disk before the rename; on any failure (an exception, Ctrl-C)
+    it is removed, so readers only ever see the old file or the complete new one, and
+    concurrent writers never share a temporary file.
+
+    Yields
+    ------
+    Path
+        The temporary file (empty; open it for writing).
+    """
+    path = Path(path)
+    if not path.parent.is_dir():
+        raise InputError(f"{path}: folder {path.parent} does not exist")
+    fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
+    os.close(fd)
+    tmp = Path(name)
+    try:
+        yield tmp
+        with open(tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)  # never leave a half-written file behind
+        raise
+
+
 def write_rois(path, rois, truth=None, optics=None, axial_term="exact", settings=None):
-    """Write a ROI stack atomically (a temporary file renamed into place).
+    """Write a ROI stack atomically (:func:`atomic_path`).
 
     Parameters
     ----------
@@ -40,27 +71,21 @@ def write_rois(path, rois, truth=None, optics=None, axial_term="exact", settings
     from . import __version__
 
     path = Path(path)
-    tmp = path.with_name(path.name + ".part")
-    try:
-        with h5py.File(tmp, "w") as f:
-            f.attrs["format"] = ROIS_FORMAT
-            f.attrs["format_version"] = ROIS_FORMAT_VERSION
-            f.attrs["psflut_version"] = __version__
-            f.attrs["created"] = datetime.datetime.now(datetime.timezone.utc).isoformat()
-            f.attrs["axial_term"] = axial_term
-            if optics is not None:
-                f.attrs["optics"] = optics.canonical_json()
-                f.attrs["optics_sha256"] = optics.sha256()
-            f.attrs["simulation"] = json.dumps(settings or {}, sort_keys=True)
-            f.create_dataset("rois", data=np.asarray(rois, float), chunks=True)
-            if truth is not None:
-                g = f.create_group("truth")
-                for name, arr in truth.to_dict().items():
-                    g.create_dataset(name, data=arr)
-    except BaseException:
-        tmp.unlink(missing_ok=True)  # never leave a half-written file behind
-        raise
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
+        f.attrs["format"] = ROIS_FORMAT
+        f.attrs["format_version"] = ROIS_FORMAT_VERSION
+        f.attrs["psflut_version"] = __version__
+        f.attrs["created"] = datetime.datetime.now(datetime.timezone.utc).isoformat()
+        f.attrs["axial_term"] = axial_term
+        if optics is not None:
+            f.attrs["optics"] = optics.canonical_json()
+            f.attrs["optics_sha256"] = optics.sha256()
+        f.attrs["simulation"] = json.dumps(settings or {}, sort_keys=True)
+        f.create_dataset("rois", data=np.asarray(rois, float), chunks=True)
+        if truth is not None:
+            g = f.create_group("truth")
+            for name, arr in truth.to_dict().items():
+                g.create_dataset(name, data=arr)
 
 
 def read_rois(path):

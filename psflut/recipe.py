@@ -27,7 +27,7 @@ LAYOUTS = ("dipole-basis", "orientation-grid")
 _UNITS = {
     "layout": "dipole-basis (exact for every orientation) or orientation-grid",
     "axial_term": "exact or hinterer2022 (the published code's axial term)",
-    "roi_max_px": "largest odd ROI size the table serves, px",
+    "roi_max_px": "odd ROI size for which emitter_max_px holds, px",
     "emitter_max_px": "emitter anywhere within ± this of the central pixel centre, px",
     "nodes_per_px": "spline nodes per pixel, s",
     "defocus_min_nm": "smallest usable defocus, nm",
@@ -50,11 +50,12 @@ class TableConfig:
     layout : {"dipole-basis", "orientation-grid"}
     axial_term : {"exact", "hinterer2022"}
     roi_max_px : int
-        Largest (odd) ROI size served, pixels.
+        The (odd) ROI size, pixels, for which ``emitter_max_px`` holds.
     emitter_max_px : float
         Usable emitter offsets from the central pixel centre, ± pixels, for a ROI of
-        ``roi_max_px``; smaller ROIs allow larger offsets. The table's usable half-width
-        is ``U = (roi_max_px - 1)/2 + emitter_max_px`` pixels.
+        ``roi_max_px``. The table's usable half-width is
+        ``U = (roi_max_px - 1)/2 + emitter_max_px`` pixels; a ROI of R pixels allows
+        offsets up to ``U - (R - 1)/2`` (larger for smaller ROIs).
     nodes_per_px : int
         Spline nodes per pixel (s).
     defocus_min_nm, defocus_max_nm, defocus_step_nm : float

@@ -31,6 +31,7 @@ import hashlib
 import math
 import os
 import time
+from numbers import Integral
 from pathlib import Path
 
 import numpy as np
@@ -40,12 +41,14 @@ from ._kernels import weights as _weights
 from .direct import (DERIVATIVE_KEYS, DirectPSF, broadcast_emitters, check_normalize,
                      check_roi_size, finish_roi)
 from .errors import InputError, TableError
+from .io import atomic_path
 from .optics import OpticalSystem
 from .orientation import BASIS_NAMES
 from .recipe import Recipe, TableConfig
 
 __all__ = ["PSFTable", "TableGrid", "build_table", "build_or_open", "update_manifest",
-           "TABLE_FORMAT", "TABLE_FORMAT_VERSION", "TOLERANCES"]
+           "table_nbytes", "TABLE_FORMAT", "TABLE_FORMAT_VERSION", "TOLERANCES",
+           "MAX_TABLE_BYTES"]
 
 TABLE_FORMAT = "psflut-table"
 TABLE_FORMAT_VERSION = 1
@@ -118,6 +121,21 @@ def orientation_nodes(cfg: TableConfig) -> tuple[np.ndarray, np.ndarray]:
     n_phi = round(360.0 / cfg.phi_step_deg)
     return (np.deg2rad(cfg.theta_step_deg) * np.arange(n_theta),
             np.deg2rad(cfg.phi_step_deg) * np.arange(n_phi))
+
+
+#: Largest table build_table makes (bytes of float32 coefficients; the build needs about
+#: twice this in memory).
+MAX_TABLE_BYTES = 16e9
+
+
+def table_nbytes(cfg: TableConfig) -> int:
+    """Size of the float32 coefficients of a table built from ``cfg``, bytes."""
+    grid = TableGrid.from_config(cfg)
+    if cfg.layout == "dipole-basis":
+        n_banks = 6
+    else:
+        n_banks = math.prod(a.size for a in orientation_nodes(cfg))
+    return 4 * n_banks * grid.nd * grid.nu ** 2
 
 
 def _as_recipe(recipe) -> Recipe:
@@ -221,6 +239,10 @@ def build_table(recipe=None, layout: str | None = None, progress: bool = True,
         rec = rec.replace_table(**table_changes)
     cfg = rec.table
     grid = TableGrid.from_config(cfg)
+    size = table_nbytes(cfg)
+    if size > MAX_TABLE_BYTES:
+        raise InputError(f"table would hold {size / 1e9:.1f} GB of coefficients, more than "
+                         f"the {MAX_TABLE_BYTES / 1e9:.0f} GB limit; coarsen the grid")
     t0 = time.perf_counter()
     model = DirectPSF(rec.optics, cfg.axial_term)
     pad = _PREFILTER_PAD
@@ -342,7 +364,12 @@ class PSFTable:
 
     # -- evaluation -------------------------------------------------------------------
     def check_query(self, x_nm, y_nm, d_nm, roi: int) -> None:
-        """Raise :class:`InputError` if a query leaves the usable range (bounds policy)."""
+        """Raise :class:`InputError` if a query leaves the usable range (bounds policy).
+
+        The usable range is a half-width U of pixel-minus-emitter offsets, so a ROI of R
+        pixels allows emitter offsets up to U − (R − 1)/2: more than ``emitter_max_px``
+        for ROIs below ``roi_max_px``, less for ROIs above it (while that stays >= 0).
+        """
         lim = self.max_offset_nm(roi)
         if lim < 0:
             raise InputError(f"roi {roi} exceeds this table's usable width (roi_max_px "
@@ -376,6 +403,8 @@ class PSFTable:
         """
         theta = np.ascontiguousarray(theta, dtype=float)
         phi = np.ascontiguousarray(phi, dtype=float)
+        if not (np.all(np.isfinite(theta)) and np.all(np.isfinite(phi))):
+            raise InputError("theta and phi must be finite")
         n = theta.size
         if self.layout == "dipole-basis":
             w = np.empty((n, 3, 6))
@@ -436,6 +465,8 @@ class PSFTable:
         roi = check_roi_size(roi)
         scalar = all(np.ndim(v) == 0 for v in (theta, phi, x_nm, y_nm, d_nm))
         theta, phi, x, y, d = broadcast_emitters(theta, phi, x_nm, y_nm, d_nm)
+        if theta.size == 0:
+            raise InputError("theta, phi, x_nm, y_nm, d_nm are empty: no emitters")
         self.check_query(x, y, d, roi)
         out = self._evaluate(theta, phi, x, y, d, roi, derivatives)
         img = out[:, 0]
@@ -479,8 +510,8 @@ class PSFTable:
         Parameters
         ----------
         n : int
-            Random configurations (θ isotropic, φ, x, y uniform over the usable range for
-            ``roi``, d uniform over the usable defocus).
+            Random configurations (θ, φ, x, y uniform over [0, π], [0, 2π) and the usable
+            range for ``roi``, d uniform over the usable defocus).
         seed : int
         roi : int, optional
             ROI size, default the table's ``roi_max_px``.
@@ -494,13 +525,18 @@ class PSFTable:
         """
         from tqdm import tqdm
 
-        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        if isinstance(n, bool) or not isinstance(n, Integral) or n < 1:
             raise InputError(f"n must be a positive integer, got {n!r}")
         roi = self.config.roi_max_px if roi is None else check_roi_size(roi)
-        rng = np.random.default_rng(seed)
         lim = self.max_offset_nm(roi)
+        if lim < 0:
+            raise InputError(f"roi {roi} exceeds this table's usable width "
+                             f"(U = {self.grid.usable_px:g} px)")
+        rng = np.random.default_rng(seed)
         g = self.grid
-        theta = np.arccos(rng.uniform(-1.0, 1.0, n))
+        # θ uniform (not isotropic): the poles, where an orientation grid is worst, are
+        # sampled as densely as the equator.
+        theta = rng.uniform(0.0, math.pi, n)
         phi = rng.uniform(0.0, 2 * math.pi, n)
         x, y = rng.uniform(-lim, lim, (2, n))
         d = rng.uniform(g.usable_d_min_nm, g.usable_d_max_nm, n)
@@ -538,6 +574,8 @@ class PSFTable:
         v = self.validation
         if not v:
             return "not validated"
+        if not all(k in v for k in (*TOLERANCES, "n", "roi", "seed", "passed")):
+            return "validation figures incomplete (run psflut validate)"
         lines = [f"validation against the direct model: {v['n']} random configurations, "
                  f"{v['roi']}x{v['roi']} px, seed {v['seed']}"]
         for key, tol in TOLERANCES.items():
@@ -552,7 +590,7 @@ class PSFTable:
 
     # -- files ------------------------------------------------------------------------
     def save(self, path) -> Path:
-        """Write the table (HDF5 format version 1) atomically: a ``.part`` file renamed.
+        """Write the table (HDF5 format version 1) atomically (a temporary file renamed).
 
         Returns
         -------
@@ -561,47 +599,47 @@ class PSFTable:
         import h5py
 
         path = Path(path)
-        if not path.parent.is_dir():
-            raise InputError(f"{path}: folder {path.parent} does not exist")
-        tmp = path.with_name(path.name + ".part")
-        try:
-            with h5py.File(tmp, "w") as f:
-                a = f.attrs
-                a["format"] = TABLE_FORMAT
-                a["format_version"] = TABLE_FORMAT_VERSION
-                a["layout"] = self.layout
-                a["psflut_version"] = _version()
-                a["created"] = self.meta.get("created", _now())
-                a["build_seconds"] = float(self.meta.get("build_seconds", math.nan))
-                a["recipe"] = self.recipe.to_toml_text()
-                a["recipe_sha256"] = self.recipe.sha256()
-                a["optics_sha256"] = self.optics.sha256()
-                a["axial_term"] = self.axial_term
-                a["checksum"] = self.sha256
-                nv, nu = self.coefficients.shape[2:]
-                f.create_dataset("coefficients", data=self.coefficients,
-                                 chunks=(1, 1, nv, nu))
-                f.create_group("grid").attrs.update(self.grid.attrs())
-                banks = f.create_dataset("banks", data=self.banks)
-                if self.layout == "dipole-basis":
-                    f.create_dataset("P", data=self.P)
-                else:
-                    banks.attrs["columns"] = "theta_rad,phi_rad"
-                _write_validation(f, self.validation)
-        except BaseException:
-            tmp.unlink(missing_ok=True)  # never leave a half-written table behind
-            raise
-        os.replace(tmp, path)
+        with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
+            a = f.attrs
+            a["format"] = TABLE_FORMAT
+            a["format_version"] = TABLE_FORMAT_VERSION
+            a["layout"] = self.layout
+            a["psflut_version"] = _version()
+            a["created"] = self.meta.get("created", _now())
+            a["build_seconds"] = float(self.meta.get("build_seconds", math.nan))
+            a["recipe"] = self.recipe.to_toml_text()
+            a["recipe_sha256"] = self.recipe.sha256()
+            a["optics_sha256"] = self.optics.sha256()
+            a["axial_term"] = self.axial_term
+            a["checksum"] = self.sha256
+            nv, nu = self.coefficients.shape[2:]
+            f.create_dataset("coefficients", data=self.coefficients,
+                             chunks=(1, 1, nv, nu))
+            f.create_group("grid").attrs.update(self.grid.attrs())
+            banks = f.create_dataset("banks", data=self.banks)
+            if self.layout == "dipole-basis":
+                f.create_dataset("P", data=self.P)
+            else:
+                banks.attrs["columns"] = "theta_rad,phi_rad"
+            _write_validation(f, self.validation)
         self.path = path
         return path
 
     def store_validation(self, path=None) -> None:
-        """Write :attr:`validation` into the table file (attributes only; checksum unchanged)."""
+        """Write :attr:`validation` into the table file (attributes only; checksum unchanged).
+
+        The file is copied, updated and renamed into place, never modified in place, so
+        readers always see a complete table.
+        """
+        import shutil
+
         import h5py
 
         path = Path(path or self.path)
-        with h5py.File(path, "r+") as f:
-            _write_validation(f, self.validation)
+        with atomic_path(path) as tmp:
+            shutil.copyfile(path, tmp)
+            with h5py.File(tmp, "r+") as f:
+                _write_validation(f, self.validation)
 
     @classmethod
     def open(cls, path, optics: OpticalSystem | None = None,
@@ -640,8 +678,11 @@ class PSFTable:
                 table = cls._read(f, path)
         except TableError:
             raise
-        except (KeyError, OSError, ValueError, TypeError, AttributeError) as exc:
+        except (KeyError, OSError, ValueError, TypeError, AttributeError, IndexError,
+                UnicodeDecodeError) as exc:
             raise TableError(f"{path}: corrupted psflut table ({exc})") from None
+        except MemoryError:
+            raise TableError(f"{path}: table too large for this machine's memory") from None
         if optics is not None and optics != table.optics:
             mine, theirs = table.optics.to_dict(), optics.to_dict()
             diff = ", ".join(f"{k} {mine[k]!r} (expected {theirs[k]!r})"
@@ -658,8 +699,8 @@ class PSFTable:
         fmt = a.get("format")
         if fmt != TABLE_FORMAT:
             raise TableError(f"{path}: not a psflut table (format attribute {fmt!r})")
-        version = int(a.get("format_version", -1))
-        if version != TABLE_FORMAT_VERSION:
+        version = a.get("format_version", -1)
+        if not isinstance(version, (int, np.integer)) or version != TABLE_FORMAT_VERSION:
             raise TableError(f"{path}: table format version {version}; this psflut reads "
                              f"version {TABLE_FORMAT_VERSION} (rebuild with psflut build-tables)")
         recipe = Recipe.from_toml_text(str(a["recipe"]), source=f"{path} (recipe attribute)")
@@ -685,6 +726,11 @@ class PSFTable:
         shape = (n_banks, grid.nd, grid.nu, grid.nu)
         if dset.shape != shape or dset.dtype != np.float32:
             problems.append(f"coefficients {dset.shape} {dset.dtype}, expected {shape} float32")
+        elif dset.compression is not None or dset.id.get_storage_size() != 4 * math.prod(shape):
+            # Sizes are checked against the bytes actually stored before anything is
+            # allocated: a small hostile file cannot make us allocate a huge array.
+            problems.append(f"coefficients store {dset.id.get_storage_size()} bytes, "
+                            f"expected {4 * math.prod(shape)} uncompressed")
         if problems:
             raise TableError(f"{path}: inconsistent table metadata: {'; '.join(problems)}")
         coef = dset[...]
@@ -697,9 +743,11 @@ class PSFTable:
         banks = f["banks"][...]
         if recipe.table.layout == "dipole-basis":
             P = f["P"][...]
-            if P.shape != (3, 3) or not np.all(np.isfinite(P)) or not np.allclose(P, P.T):
-                raise TableError(f"{path}: P must be a finite symmetric 3x3 matrix")
-            if tuple(b.decode() for b in banks) != BASIS_NAMES:
+            expected = DirectPSF(recipe.optics, recipe.table.axial_term).pupil_power()
+            if P.shape != (3, 3) or not np.allclose(P, expected, rtol=1e-10, atol=0):
+                raise TableError(f"{path}: the stored pupil-power matrix P does not match "
+                                 "the recipe's optics (corrupted)")
+            if banks.shape != (6,) or tuple(b.decode() for b in banks) != BASIS_NAMES:
                 raise TableError(f"{path}: banks {banks!r}, expected {BASIS_NAMES}")
         else:
             P = np.full((3, 3), np.nan)
@@ -718,8 +766,9 @@ def build_or_open(recipe, path, validate_n: int = 500, progress: bool = True,
                   echo=print) -> tuple["PSFTable", bool]:
     """Open the table at ``path`` if it was built from ``recipe``; otherwise build it.
 
-    A new table is validated with ``validate_n`` random configurations, saved atomically
-    and listed in the MANIFEST beside it.
+    A corrupted file is rebuilt; a valid table from another recipe is never overwritten
+    (:class:`InputError`). A new table is validated with ``validate_n`` random
+    configurations, saved atomically and listed in the MANIFEST beside it.
 
     Returns
     -------
@@ -735,15 +784,22 @@ def build_or_open(recipe, path, validate_n: int = 500, progress: bool = True,
         except TableError as exc:
             echo(f"rebuilding {path}: {exc}")
         else:
-            if table.recipe == rec:
-                return table, False
-            echo(f"rebuilding {path}: it was built from another recipe")
+            if table.recipe != rec:
+                raise InputError(f"{path} was built from another recipe; give another path "
+                                 "or remove it")
+            return table, False
     path.parent.mkdir(parents=True, exist_ok=True)
     table = build_table(rec, progress=progress)
     if validate_n:
         table.validate(n=validate_n, progress=progress)
     table.save(path)
-    update_manifest(table, "built-in default" if recipe is None else str(recipe))
+    if recipe is None:
+        label = "built-in default"
+    elif isinstance(recipe, (str, os.PathLike)):
+        label = str(recipe)
+    else:
+        label = f"recipe {rec.sha256()[:16]}"
+    update_manifest(table, label)
     return table, True
 
 
@@ -762,17 +818,21 @@ def update_manifest(table: PSFTable, recipe_label: str, manifest=None) -> Path:
     """
     if table.path is None:
         raise InputError("save the table before adding it to a MANIFEST")
+    import fcntl
+
     manifest = Path(manifest) if manifest else table.path.parent / "MANIFEST"
     header = "# name\tsha256\trecipe\tpsflut_version\tcreated"
-    lines = []
-    if manifest.exists():
-        lines = [ln for ln in manifest.read_text().splitlines()
-                 if ln and not ln.startswith("#") and ln.split("\t")[0] != table.path.name]
-    lines.append("\t".join([table.path.name, table.sha256, recipe_label, _version(),
-                            table.meta.get("created", _now())]))
-    tmp = manifest.with_name(manifest.name + ".part")
-    tmp.write_text("\n".join([header, *sorted(lines)]) + "\n")
-    os.replace(tmp, manifest)
+    # Concurrent builds serialise their read-modify-write on a lock file.
+    with open(manifest.with_name(manifest.name + ".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        lines = []
+        if manifest.exists():
+            lines = [ln for ln in manifest.read_text().splitlines() if ln
+                     and not ln.startswith("#") and ln.split("\t")[0] != table.path.name]
+        lines.append("\t".join([table.path.name, table.sha256, recipe_label, _version(),
+                                table.meta.get("created", _now())]))
+        with atomic_path(manifest) as tmp:
+            tmp.write_text("\n".join([header, *sorted(lines)]) + "\n")
     return manifest
 
 

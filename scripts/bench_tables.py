@@ -51,7 +51,7 @@ def table_timings(table, n):
     q = queries(table, n)
     threads = numba.get_num_threads()
     out = {}
-    for label, kw in (("value", {}), ("value+xyd", {"derivatives": True})):
+    for label, kw in (("value", {}), ("value+xyd+thetaphi", {"derivatives": True})):
         t = best_time(lambda kw=kw: table.roi(*q, roi=17, **kw))
         out[f"{label}_us_per_roi"] = 1e6 * t / n
         out[f"{label}_rois_per_s"] = n / t
@@ -59,10 +59,12 @@ def table_timings(table, n):
         t1 = best_time(lambda kw=kw: table.roi(*q, roi=17, **kw))
         numba.set_num_threads(threads)
         out[f"{label}_us_per_roi_1thread"] = 1e6 * t1 / n
-    # xyd derivatives without θ, φ: the kernel call the fitter makes (orientation fixed).
+    # x, y, d derivatives only: the kernel call the fitter makes (orientation fixed); the
+    # direct model has no such mode, so the baseline compares "value+xyd+thetaphi".
     theta, phi, x, y, d = q
     t = best_time(lambda: _xyd_only(table, theta, phi, x, y, d))
-    out["value+xyd_no_orientation_derivs_us_per_roi"] = 1e6 * t / n
+    out["value+xyd_us_per_roi"] = 1e6 * t / n
+    out["value+xyd_rois_per_s"] = n / t
     one = tuple(a[:1] for a in q)
     t = best_time(lambda: [table.roi(*one, roi=17, derivatives=True) for _ in range(200)])
     out["single_call_with_derivatives_us"] = 1e6 * t / 200
@@ -96,18 +98,17 @@ def main():
     q = [a[:20] for a in queries(table, 20)]
     base = {}
     for qq in (12, 3):
-        for label, kw in (("value", {}), ("value+xyd", {"derivatives": True})):
+        for label, kw in (("value", {}), ("value+xyd+thetaphi", {"derivatives": True})):
             t = best_time(lambda qq=qq, kw=kw: model.roi(*q, roi=17, oversampling=qq, **kw),
                           repeat=2)
             base[f"q{qq}_{label}_us_per_roi"] = 1e6 * t / 20
     report["direct_baseline"] = base
     tab = report["default_table"]
-    report["speedup_vs_direct_same_integration"] = {
-        "value": base["q12_value_us_per_roi"] / tab["value_us_per_roi"],
-        "value+xyd": base["q12_value+xyd_us_per_roi"] / tab["value+xyd_us_per_roi"]}
-    report["speedup_vs_direct_q3"] = {
-        "value": base["q3_value_us_per_roi"] / tab["value_us_per_roi"],
-        "value+xyd": base["q3_value+xyd_us_per_roi"] / tab["value+xyd_us_per_roi"]}
+    for qq in (12, 3):
+        name = "same_integration" if qq == 12 else "q3"
+        report[f"speedup_vs_direct_{name}"] = {
+            k: base[f"q{qq}_{k}_us_per_roi"] / tab[f"{k}_us_per_roi"]
+            for k in ("value", "value+xyd+thetaphi")}
 
     t0 = time.perf_counter()
     coarse = build_table(progress=False, nodes_per_px=2, subsamples_per_node=6)

@@ -31,7 +31,7 @@ def test_simulate_writes_rois_and_truth(tmp_path):
     assert np.allclose(truth["theta"], math.pi / 3) and np.allclose(truth["d_nm"], -200)
     assert np.allclose(truth["background"], 100.0)
     assert attrs["axial_term"] == "exact" and len(attrs["optics_sha256"]) == 64
-    assert not (tmp_path / "sim.h5.part").exists()
+    assert not list(tmp_path.glob(".*.part"))
 
 
 @pytest.mark.parametrize("args, message", [

@@ -101,6 +101,27 @@ def test_kernel_reproduces_cubic_polynomials():
             np.testing.assert_allclose(got, want, rtol=0, atol=CUBIC_REL * np.abs(want).max())
 
 
+def test_kernel_stencil_limits_are_exact():
+    """The last legal stencil evaluates; one node further is OUTSIDE, on every axis."""
+    s, roi, nu, nd = 2, 3, 12, 6
+    coef = np.ones((1, nd, nu, nu), np.float32)
+    offs, loc = K.node_map(s, roi)
+    pw, planes, lines = (np.empty(sh) for sh in K.scratch_shapes(offs.size, roi, 1, 1))
+    hi_uv = nu - 1 - 2 - s * (roi - 1)  # base + offs[-1] = t - 1 + s(roi-1) + 3 <= nu - 1
+    hi_d = nd - 3  # floor(td) + 2 <= nd - 1
+    for tu, tv, td, ok in ((1.0, 1.0, 1.0, True), (hi_uv + 0.999, hi_uv + 0.999, hi_d + 0.999,
+                                                    True),
+                           (0.999, 1.0, 1.0, False), (1.0, 0.999, 1.0, False),
+                           (1.0, 1.0, 0.999, False), (hi_uv + 1.0, 1.0, 1.0, False),
+                           (1.0, hi_uv + 1.0, 1.0, False), (1.0, 1.0, hi_d + 1.0, False)):
+        out = np.empty((4, roi, roi))
+        status = K.roi_eval(coef, np.array([0]), np.ones((1, 1)), tu, tv, td, offs, loc,
+                            True, pw, planes, lines, out)
+        assert (status == K.OK) == ok, (tu, tv, td)
+        if ok:  # a constant spline: value 1, derivatives 0
+            np.testing.assert_allclose(out[0], 1.0, rtol=1e-6)
+
+
 def test_kernel_flags_stencil_outside_grid():
     coef = np.ones((1, 6, 12, 12), np.float32)
     offs, loc = K.node_map(2, 3)
@@ -230,11 +251,32 @@ def test_grid_symmetries(grid_table):
                                    rtol=0, atol=1e-12 * ref.max())
 
 
+def _catmull_rom(f):
+    return 0.5 * np.array([-f ** 3 + 2 * f ** 2 - f, 3 * f ** 3 - 5 * f ** 2 + 2,
+                           -3 * f ** 3 + 4 * f ** 2 + f, f ** 3 - f ** 2])
+
+
+@pytest.mark.parametrize("theta,phi", [(0.1, 0.4), (math.pi / 2 - 0.07, 5.9), (0.3, 3.0)])
+def test_grid_weights_against_a_twin(table, grid_table, theta, phi):
+    """Catmull-Rom over raw (θ, φ) nodes, including θ < 0 and θ > π/2 (no mirroring:
+    the exact basis table takes any θ), equals the grid layout's mirrored nodes."""
+    cfg = grid_table.config
+    dt, dp = math.radians(cfg.theta_step_deg), math.radians(cfg.phi_step_deg)
+    i, j = min(int(theta // dt), round(90 / cfg.theta_step_deg) - 1), int(phi // dp)
+    wt, wp = _catmull_rom(theta / dt - i), _catmull_rom(phi / dp - j)
+    args = (12.0, -7.0, 40.0)
+    want = sum(wt[a] * wp[b] * table.roi((i - 1 + a) * dt, (j - 1 + b) * dp, *args, roi=9)
+               for a in range(4) for b in range(4))
+    got = grid_table.roi(theta, phi, *args, roi=9)
+    np.testing.assert_allclose(got, want, rtol=0, atol=TABLE_FLOAT32_REL * want.max())
+
+
 def test_grid_orientation_error_converges_as_a_cubic():
     """Halving the θ/φ steps cuts the orientation-interpolation error ~8x (Catmull-Rom).
 
-    Measured max error 0.107, 0.029, 9.5e-4, 1.2e-4 at 30, 15, 7.5, 3.75 degrees: the
-    asymptotic ratio 8 sets in below 15 degrees, so the last pair is checked.
+    Measured max error (100 configurations) 0.24, 0.061, 0.010, 1.2e-3 at 30, 15, 7.5 and
+    3.75 degrees: the asymptotic ratio 8 sets in below 15 degrees, so the last pair is
+    checked (ratio 8.9).
     """
     errs = []
     for step in (7.5, 3.75):
@@ -308,7 +350,9 @@ def test_bit_flips_anywhere_never_go_unnoticed(table, table_file, tmp_path):
             outcomes.add("error")
             continue
         assert np.array_equal(t2.coefficients, table.coefficients)
-        assert t2.recipe == table.recipe
+        assert t2.recipe == table.recipe and np.array_equal(t2.P, table.P)
+        args = (0.7, 2.2, 10.0, -15.0, 60.0)
+        assert np.array_equal(t2.roi(*args, roi=9), table.roi(*args, roi=9))
         outcomes.add("intact")
     assert "error" in outcomes
 
@@ -348,6 +392,61 @@ def test_tampered_metadata(table_file, tmp_path):
         PSFTable.open(bad)
 
 
+def test_tampered_pupil_power(table_file, tmp_path):
+    """P is not covered by the coefficient checksum: it is recomputed from the optics."""
+    for change in (lambda P: P * 1.3, lambda P: -P, lambda P: P + 1e-6 * P[0, 0]):
+        bad = _copy(table_file, tmp_path / "P.h5")
+        with h5py.File(bad, "r+") as f:
+            f["P"][...] = change(f["P"][...])
+        with pytest.raises(TableError, match="pupil-power matrix"):
+            PSFTable.open(bad)
+
+
+def test_size_is_checked_against_stored_bytes(table_file, tmp_path):
+    """A small file declaring a huge coefficient array must not be allocated."""
+    bad = _copy(table_file, tmp_path / "bomb.h5")
+    with h5py.File(bad, "r+") as f:
+        shape = f["coefficients"].shape
+        del f["coefficients"]
+        f.create_dataset("coefficients", shape=shape, dtype=np.float32,
+                         chunks=(1, 1) + shape[2:])  # declared, never written
+    with pytest.raises(TableError, match="expected .* uncompressed"):
+        PSFTable.open(bad)
+
+
+def test_format_version_must_be_an_integer(table_file, tmp_path):
+    bad = _copy(table_file, tmp_path / "v.h5")
+    with h5py.File(bad, "r+") as f:
+        f.attrs["format_version"] = 1.5
+    with pytest.raises(TableError, match="format version"):
+        PSFTable.open(bad)
+
+
+def test_store_validation_replaces_the_file_atomically(table, table_file, tmp_path):
+    path = _copy(table_file, tmp_path / "val.h5")
+    t = PSFTable.open(path)
+    t.validate(n=5, seed=9)
+    t.store_validation()
+    assert not list(tmp_path.glob(".*.part"))
+    t2 = PSFTable.open(path)
+    assert t2.validation["n"] == 5 and t2.sha256 == table.sha256
+
+
+def test_build_or_open_never_overwrites_another_recipe(table_file, tmp_path):
+    from psflut.table import build_or_open
+    path = _copy(table_file, tmp_path / "other.h5")
+    with pytest.raises(InputError, match="another recipe"):
+        build_or_open(None, path)
+    again, built = build_or_open(Recipe().replace_table(**SMALL), path)
+    assert not built and again.sha256 == PSFTable.open(table_file).sha256
+
+
+def test_oversized_recipe_is_refused_before_building():
+    with pytest.raises(InputError, match="GB limit"):
+        build_table(progress=False, layout="orientation-grid", roi_max_px=101,
+                    theta_step_deg=1.0, phi_step_deg=1.0)
+
+
 def test_optics_assertion(table_file):
     from psflut import OpticalSystem
     PSFTable.open(table_file, optics=OpticalSystem(), axial_term="exact")
@@ -380,6 +479,29 @@ def test_two_processes_read_one_table(table, table_file):
 
 
 # -- bounds policy and bad input ----------------------------------------------------------
+def test_bad_orientations_and_empty_queries(table, grid_table):
+    with pytest.raises(InputError, match="finite"):
+        grid_table.bank_weights(np.array([math.nan]), np.array([0.0]))
+    with pytest.raises(InputError, match="no emitters"):
+        table.roi([], [], roi=9)
+    with pytest.raises(InputError, match="roi 13 exceeds"):
+        table.validate(n=3, roi=13)
+
+
+def test_kernel_rejects_bank_indices_out_of_range():
+    from psflut._kernels import weights as W
+    coef = np.ones((2, 8, 12, 12), np.float32)
+    offs, loc = K.node_map(1, 3)
+    out = np.full((4, 3, 3), 7.0)
+    pw, planes, lines = (np.empty(sh) for sh in K.scratch_shapes(offs.size, 3, 1, 16))
+    banks = np.zeros(16, np.int64)
+    w = np.zeros((3, 16))
+    W.grid_bank_weights(math.nan, 0.0, 0.1, 0.2, 5, 10, banks, w)
+    assert (banks == -1).all()
+    assert K.roi_eval(coef, banks, w[:1].copy(), 4.0, 4.0, 3.0, offs, loc, True, pw, planes,
+                      lines, out) == K.OUTSIDE and not out.any()
+
+
 def test_queries_outside_the_usable_range_raise(table):
     lim = table.max_offset_nm(9)
     with pytest.raises(InputError, match="x_nm"):

@@ -76,6 +76,12 @@ def _accumulate(planes, n_planes, pw, coef, banks, bd, bv, bu, offs):
     for p in range(n_planes):
         planes[p] = 0.0
     for b in range(banks.shape[0]):
+        used = False  # in-plane dipoles have zero z weights: skip such banks entirely
+        for p in range(n_planes):
+            for z in range(4):
+                used = used or pw[p, b, z] != 0.0
+        if not used:
+            continue
         for z in range(4):
             plane = coef[banks[b], bd + z]
             for rv in range(m):
@@ -140,8 +146,8 @@ def roi_eval(coef, banks, wts, tu, tv, td, offs, loc, deriv, pw, planes, lines, 
     Returns
     -------
     int
-        ``OK``, or ``OUTSIDE`` when the stencil leaves the stored grid (``out`` is then
-        zero and must not be used).
+        ``OK``, or ``OUTSIDE`` when the stencil leaves the stored grid or a bank index is
+        out of range (``out`` is then zero and must not be used).
     """
     nd = coef.shape[1]
     nv = coef.shape[2]
@@ -162,6 +168,10 @@ def roi_eval(coef, banks, wts, tu, tv, td, offs, loc, deriv, pw, planes, lines, 
     if bu < 0 or bv < 0 or bd < 0 or bu + last >= nu or bv + last >= nv or bd + 3 >= nd:
         out[:] = 0.0
         return OUTSIDE
+    for b in range(k):
+        if banks[b] < 0 or banks[b] >= coef.shape[0]:
+            out[:] = 0.0
+            return OUTSIDE
     wu = np.empty(4)
     dwu = np.empty(4)
     wv = np.empty(4)

@@ -104,12 +104,18 @@ def grid_bank_weights(theta, phi, dtheta, dphi, n_theta, n_phi, banks, out):
     Node ``(i, j)`` is θ = i·dtheta (i < n_theta, the last at π/2), φ = j·dphi
     (j < n_phi, ``n_phi`` even); bank index ``i*n_phi + j``.
 
+    Non-finite θ or φ give bank index −1 (which :func:`roi_eval` reports as OUTSIDE).
+
     Parameters
     ----------
     banks : (16,) int64, output
     out : (3, 16) float64, output
         Row 0 the weights, rows 1 and 2 their θ and φ derivatives (per rad).
     """
+    if not (math.isfinite(theta) and math.isfinite(phi)):
+        banks[:] = -1  # no bank: roi_eval reports OUTSIDE
+        out[:] = 0.0
+        return
     t, p, sign = canonical_orientation(theta, phi)
     x = t / dtheta
     i = min(int(math.floor(x)), n_theta - 2)
