@@ -10,6 +10,8 @@ import math
 import re
 import sys
 
+from .errors import InputError
+
 __all__ = ["main"]
 
 _ANGLE = re.compile(r"^\s*([+-]?\d*\.?\d*)\s*\*?\s*pi\s*(?:/\s*(\d+\.?\d*))?\s*$")
@@ -66,7 +68,6 @@ def _cmd_build_tables(args) -> int:
     import time
     from pathlib import Path
 
-    from .errors import InputError
     from .recipe import Recipe
     from .table import TableGrid, build_table, table_nbytes, update_manifest
 
@@ -116,6 +117,47 @@ def _cmd_validate(args) -> int:
     except OSError as exc:
         print(f"note: could not store the figures in {args.table} ({exc})")
     return 0 if table.validation["passed"] else 1
+
+
+def _cmd_fit(args) -> int:
+    import time
+
+    import numpy as np
+
+    from . import __version__
+    from .fit import fit_rois
+    from .io import read_orientations, read_rois, write_fits
+    from .table import PSFTable
+
+    rois, truth, _ = read_rois(args.rois)
+    table = PSFTable.open(args.table)
+    n = rois.shape[0]
+    if args.orientation:
+        if args.theta is not None or args.phi is not None:
+            raise InputError("give either --theta/--phi or --orientation, not both")
+        theta, phi = read_orientations(args.orientation, n)
+        source = args.orientation
+    elif args.theta is not None and args.phi is not None:
+        theta, phi = np.full(n, args.theta), np.full(n, args.phi)
+        source = "constant"
+    elif args.theta is None and args.phi is None and "theta_fit" in truth:
+        theta, phi = truth["theta_fit"], truth["phi_fit"]
+        source = f"{args.rois} (theta_fit, phi_fit of the simulation)"
+    else:
+        raise InputError("give the orientation: --theta and --phi (rad) or --orientation FILE")
+    t0 = time.perf_counter()
+    res = fit_rois(table, rois, theta, phi, params=args.params, background=args.background,
+                   max_iter=args.max_iter)
+    dt = time.perf_counter() - t0
+    write_fits(args.output, res, {"psflut_version": __version__, "table": str(args.table),
+                                  "table_sha256": table.sha256, "rois": str(args.rois),
+                                  "orientation": source, "command": " ".join(sys.argv)})
+    counts = ", ".join(f"{k} {v}" for k, v in res.status_counts().items() if v)
+    ok = res.status == 0
+    med = np.median(res.crb["x"][ok]) if ok.any() else float("nan")
+    print(f"fitted {n} ROIs in {dt:.2f} s ({n / dt:,.0f} fits/s): {counts}; median CRB x "
+          f"{med:.2f} nm -> {args.output}")
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -181,13 +223,34 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--roi", type=int, help="ROI size, px (default: the table's largest)")
     v.set_defaults(func=_cmd_validate)
 
+    f = sub.add_parser("fit", help="fit ROI stacks with a PSF table",
+                       description="Maximum-likelihood fit of every ROI of a psflut ROI file "
+                       "with a table (defocus-scan start), writing estimates, CRBs, "
+                       "log-likelihoods and status codes to HDF5.")
+    f.add_argument("rois", help="ROI file (psflut simulate; photons)")
+    f.add_argument("--table", required=True, help="PSF table (psflut build-tables)")
+    f.add_argument("--theta", type=angle, help="inclination for every ROI, rad")
+    f.add_argument("--phi", type=angle, help="azimuth for every ROI, rad")
+    f.add_argument("--orientation", metavar="FILE", help="per-ROI theta, phi (rad): CSV with "
+                   "a header, or HDF5 datasets (default for simulated files: their theta_fit, "
+                   "phi_fit)")
+    f.add_argument("--params", default="xydNb",
+                   choices=("xyd", "xydNb", "xydNb+theta", "xydNb+thetaphi"),
+                   help="parameter set (default xydNb)")
+    f.add_argument("--background", type=float, help="mean background per pixel, photons "
+                   "(default: from each ROI's rim)")
+    f.add_argument("--max-iter", type=int, default=50, help="iterations at most (default 50)")
+    f.add_argument("-o", "--output", required=True, help="output HDF5 file")
+    f.set_defaults(func=_cmd_fit)
+
     d = sub.add_parser("demo", help="the main job on the built-in default optics",
                        description="Build or reuse the default PSF table and report its "
-                       "accuracy and speed; simulate the paper's system for four orientations, "
-                       "fit with the direct-model MLE, print bias and precision against the "
-                       "CRB and the speed, and save a figure of example PSFs.")
-    d.add_argument("--n", type=int, default=30, help="fits per (orientation, defocus) point "
-                   "(default 30)")
+                       "accuracy and speed; simulate the paper's system for four orientations "
+                       "and three defocus values, localize with the table fitter, print bias "
+                       "and precision against the CRB and the speed (against the direct-model "
+                       "fitter), and save a figure of example PSFs.")
+    d.add_argument("--n", type=int, default=1000, help="fits per (orientation, defocus) point "
+                   "(default 1000)")
     d.add_argument("--b", type=float, default=100.0,
                    help="background std b, mean b^2 photons/pixel (default 100)")
     d.add_argument("--out-dir", default="psflut-demo", help="folder for the figure "
@@ -207,7 +270,6 @@ def main(argv=None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
-    from .errors import InputError
     try:
         return args.func(args)
     except (InputError, OSError) as exc:

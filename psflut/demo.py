@@ -2,10 +2,11 @@
 
 Builds (or reuses) the default PSF table, ``tables/paper-na07-astig75.h5``, and reports its
 accuracy against the direct model and its evaluation speed. Then simulates the paper's
-system (NA 0.7, Z6 = 0.7 rad, N = 5·10⁵, φ = π/4) for the four inclinations at two
-defocus values, fits every ROI with the direct-model MLE (``xydNb``, robust defocus-scan
-start; the table fitter is the next step), and prints bias and precision against the
-table's CRB and the fitting speed. Writes a figure of example PSFs like the paper's Fig. 1.
+system (NA 0.7, Z6 = 0.7 rad, N = 5·10⁵, φ = π/4) with the direct model for the four
+inclinations at three defocus values, localizes every ROI with the table fitter
+(``fit_rois``, ``xydNb``, defocus-scan start), and prints bias and precision against the
+CRB, the fraction converged and the speed, next to the direct-model fitter on a few of
+the same ROIs. Writes a figure of example PSFs like the paper's Fig. 1.
 """
 
 from __future__ import annotations
@@ -14,24 +15,27 @@ import math
 import time
 from pathlib import Path
 
+import numba
 import numpy as np
 
 from .crb import crb_table
 from .direct import DirectPSF
 from .errors import InputError
-from .fit import fit_direct
+from .fit import fit_direct, fit_rois
 from .optics import OpticalSystem
 from .plots import THETAS, plot_example_psfs
 from .simulate import simulate_rois
 from .status import FitStatus
 from .table import TOLERANCES, build_or_open
 
-DEFOCUS_NM = (-300.0, 300.0)
+DEFOCUS_NM = (-500.0, 0.0, 500.0)
+#: ROIs per point that the slow direct-model fitter also fits, for the speed comparison.
+N_DIRECT = 5
 PHOTONS = 5e5
 PHI = math.pi / 4
 
 
-def run_demo(n_per_point: int = 30, b: float = 100.0, out_dir="psflut-demo", seed: int = 0,
+def run_demo(n_per_point: int = 1000, b: float = 100.0, out_dir="psflut-demo", seed: int = 0,
              table_path="tables/paper-na07-astig75.h5", echo=print) -> int:
     """Run the demo; returns the exit status (0 when every fit converged)."""
     from tqdm import tqdm
@@ -47,19 +51,25 @@ def run_demo(n_per_point: int = 30, b: float = 100.0, out_dir="psflut-demo", see
          f"{optics.pixel_size_nm:g} nm, Z6 = {optics.zernike.get(6, 0):g} rad, "
          f"N = {PHOTONS:.0e}, b = {b:g} (bg {b * b:g} photons/px), φ = π/4")
     table = _table_report(table_path, model, rng, echo)
-    echo("direct-model MLE (xydNb, defocus-scan start); CRB from the table; a table fitter "
-         "comes next\n")
+    echo(f"table fitter (fit_rois, xydNb, defocus-scan start) on {n_per_point} direct-model "
+         "ROIs per point; CRB from the table\n")
     rows = []
-    fit_time = 0.0
-    n_fits = 0
+    fit_time = direct_time = 0.0
+    n_fits = n_direct = 0
+    fit_rois(table, simulate_rois(optics, 2, 1.0, PHI, 0.0, PHOTONS, b, rng=rng,
+                                  model=model)[0], 1.0, PHI)  # JIT warm-up
     points = [(t, d) for t in THETAS for d in DEFOCUS_NM]
     for (tlabel, theta), d in tqdm(points, desc="simulate + fit", unit="point", leave=False):
         rois, truth = simulate_rois(optics, n_per_point, theta, PHI, d, PHOTONS, b,
                                     rng=rng, model=model)
         t0 = time.perf_counter()
-        res = fit_direct(model, rois, theta, PHI, params="xydNb")
+        res = fit_rois(table, rois, theta, PHI, params="xydNb")
         fit_time += time.perf_counter() - t0
         n_fits += n_per_point
+        t0 = time.perf_counter()
+        fit_direct(model, rois[:N_DIRECT], theta, PHI, params="xydNb")
+        direct_time += time.perf_counter() - t0
+        n_direct += min(N_DIRECT, n_per_point)
         crb = crb_table(table, theta, PHI, 0.0, 0.0, d, PHOTONS, b * b, params="xydNb")
         ok = res.status == FitStatus.CONVERGED
         conv = ok.mean()
@@ -82,8 +92,11 @@ def run_demo(n_per_point: int = 30, b: float = 100.0, out_dir="psflut-demo", see
     sampling = 1 / math.sqrt(2 * n_per_point)
     echo(f"precision / CRB (x, y): median {np.median(ratio):.2f}, range "
          f"{ratio.min():.2f}–{ratio.max():.2f} (sampling error ±{sampling:.0%})")
-    echo(f"speed: {n_fits / fit_time:.1f} fits/s ({1e3 * fit_time / n_fits:.0f} ms per fit, "
-         f"direct model; the paper's MATLAB code needs ~500 ms)")
+    echo(f"speed: {n_fits / fit_time:,.0f} fits/s with the table ({1e6 * fit_time / n_fits:.0f} "
+         f"µs per fit, {numba.get_num_threads()} threads); the direct-model fitter "
+         f"{n_direct / direct_time:.1f} fits/s on {n_direct} of the same ROIs: "
+         f"{(n_direct / direct_time) and (n_fits / fit_time) / (n_direct / direct_time):,.0f}x; "
+         "the paper's MATLAB code needs ~500 ms per fit")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     png = out / "example_psfs.png"

@@ -1,8 +1,11 @@
 """Maximum-likelihood fitting.
 
-:func:`fit_direct` fits ROIs with the direct model through ``scipy.optimize`` (trust
-region, exact gradient, Fisher-information Hessian). It is slow by nature and exists as
-the reference every faster fitter is compared with, and as the speed baseline.
+:func:`fit_rois` fits ROIs with a PSF table: a numba Levenberg-Marquardt kernel
+(``psflut._kernels.mle``) in parallel over ROIs, with a defocus-scan start, per-fit CRBs
+and status codes. :func:`fit_direct` fits with the direct model through
+``scipy.optimize`` (trust region, exact gradient, Fisher-information Hessian); it is
+slow by nature and exists as the reference every faster fitter is compared with, and as
+the speed baseline.
 
 Model (physics.md §5, §8): ``μ_k = N · PSF_k(x, y, d; θ, φ) + bg``. With
 ``params="xyd"`` and no ``photons`` given, N is fixed to ``sum(ROI − bg)`` and the PSF is
@@ -13,6 +16,7 @@ that number of collected photons and the PSF is normalised over the whole plane.
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 import scipy.optimize
@@ -25,7 +29,8 @@ from .errors import InputError
 from .params import PARAM_NAMES, param_indices
 from .status import FitStatus
 
-__all__ = ["FitResult", "fit_direct", "estimate_background", "SCAN_DEFOCUS_NM"]
+__all__ = ["FitResult", "fit_rois", "fit_direct", "estimate_background", "SCAN_DEFOCUS_NM",
+           "SCAN_STEP_NM"]
 
 #: Defocus values of the start scan, nm.
 SCAN_DEFOCUS_NM = np.arange(-600.0, 601.0, 50.0)
@@ -73,6 +78,12 @@ class FitResult:
 
     def __len__(self) -> int:
         return self.x_nm.size
+
+    def __getattr__(self, name):
+        # crb_x, crb_d, ...: the CRB of a fitted parameter, as in the issue's API.
+        if name.startswith("crb_") and name[4:] in self.__dict__.get("crb", {}):
+            return self.crb[name[4:]]
+        raise AttributeError(name)
 
     def status_counts(self) -> dict[str, int]:
         """Status name -> number of fits."""
@@ -304,3 +315,230 @@ def _least_squares(prob: _Problem, u0: np.ndarray) -> np.ndarray:
         return j.reshape(j.shape[0], -1).T
 
     return scipy.optimize.least_squares(resid, u0, jac=jac, method="lm", max_nfev=200).x
+
+
+#: Defocus step of the table fitter's start scan, nm (over the table's usable range).
+SCAN_STEP_NM = 200.0
+#: The scan evaluates the likelihood on the central SCAN_ROI_PX² pixels only: the
+#: astigmatic shape that encodes d sits there, and it costs a fraction of a full ROI.
+SCAN_ROI_PX = 9
+#: Smallest photon number a fit may reach before it is flagged HIT_BOUND.
+_PHOTONS_FLOOR = 1.0
+#: Camera maps: names and units (Picasso's sCMOS conventions; gain in ADU per electron).
+CAMERA_KEYS = ("offset", "gain", "variance")
+
+
+def _camera_terms(camera, rois):
+    """Photon-converted ROIs and the var/gain² term, both (n, R, R)."""
+    if camera is None:
+        return rois, np.zeros_like(rois)
+    unknown = sorted(set(camera) - set(CAMERA_KEYS))
+    if unknown:
+        raise InputError(f"camera: unknown key(s) {', '.join(unknown)}; known: "
+                         f"{', '.join(CAMERA_KEYS)}")
+    maps = {}
+    for key, default in (("offset", 0.0), ("gain", 1.0), ("variance", 0.0)):
+        arr = np.asarray(camera.get(key, default), float)
+        try:
+            arr = np.broadcast_to(arr, rois.shape)
+        except ValueError:
+            raise InputError(f"camera {key} must be a scalar, (roi, roi) or (n, roi, roi) "
+                             f"array for ROIs {rois.shape}, got shape {arr.shape}") from None
+        if not np.all(np.isfinite(arr)):
+            raise InputError(f"camera {key} must be finite")
+        maps[key] = arr
+    if np.any(maps["gain"] <= 0) or np.any(maps["variance"] < 0):
+        raise InputError("camera gain must be > 0 (ADU per electron) and variance >= 0 (ADU²)")
+    photons = (rois - maps["offset"]) / maps["gain"]
+    return photons, maps["variance"] / maps["gain"] ** 2
+
+
+def fit_rois(table, rois, theta, phi, params: str = "xydNb", background=None, photons=None,
+             camera=None, max_iter: int = 50, d_start_nm=None,
+             scan_step_nm: float = SCAN_STEP_NM) -> FitResult:
+    """Maximum-likelihood fit of ROIs with a PSF table (numba, parallel over ROIs).
+
+    Parameters
+    ----------
+    table : PSFTable
+    rois : (n, roi, roi) array_like
+        Photon counts, or camera ADU when ``camera`` is given. 3 <= roi, and the table
+        must serve the ROI size (:meth:`PSFTable.max_offset_nm` >= 0).
+    theta, phi : float or (n,) array_like
+        Orientation, rad (estimates handed to the fitter; start values when fitted). Any
+        real values: they are mapped by the PSF's symmetries; fitted orientations are
+        reported with θ in [0, π/2] and φ in [0, 2π) (μ and −μ give the same PSF).
+    params : str
+        ``"xydNb"`` (default), ``"xyd"`` (the paper: background given or from the ROI
+        rim, N = sum(ROI − bg) with the ROI-normalised model unless ``photons`` is
+        given), ``"xydNb+theta"``, ``"xydNb+thetaphi"`` (dipole-basis tables only).
+    background : float or (n,) array_like, optional
+        Mean background per pixel, photons: fixed for ``xyd``, the start value
+        otherwise. Default: the mean of the ROI's one-pixel rim.
+    photons : float or (n,) array_like, optional
+        For ``xyd``: N fixed to these collected photons (whole-plane normalisation).
+    camera : mapping, optional
+        sCMOS calibration: ``offset`` (ADU), ``gain`` (ADU per electron; photons =
+        (ADU − offset)/gain) and ``variance`` (read-noise variance, ADU²), each a scalar,
+        a (roi, roi) or an (n, roi, roi) array. Read noise enters by the usual Poisson
+        approximation: var/gain² is added to data and model; data still negative after
+        that are set to 0 for the likelihood. EMCCD excess noise is not modelled.
+    max_iter : int
+        Levenberg-Marquardt iterations at most (status MAX_ITERATIONS beyond).
+    d_start_nm : float, optional
+        Start every fit at this defocus instead of scanning.
+    scan_step_nm : float
+        Step of the defocus scan over the table's usable range, nm.
+
+    Returns
+    -------
+    FitResult
+        Also ``res.crb_x`` etc. for each fitted parameter. Status codes: CONVERGED;
+        MAX_ITERATIONS; HIT_BOUND (x, y or d at the table's usable range, N at its
+        floor); BAD_INPUT (NaN, inf or, without a camera, negative pixels; no signal
+        above the background; not fitted, parameters 0); FAILED (singular Fisher
+        matrix, no ascent possible).
+
+    Examples
+    --------
+    >>> from psflut import build_table
+    >>> from psflut.fit import fit_rois
+    >>> from psflut.simulate import simulate_rois
+    >>> t = build_table(progress=False, roi_max_px=11, defocus_min_nm=-400,
+    ...                 defocus_max_nm=400, defocus_step_nm=50)
+    >>> rois, truth = simulate_rois(t.optics, 20, 1.2, 0.8, -200.0, 5e4, 10.0, roi=11,
+    ...                             rng=1)
+    >>> res = fit_rois(t, rois, 1.2, 0.8)
+    >>> bool(abs(np.median(res.d_nm - truth.d_nm)) < 20)
+    True
+    """
+    from ._kernels import mle
+    from .params import BACKGROUND, D, PHOTONS, THETA, X, Y
+    from .params import PHI as PHI_IDX
+    from .table import PSFTable
+
+    if not isinstance(table, PSFTable):
+        raise InputError(f"table must be a PSFTable, got {type(table).__name__}")
+    idx = param_indices(params)
+    names = [PARAM_NAMES[i] for i in idx]
+    orient_free = THETA in idx
+    if orient_free and table.layout != "dipole-basis":
+        raise InputError(f"params {params!r} fit the orientation and need a dipole-basis "
+                         f"table; {table.path or 'this table'} is {table.layout}")
+    if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) or max_iter < 1:
+        raise InputError(f"max_iter must be a positive integer, got {max_iter!r}")
+    rois = np.asarray(rois, float)
+    if rois.ndim == 2:
+        rois = rois[None]
+    if rois.ndim != 3 or rois.shape[1] != rois.shape[2]:
+        raise InputError(f"rois must have shape (n, roi, roi), got {rois.shape}")
+    roi = check_roi_size(rois.shape[1], "ROI size")
+    if roi < 3:
+        raise InputError("ROI size must be at least 3 pixels")
+    lim = table.max_offset_nm(roi)
+    if lim < 0:
+        raise InputError(f"ROI size {roi} exceeds the table's usable width (its largest is "
+                         f"{2 * int(table.grid.usable_px) + 1} px with the emitter centred)")
+    n = rois.shape[0]
+    if n == 0:
+        raise InputError("rois is empty")
+    theta = _as_per_roi("theta", theta, n)
+    phi = _as_per_roi("phi", phi, n)
+    z, v = _camera_terms(camera, rois)
+    bad = ~np.all(np.isfinite(z), axis=(1, 2))
+    if camera is None:
+        bad |= np.any(z < 0, axis=(1, 2))
+    safe = np.where(bad[:, None, None], 0.0, z)
+    if background is None:
+        bg = np.maximum(estimate_background(safe), 0.0)
+    else:
+        bg = _as_per_roi("background", background, n)
+        if np.any(bg < 0):
+            raise InputError("background must be >= 0 (mean photons per pixel)")
+    signal = safe.sum(axis=(1, 2)) - bg * roi * roi
+    bad |= ~(signal > 0)
+    data = np.ascontiguousarray(np.maximum(safe + v, 0.0))
+    v = np.ascontiguousarray(np.broadcast_to(v, data.shape), dtype=float)
+
+    paper_mode = params == "xyd" and photons is None
+    p0 = np.zeros((n, 7))
+    yy, xx = np.mgrid[:roi, :roi] - (roi - 1) / 2.0
+    w = np.clip(safe - bg[:, None, None], 0, None)
+    wsum = np.maximum(w.sum(axis=(1, 2)), 1e-300)
+    pix = table.optics.pixel_size_nm
+    p0[:, X] = np.clip((w * xx).sum(axis=(1, 2)) / wsum * pix, -0.9 * lim, 0.9 * lim)
+    p0[:, Y] = np.clip((w * yy).sum(axis=(1, 2)) / wsum * pix, -0.9 * lim, 0.9 * lim)
+    g = table.grid
+    p0[:, D] = 0.0 if d_start_nm is None else float(d_start_nm)
+    if not g.usable_d_min_nm <= p0[0, D] <= g.usable_d_max_nm:
+        raise InputError(f"d_start_nm {d_start_nm} outside the table's usable range")
+    if photons is not None:
+        if params != "xyd":
+            raise InputError("photons can be fixed only with params='xyd'")
+        p0[:, PHOTONS] = _as_per_roi("photons", photons, n)
+        if np.any(p0[:, PHOTONS] <= 0):
+            raise InputError("photons must be > 0")
+    else:
+        p0[:, PHOTONS] = np.maximum(signal, _PHOTONS_FLOOR)
+    p0[:, BACKGROUND] = bg
+    p0[:, THETA] = theta
+    p0[:, PHI_IDX] = phi
+    lo = np.empty((n, 7))
+    hi = np.empty((n, 7))
+    lo[:] = (-lim, -lim, g.usable_d_min_nm, _PHOTONS_FLOOR, 0.0, -1e3, -1e3)
+    hi[:] = (lim, lim, g.usable_d_max_nm, np.inf, np.inf, 1e3, 1e3)
+    free = np.zeros(7, bool)
+    free[list(idx)] = True
+
+    coef, banks, wts = _fit_banks(table, theta, phi, orient_free)
+    if d_start_nm is None:
+        if not (scan_step_nm > 0):
+            raise InputError(f"scan_step_nm must be > 0, got {scan_step_nm}")
+        span = g.usable_d_max_nm - g.usable_d_min_nm
+        steps = max(1, int(math.ceil(span / scan_step_nm - 1e-9)))
+        scan = np.linspace(g.usable_d_min_nm, g.usable_d_max_nm, steps + 1)
+    else:
+        scan = np.empty(0)
+    geom = np.array([g.nodes_per_px, g.half_nodes, pix, g.d0_nm, g.dd_nm], float)
+    offs, loc = table.node_map(roi)
+    scan_offs, scan_loc = table.node_map(min(roi, SCAN_ROI_PX))
+    p_out = np.zeros((n, 7))
+    crb_out = np.zeros((n, 7))
+    info = np.zeros((n, 3))
+    mle.fit_batch(data, v, coef, banks, wts, table.P, orient_free, free, p0, lo, hi, geom,
+                  offs, loc, paper_mode, PHOTONS in idx, scan, scan_offs, scan_loc,
+                  int(max_iter), bad, p_out, crb_out, info)
+    p_out[bad] = 0.0
+    if orient_free:
+        for i in np.flatnonzero(~bad):
+            t, ph, _ = _canonical(p_out[i, THETA], p_out[i, PHI_IDX])
+            p_out[i, THETA], p_out[i, PHI_IDX] = t, ph
+    status = info[:, 2].astype(np.int64)
+    return FitResult(params=params, x_nm=p_out[:, X], y_nm=p_out[:, Y], d_nm=p_out[:, D],
+                     photons=p_out[:, PHOTONS], background=p_out[:, BACKGROUND],
+                     theta=p_out[:, THETA], phi=p_out[:, PHI_IDX],
+                     crb={k: crb_out[:, i] for k, i in zip(names, idx)},
+                     loglik=np.where(bad, 0.0, info[:, 0]),
+                     iterations=info[:, 1].astype(np.int64), status=status)
+
+
+def _canonical(theta, phi):
+    from ._kernels.weights import canonical_orientation
+    return canonical_orientation(float(theta), float(phi))
+
+
+def _fit_banks(table, theta, phi, orient_free):
+    """Coefficients, per-ROI banks (n, k) and weights (n, 1, k) for the fit kernel.
+
+    One orientation for all ROIs (the common case) precombines the table into a single
+    bank once, so every evaluation touches one bank instead of six or sixteen.
+    """
+    n = theta.size
+    if orient_free:
+        banks = np.broadcast_to(np.arange(6, dtype=np.int64), (n, 6))
+        return table.coefficients, np.ascontiguousarray(banks), np.ones((n, 1, 6))
+    if np.all(theta == theta[0]) and np.all(phi == phi[0]):
+        coef = table.combined(float(theta[0]), float(phi[0]))
+        return coef, np.zeros((n, 1), np.int64), np.ones((n, 1, 1))
+    banks, w = table.bank_weights(theta, phi)
+    return table.coefficients, banks, w

@@ -20,7 +20,11 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["ROIS_FORMAT", "ROIS_FORMAT_VERSION", "write_rois", "read_rois", "atomic_path"]
+__all__ = ["ROIS_FORMAT", "ROIS_FORMAT_VERSION", "FITS_FORMAT", "write_rois", "read_rois",
+           "atomic_path", "write_fits", "read_orientations"]
+
+FITS_FORMAT = "psflut-fits"
+FITS_FORMAT_VERSION = 1
 
 ROIS_FORMAT = "psflut-rois"
 ROIS_FORMAT_VERSION = 1
@@ -118,3 +122,59 @@ def read_rois(path):
         truth = {k: v[...] for k, v in f["truth"].items()} if "truth" in f else {}
         attrs = dict(f.attrs)
     return data, truth, attrs
+
+
+def write_fits(path, result, attrs: dict) -> None:
+    """Write a :class:`psflut.fit.FitResult` atomically (format ``psflut-fits`` v1).
+
+    Datasets: one (n,) array per estimate (``x_nm`` … ``phi``), ``crb_<param>`` for each
+    fitted parameter, ``loglik``, ``iterations``, ``status`` (FitStatus codes; the
+    attribute ``status_names`` maps them). Root attributes: ``format``,
+    ``format_version``, ``params`` and the given ``attrs`` (provenance).
+    """
+    from .status import FitStatus
+
+    with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
+        f.attrs["format"] = FITS_FORMAT
+        f.attrs["format_version"] = FITS_FORMAT_VERSION
+        f.attrs["params"] = result.params
+        f.attrs["status_names"] = json.dumps({s.name: int(s) for s in FitStatus})
+        for key, value in attrs.items():
+            f.attrs[key] = value
+        for name in ("x_nm", "y_nm", "d_nm", "photons", "background", "theta", "phi",
+                     "loglik", "iterations", "status"):
+            f.create_dataset(name, data=getattr(result, name))
+        for key, value in result.crb.items():
+            f.create_dataset(f"crb_{key}", data=value)
+
+
+def read_orientations(path, n: int):
+    """θ and φ per ROI (rad) from a CSV (header with ``theta`` and ``phi``) or an HDF5
+    file (datasets ``theta`` and ``phi``); ``n`` rows expected.
+
+    Returns
+    -------
+    theta, phi : (n,) ndarray
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: no such orientation file")
+    if path.suffix.lower() in (".h5", ".hdf5"):
+        try:
+            with h5py.File(path, "r") as f:
+                theta, phi = (np.asarray(f[k][...], float) for k in ("theta", "phi"))
+        except (OSError, KeyError) as exc:
+            raise InputError(f"{path}: needs datasets theta and phi ({exc})") from None
+    else:
+        try:
+            table = np.genfromtxt(path, delimiter=",", names=True, dtype=float,
+                                  max_rows=n + 1)
+            theta, phi = np.atleast_1d(table["theta"]), np.atleast_1d(table["phi"])
+        except (ValueError, TypeError) as exc:
+            raise InputError(f"{path}: needs a CSV header with theta and phi columns "
+                             f"({exc})") from None
+    if theta.shape != (n,) or phi.shape != (n,):
+        raise InputError(f"{path}: {theta.size} orientations for {n} ROIs")
+    if not (np.all(np.isfinite(theta)) and np.all(np.isfinite(phi))):
+        raise InputError(f"{path}: theta and phi must be finite numbers (radians)")
+    return theta, phi

@@ -331,6 +331,7 @@ class PSFTable:
         self.validation = dict(validation or {})
         self.path = None if path is None else Path(path)
         self._node_maps: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._combined: dict[tuple[float, float], np.ndarray] = {}
 
     # -- description ------------------------------------------------------------------
     @property
@@ -422,6 +423,26 @@ class PSFTable:
         if not orientation_derivatives:
             w = w[:, :1]
         return np.ascontiguousarray(banks), np.ascontiguousarray(w)
+
+    def combined(self, theta: float, phi: float) -> np.ndarray:
+        """The table collapsed to one bank for one orientation, (1, n_d, n_v, n_u) float32.
+
+        ``Σ_b w_b(θ, φ) · coef_b``: exact (splines are linear in their coefficients);
+        the last few orientations are kept, so repeated fits with one orientation pay
+        for this once.
+        """
+        key = (float(theta), float(phi))
+        cache = self._combined
+        if key not in cache:
+            banks, w = self.bank_weights(np.array([theta]), np.array([phi]))
+            acc = np.zeros(self.coefficients.shape[1:])
+            for b, wb in zip(banks[0], w[0, 0]):
+                if wb != 0.0:
+                    acc += wb * self.coefficients[b]
+            if len(cache) >= 4:
+                cache.pop(next(iter(cache)))
+            cache[key] = acc.astype(np.float32)[None]
+        return cache[key]
 
     def node_map(self, roi: int):
         """Node offsets and per-pixel node positions of a ROI (see ``_kernels.spline``)."""

@@ -135,3 +135,35 @@ def test_table_commands_bad_input(tmp_path, args, message):
                          text=True, timeout=300, cwd=tmp_path)
     assert out.returncode == 2
     assert message in out.stderr and len(out.stderr.strip().splitlines()) == 1
+
+
+def test_fit_command(tmp_path, default_table_file):
+    rois = tmp_path / "sim.h5"
+    assert main(["simulate", "-o", str(rois), "--n", "30", "--theta", "pi/3", "--b", "100",
+                 "--defocus-nm", "-300", "--seed", "2"]) == 0
+    out = tmp_path / "fits.h5"
+    res = run("fit", str(rois), "--table", str(default_table_file), "-o", str(out))
+    assert res.returncode == 0, res.stderr
+    assert "fits/s" in res.stdout and "CONVERGED 30" in res.stdout
+    with h5py.File(out, "r") as f:
+        assert f.attrs["format"] == "psflut-fits" and f.attrs["params"] == "xydNb"
+        assert f["x_nm"].shape == (30,) and "crb_x" in f and np.all(f["status"][...] == 0)
+        _, truth, _ = read_rois(rois)
+        assert np.median(np.abs(f["x_nm"][...] - truth["x_nm"])) < 3.0
+    orient = tmp_path / "orient.csv"
+    orient.write_text("theta,phi\n" + "1.0472,0.7854\n" * 29)
+    res = run("fit", str(rois), "--table", str(default_table_file), "-o", str(out),
+              "--orientation", str(orient))
+    assert res.returncode == 2 and "29 orientations for 30 ROIs" in res.stderr
+
+
+def test_accuracy_script_runs(tmp_path, default_table_file):
+    from pathlib import Path
+    script = Path(__file__).resolve().parents[1] / "scripts" / "accuracy_fit.py"
+    out = subprocess.run([sys.executable, str(script), "--n", "20", "--defocus-step", "500",
+                          "--cases", "b100", "--table", str(default_table_file), "--out-dir",
+                          str(tmp_path)], capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr
+    lines = (tmp_path / "accuracy_fit.csv").read_text().splitlines()
+    assert len(lines) == 1 + 4 * 3 * 2  # header + θ x d x parameter sets
+    assert (tmp_path / "accuracy_fit.png").stat().st_size > 10_000

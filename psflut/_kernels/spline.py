@@ -74,7 +74,8 @@ def _accumulate(planes, n_planes, pw, coef, banks, bd, bv, bu, offs):
     m = offs.shape[0]
     contiguous = offs[m - 1] == m - 1  # s <= 4: every node of the span is used
     for p in range(n_planes):
-        planes[p] = 0.0
+        for rv in range(m):  # only the m x m corner: scratch may be sized for a larger ROI
+            planes[p, rv, :m] = 0.0
     for b in range(banks.shape[0]):
         used = False  # in-plane dipoles have zero z weights: skip such banks entirely
         for p in range(n_planes):
@@ -172,12 +173,13 @@ def roi_eval(coef, banks, wts, tu, tv, td, offs, loc, deriv, pw, planes, lines, 
         if banks[b] < 0 or banks[b] >= coef.shape[0]:
             out[:] = 0.0
             return OUTSIDE
-    wu = np.empty(4)
-    dwu = np.empty(4)
-    wv = np.empty(4)
-    dwv = np.empty(4)
-    wd = np.empty(4)
-    dwd = np.empty(4)
+    wgt = np.empty((6, 4))
+    wu = wgt[0]
+    dwu = wgt[1]
+    wv = wgt[2]
+    dwv = wgt[3]
+    wd = wgt[4]
+    dwd = wgt[5]
     bspline_weights(tu - iu, wu, dwu)
     bspline_weights(tv - iv, wv, dwv)
     bspline_weights(td - idd, wd, dwd)
@@ -206,7 +208,10 @@ def roi_eval(coef, banks, wts, tu, tv, td, offs, loc, deriv, pw, planes, lines, 
         _contract_rows(lines[0], dwv, first, out[2])
         _contract_rows(lines[2], wv, first, out[3])
     else:
-        out[1:4] = 0.0
+        roi = first.shape[0]
+        for c in range(1, 4):
+            for i in range(roi):
+                out[c, i, :roi] = 0.0
     for c in range(1, n_comb):
         _contract_rows(lines[2 + c], wv, first, out[3 + c])
     return OK
