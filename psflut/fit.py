@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping
 
 import numpy as np
 import scipy.optimize
@@ -98,7 +99,11 @@ def estimate_background(rois: np.ndarray) -> np.ndarray:
 
 
 def _as_per_roi(name, value, n):
-    arr = np.asarray(value, float)
+    try:
+        arr = np.asarray(value, float)
+    except (TypeError, ValueError):
+        raise InputError(f"{name} must be a number or an array of numbers, got "
+                         f"{value!r}") from None
     if arr.ndim == 0:
         arr = np.full(n, float(arr))
     if arr.shape != (n,):
@@ -332,14 +337,22 @@ def _camera_terms(camera, rois):
     """Photon-converted ROIs and the var/gain² term, both (n, R, R)."""
     if camera is None:
         return rois, np.zeros_like(rois)
+    if not isinstance(camera, Mapping):
+        raise InputError(f"camera must be a mapping of {', '.join(CAMERA_KEYS)}, got "
+                         f"{type(camera).__name__}")
     unknown = sorted(set(camera) - set(CAMERA_KEYS))
     if unknown:
         raise InputError(f"camera: unknown key(s) {', '.join(unknown)}; known: "
                          f"{', '.join(CAMERA_KEYS)}")
     maps = {}
     for key, default in (("offset", 0.0), ("gain", 1.0), ("variance", 0.0)):
-        arr = np.asarray(camera.get(key, default), float)
         try:
+            arr = np.asarray(camera.get(key, default), float)
+        except (TypeError, ValueError):
+            raise InputError(f"camera {key} must be numeric") from None
+        try:
+            if arr.ndim not in (0, 2, 3):
+                raise ValueError
             arr = np.broadcast_to(arr, rois.shape)
         except ValueError:
             raise InputError(f"camera {key} must be a scalar, (roi, roi) or (n, roi, roi) "
@@ -419,6 +432,8 @@ def fit_rois(table, rois, theta, phi, params: str = "xydNb", background=None, ph
 
     if not isinstance(table, PSFTable):
         raise InputError(f"table must be a PSFTable, got {type(table).__name__}")
+    if not isinstance(params, str):
+        raise InputError(f"params must be a string such as 'xydNb', got {params!r}")
     idx = param_indices(params)
     names = [PARAM_NAMES[i] for i in idx]
     orient_free = THETA in idx
@@ -469,7 +484,10 @@ def fit_rois(table, rois, theta, phi, params: str = "xydNb", background=None, ph
     p0[:, X] = np.clip((w * xx).sum(axis=(1, 2)) / wsum * pix, -0.9 * lim, 0.9 * lim)
     p0[:, Y] = np.clip((w * yy).sum(axis=(1, 2)) / wsum * pix, -0.9 * lim, 0.9 * lim)
     g = table.grid
-    p0[:, D] = 0.0 if d_start_nm is None else float(d_start_nm)
+    try:
+        p0[:, D] = 0.0 if d_start_nm is None else float(d_start_nm)
+    except (TypeError, ValueError):
+        raise InputError(f"d_start_nm must be a number (nm), got {d_start_nm!r}") from None
     if not g.usable_d_min_nm <= p0[0, D] <= g.usable_d_max_nm:
         raise InputError(f"d_start_nm {d_start_nm} outside the table's usable range")
     if photons is not None:
@@ -492,8 +510,10 @@ def fit_rois(table, rois, theta, phi, params: str = "xydNb", background=None, ph
 
     coef, banks, wts = _fit_banks(table, theta, phi, orient_free)
     if d_start_nm is None:
-        if not (scan_step_nm > 0):
-            raise InputError(f"scan_step_nm must be > 0, got {scan_step_nm}")
+        if not (isinstance(scan_step_nm, (int, float, np.number))
+                and scan_step_nm >= g.dd_nm):
+            raise InputError(f"scan_step_nm must be a number >= the table's defocus step "
+                             f"({g.dd_nm:g} nm), got {scan_step_nm!r}")
         span = g.usable_d_max_nm - g.usable_d_min_nm
         steps = max(1, int(math.ceil(span / scan_step_nm - 1e-9)))
         scan = np.linspace(g.usable_d_min_nm, g.usable_d_max_nm, steps + 1)

@@ -76,11 +76,11 @@ class TableConfig:
     axial_term: str = "exact"
     roi_max_px: int = 17
     emitter_max_px: float = 1.5
-    nodes_per_px: int = 4
+    nodes_per_px: int = 2
     defocus_min_nm: float = -600.0
     defocus_max_nm: float = 600.0
     defocus_step_nm: float = 10.0
-    subsamples_per_node: int = 3
+    subsamples_per_node: int = 6
     margin_nodes: int = 3
     theta_step_deg: float = 5.0
     phi_step_deg: float = 10.0
@@ -162,7 +162,7 @@ class Recipe:
     >>> from psflut.recipe import Recipe
     >>> r = Recipe()
     >>> r.table.nodes_per_px, r.optics.na
-    (4, 0.7)
+    (2, 0.7)
     >>> Recipe.from_toml_text(r.to_toml_text()) == r
     True
     """

@@ -427,9 +427,10 @@ class PSFTable:
     def combined(self, theta: float, phi: float) -> np.ndarray:
         """The table collapsed to one bank for one orientation, (1, n_d, n_v, n_u) float32.
 
-        ``Σ_b w_b(θ, φ) · coef_b``: exact (splines are linear in their coefficients);
-        the last few orientations are kept, so repeated fits with one orientation pay
-        for this once.
+        ``Σ_b w_b(θ, φ) · coef_b``, combined in float64 and stored as float32 like the
+        table (splines are linear in their coefficients, so the only difference from the
+        per-bank evaluation is that rounding: ~1e-5 nm in fitted positions). The last few
+        orientations are kept, so repeated fits with one orientation pay for this once.
         """
         key = (float(theta), float(phi))
         cache = self._combined

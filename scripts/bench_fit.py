@@ -75,7 +75,7 @@ def main():
     report["scan_cost_vs_single_start"] = single / main_rate
     rate("xyd_scan", lambda: fit_rois(table, rois, THETA, PHI, params="xyd",
                                       background=B * B), args.n)
-    sub = rois[: max(args.n // 5, 64)]
+    sub = rois[::5]  # every 5th: the same mix of defocus values as the full set
     threads = numba.get_num_threads()
     numba.set_num_threads(1)
     one = rate("xydNb_scan_1thread", lambda: fit_rois(table, sub, THETA, PHI), sub.shape[0])

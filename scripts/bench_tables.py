@@ -6,8 +6,8 @@ of several repeats: the build; batched evaluation of random 17 x 17 ROIs (value 
 with the x, y, d derivatives, and with the θ, φ derivatives as well) on all cores and on
 one; one ROI per call through the public wrapper (latency). The baseline, run in the
 same process, is the direct model for the same ROIs with the same pixel integration
-(q = s·q_node = 12) and with q = 3. A 2-nodes-per-pixel table is timed too, for the
-resolution study.
+(q = s·q_node = 12) and with q = 3. A 4-nodes-per-pixel table (16x the coefficients
+touched per ROI, ~50x more accurate) is timed too, for the resolution study.
 """
 
 import argparse
@@ -111,10 +111,10 @@ def main():
             for k in ("value", "value+xyd+thetaphi")}
 
     t0 = time.perf_counter()
-    coarse = build_table(progress=False, nodes_per_px=2, subsamples_per_node=6)
-    report["build_s_s2_table"] = time.perf_counter() - t0
-    report["size_mb_s2_table"] = coarse.nbytes / 1e6
-    report["s2_table"] = table_timings(coarse, args.n)
+    fine = build_table(progress=False, nodes_per_px=4, subsamples_per_node=3)
+    report["build_s_s4_table"] = time.perf_counter() - t0
+    report["size_mb_s4_table"] = fine.nbytes / 1e6
+    report["s4_table"] = table_timings(fine, args.n)
     print(json.dumps(report, indent=2))
 
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from tolerances import BIAS_SIGMAS, SIGMA_OVER_CRB
+from tolerances import BIAS_SIGMAS, Q3_DEFOCUS_BIAS_NM, SIGMA_OVER_CRB
 
 from psflut import build_table
 from psflut._kernels import mle
@@ -36,8 +36,11 @@ def _check_mc(res, truth, crb, n, sigma_window=SIGMA_OVER_CRB):
     for key, true in (("x", truth.x_nm), ("y", truth.y_nm), ("d", truth.d_nm)):
         err = getattr(res, f"{key}_nm")[ok] - true[ok]
         sigma = err.std()
-        assert abs(err.mean()) <= max(0.1, BIAS_SIGMAS * sigma / math.sqrt(ok.sum())) or \
-            key == "d", (key, err.mean(), sigma)
+        # d: the table integrates pixels with 12 sub-samples, the simulation with 9; the
+        # q mismatch shifts d by a few tenths of a nm (tolerances.Q3_DEFOCUS_BIAS_NM).
+        floor = 0.1 if key != "d" else 2 * Q3_DEFOCUS_BIAS_NM
+        assert abs(err.mean()) <= max(floor, BIAS_SIGMAS * sigma / math.sqrt(ok.sum())), \
+            (key, err.mean(), sigma)
         assert sigma_window[0] <= sigma / crb[key] <= sigma_window[1], (key, sigma / crb[key])
 
 
@@ -118,10 +121,18 @@ def test_camera_model(table, model):
     np.testing.assert_allclose(a.x_nm, b.x_nm, atol=1e-6)
     c = fit_rois(table, adu, 1.2, PHI, camera={"offset": offset, "gain": gain, "variance": var})
     assert np.median(np.abs(c.x_nm - a.x_nm)) < 0.1
+    assert not np.array_equal(c.x_nm, a.x_nm)  # the read noise is used ...
+    assert np.all(c.crb_x > a.crb_x)  # ... and costs precision
     with pytest.raises(InputError, match="unknown key"):
         fit_rois(table, adu, 1.2, PHI, camera={"offest": 1.0})
     with pytest.raises(InputError, match="gain must be > 0"):
         fit_rois(table, adu, 1.2, PHI, camera={"gain": 0.0})
+    with pytest.raises(InputError, match="mapping"):
+        fit_rois(table, adu, 1.2, PHI, camera=["gain"])
+    with pytest.raises(InputError, match="numeric"):
+        fit_rois(table, adu, 1.2, PHI, camera={"gain": "abc"})
+    with pytest.raises(InputError, match="camera offset"):
+        fit_rois(table, adu, 1.2, PHI, camera={"offset": np.ones(17)})
 
 
 def test_bad_rois_get_status_codes(table, model):
@@ -164,6 +175,14 @@ def test_bad_arguments(table):
         fit_rois(table, rois, 1.0, 0.0, params="xy")
     with pytest.raises(InputError, match="max_iter"):
         fit_rois(table, rois, 1.0, 0.0, max_iter=0)
+    with pytest.raises(InputError, match="params must be a string"):
+        fit_rois(table, rois, 1.0, 0.0, params=["xyd"])
+    with pytest.raises(InputError, match="d_start_nm"):
+        fit_rois(table, rois, 1.0, 0.0, d_start_nm="x")
+    with pytest.raises(InputError, match="scan_step_nm"):
+        fit_rois(table, rois, 1.0, 0.0, scan_step_nm=1e-3)
+    with pytest.raises(InputError, match="background"):
+        fit_rois(table, rois, 1.0, 0.0, background="a")
 
 
 def test_small_rois(table, model):
@@ -174,6 +193,47 @@ def test_small_rois(table, model):
         ok = res.status == 0
         assert ok.mean() > 0.9, (roi, res.status_counts())
         assert np.median(np.abs(res.x_nm[ok] - truth.x_nm[ok])) < 5.0
+
+
+def test_noise_free_fits_recover_the_truth_and_the_crb(table):
+    """On the model itself the fit must land on the truth, and its CRB equal crb_table's."""
+    truth = dict(theta=0.9, phi=0.6, x_nm=23.0, y_nm=-31.0, d_nm=-170.0)
+    img = table.roi(**truth)
+    for params, kw in (("xydNb", {}), ("xydNb+thetaphi", {}), ("xyd", {"photons": 5e5})):
+        res = fit_rois(table, (5e5 * img + 100.0)[None], 0.85 if "theta" in params else 0.9,
+                       0.65 if "phi" in params else 0.6, params=params,
+                       **({"background": 100.0} if params == "xyd" else {}), **kw)
+        assert res.status[0] == FitStatus.CONVERGED, params
+        assert abs(res.x_nm[0] - 23.0) < 1e-3 and abs(res.d_nm[0] + 170.0) < 1e-2, params
+        crb = crb_table(table, 0.9, 0.6, 23.0, -31.0, -170.0, 5e5, 100.0,
+                        params=params if params != "xyd" else "xyd")
+        for k in res.crb:
+            assert res.crb[k][0] == pytest.approx(crb[k], rel=1e-3), (params, k)
+
+
+def test_orientation_fit_from_theta_zero(table, model):
+    """θ = 0 carries no φ information (dPSF/dφ = 0): the fit must still go on."""
+    rois, _ = simulate_rois(table.optics, 16, 0.6, 0.9, 100.0, 5e5, 10.0, rng=12, model=model)
+    res = fit_rois(table, rois, 0.0, 0.0, params="xydNb+thetaphi")
+    assert np.mean(res.status == FitStatus.CONVERGED) > 0.9, res.status_counts()
+    assert abs(np.median(res.theta[res.status == 0]) - 0.6) < 0.02
+
+
+def test_results_do_not_depend_on_batch_order(table, model):
+    """Per-thread scratch is reused across ROIs: a mixed batch in any order, or one ROI at
+    a time, must give the same fits."""
+    rois, _ = simulate_rois(table.optics, 12, 0.8, PHI, -250.0, 5e5, 30.0, rng=13,
+                            model=model)
+    rois[2, 4, 4] = np.nan
+    rois[5] = np.roll(rois[5], 6, axis=0)
+    theta = np.linspace(0.2, 1.5, 12)
+    ref = fit_rois(table, rois, theta, PHI, params="xydNb+thetaphi")
+    order = np.random.default_rng(0).permutation(12)
+    perm = fit_rois(table, rois[order], theta[order], PHI, params="xydNb+thetaphi")
+    for name in ("x_nm", "d_nm", "theta", "status", "iterations"):
+        assert np.array_equal(getattr(perm, name), getattr(ref, name)[order]), name
+    single = fit_rois(table, rois[7:8], theta[7:8], PHI, params="xydNb+thetaphi")
+    assert single.x_nm[0] == ref.x_nm[7] and single.status[0] == ref.status[7]
 
 
 def test_parallel_equals_serial(table, model):
@@ -204,3 +264,5 @@ def test_fuzz_never_crashes(table, data, theta, phi, params):
     assert res.status[0] in {s.value for s in FitStatus}
     for name in ("x_nm", "y_nm", "d_nm", "photons", "background", "loglik", "theta", "phi"):
         assert np.isfinite(getattr(res, name)[0]), name
+    for value in res.crb.values():
+        assert np.isfinite(value[0]) and value[0] >= 0

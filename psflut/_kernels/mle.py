@@ -29,8 +29,8 @@ G_S, G_HALF, G_PIXEL, G_D0, G_DD = range(5)
 #: Convergence: every free parameter's last step below these (nm, nm, nm, relative N,
 #: relative bg, rad, rad); far below any CRB, so stopping never costs precision.
 STEP_TOL = np.array([1e-4, 1e-4, 1e-3, 1e-7, 1e-7, 1e-6, 1e-6])
-#: ... or the log-likelihood gain of an accepted step below this: ΔlnL = ½ δᵀIδ, so the
-#: remaining distance to the optimum is below ~0.002 CRB.
+#: ... or the Newton decrement ½ gᵀF⁻¹g (the log-likelihood a full Newton step would
+#: still gain) below this: the remaining distance to the optimum is then below 0.002 CRB.
 LOGLIK_TOL = 2e-6
 
 
@@ -141,6 +141,16 @@ def _grad_fisher(z, mu, psf, dpsf, p, idx, g, fisher, jac, w, r):
 
 
 @njit(**JIT)
+def _damped(fisher, held, lam, a):
+    """Marquardt matrix: F with held parameters decoupled, diagonal F·(1 + λ)."""
+    k = fisher.shape[0]
+    for r in range(k):
+        for c in range(k):
+            a[r, c] = 0.0 if (held[r] or held[c]) else fisher[r, c]
+        a[r, r] = 1.0 if held[r] else fisher[r, r] * (1.0 + lam)
+
+
+@njit(**JIT)
 def _cholesky_solve(a, rhs, out, work):
     """Solve a x = rhs for symmetric positive definite a (k, k); False if not SPD."""
     k = a.shape[0]
@@ -183,6 +193,109 @@ def _crb(fisher, out, work, e, col):
         out[a] = math.sqrt(col[a])
     return True
 
+
+
+@njit(**JIT)
+def _lm(p, trial, lcur, idx, max_iter, z, v, coef, banks, wts, P, orient_free, lo, hi, geom,
+        offs, loc, roi_norm, pw, planes, lines, kout, psf, dpsf, wbuf, mu, g, fisher, a,
+        work, step, rhs, held, jac2, wpx, rpx, info):
+    """Levenberg-Marquardt over the parameters ``idx``, updating ``p`` in place.
+
+    On entry psf, dpsf and mu hold the model at p and ``lcur`` its log-likelihood
+    (without ln z!). Writes the log-likelihood, iterations and status into ``info`` (3,)
+    and returns whether the buffers still hold the model at p.
+
+    λ follows the gain ratio of each accepted step (Marquardt-Nielsen); convergence is a
+    Newton decrement ½ gᵀF⁻¹g below LOGLIK_TOL or every step below STEP_TOL.
+    """
+    k = idx.shape[0]
+    lam = 1e-3
+    status = MAX_ITERATIONS
+    it = 0
+    lnew = lcur
+    at_p = True  # psf, dpsf and mu hold the model at p
+    while True:
+        _grad_fisher(z, mu, psf, dpsf, p, idx, g, fisher, jac2, wpx, rpx)
+        # Active set: a parameter on its bound whose gradient points outwards stays put
+        # (otherwise the projected step stalls, e.g. bg = 0 when there is no background).
+        # A direction without information (φ at θ = 0, where dPSF/dφ = 0) is held too;
+        # the Fisher diagonals carry their own units, so "without" is relative to the
+        # parameter's own scale: |g| and F both vanish there.
+        for r in range(k):
+            q = idx[r]
+            out_lo = p[q] <= lo[q] and g[r] < 0.0
+            out_hi = p[q] >= hi[q] and g[r] > 0.0
+            held[r] = out_lo or out_hi or not (fisher[r, r] > 1e-300)
+            rhs[r] = 0.0 if held[r] else g[r]
+        # Converged when the full Newton step would gain less than LOGLIK_TOL:
+        # ½ gᵀF⁻¹g is the log-likelihood still to be had (the Newton decrement).
+        _damped(fisher, held, 0.0, a)
+        if _cholesky_solve(a, rhs, step, work):
+            dec = 0.0
+            for r in range(k):
+                dec += rhs[r] * step[r]
+            if 0.5 * dec < LOGLIK_TOL:
+                status = CONVERGED
+                break
+        if it >= max_iter:
+            break
+        it += 1
+        accepted = False
+        small = False
+        for _attempt in range(12):
+            _damped(fisher, held, lam, a)
+            if not _cholesky_solve(a, rhs, step, work):
+                lam *= 10.0
+                continue
+            small = True
+            for r in range(k):
+                q = idx[r]
+                t = min(hi[q], max(lo[q], p[q] + step[r]))
+                step[r] = t - p[q]
+                trial[q] = t
+                tol = STEP_TOL[q]
+                if q == PHOTONS or q == BACKGROUND:
+                    tol *= max(abs(p[q]), 1.0)
+                if abs(step[r]) > tol:
+                    small = False
+            if small:
+                break
+            # Gain a quadratic model predicts for this (projected) step.
+            pred = 0.0
+            for r in range(k):
+                pred += step[r] * g[r]
+                for c in range(k):
+                    pred -= 0.5 * step[r] * fisher[r, c] * step[c]
+            at_p = False
+            if _evaluate(trial, coef, banks, wts, P, orient_free, geom, offs, loc, True,
+                         roi_norm, pw, planes, lines, kout, psf, dpsf, wbuf) == OK:
+                _expected(trial, psf, v, mu)
+                lnew = _loglik(z, mu)
+                if lnew >= lcur - 1e-12 * abs(lcur):
+                    accepted = True
+                    # Marquardt-Nielsen: damp more when the quadratic model overshot
+                    # (that is what stops zig-zagging across a curved ridge).
+                    rho = (lnew - lcur) / pred if pred > 0.0 else 1.0
+                    if rho > 0.75:
+                        lam = max(lam / 3.0, 1e-9)
+                    elif rho < 0.25:
+                        lam *= 2.0
+                    break
+            lam *= 10.0
+        if small:
+            status = CONVERGED
+            break
+        if not accepted:
+            status = FAILED
+            break
+        for r in range(k):
+            p[idx[r]] = trial[idx[r]]
+        at_p = True
+        lcur = lnew
+    info[0] = lcur
+    info[1] = it
+    info[2] = status
+    return at_p
 
 
 @njit(**JIT)
@@ -239,10 +352,6 @@ def fit_one(z, v, coef, banks, wts, P, orient_free, free, p0, lo, hi, geom, offs
     p = p0.copy()
     trial = p0.copy()
     roi = z.shape[0]
-    signal = 0.0
-    for i in range(roi):
-        for j in range(roi):
-            signal += z[i, j] - v[i, j] - p[BACKGROUND]
 
     # Defocus scan on the central sub-ROI (scan_loc's size): the best likelihood over
     # scan_d, refined by a parabola. N follows the sub-ROI's background-corrected sum.
@@ -302,70 +411,32 @@ def fit_one(z, v, coef, banks, wts, P, orient_free, free, p0, lo, hi, geom, offs
         info[2] = FAILED
         p_out[:] = p
         return
-    lam = 1e-3
-    status = MAX_ITERATIONS
-    it = 0
-    lnew = lcur
-    small = False
-    at_p = True  # psf, dpsf and mu hold the model at p
-    while it < max_iter:
-        it += 1
-        _grad_fisher(z, mu, psf, dpsf, p, idx, g, fisher, jac2, wpx, rpx)
-        # Active set: a parameter on its bound whose gradient points outwards stays put
-        # (otherwise the projected step stalls, e.g. bg = 0 when there is no background).
+    info2 = np.empty(3)
+    done = 0
+    if orient_free:
+        # Position, defocus, N and bg first, with the orientation held at its start:
+        # from a rough start, a joint step in θ, φ can be wild (the PSF's orientation and
+        # position derivatives are strongly correlated off the optimum).
+        kpos = 0
         for r in range(k):
-            q = idx[r]
-            out_lo = p[q] <= lo[q] and g[r] < 0.0
-            out_hi = p[q] >= hi[q] and g[r] > 0.0
-            rhs[r] = 0.0 if (out_lo or out_hi) else g[r]
-            held[r] = out_lo or out_hi
-        accepted = False
-        for _attempt in range(12):
-            for r in range(k):
-                for c in range(k):
-                    a[r, c] = 0.0 if (held[r] or held[c]) else fisher[r, c]
-                a[r, r] = 1.0 if held[r] else fisher[r, r] * (1.0 + lam)
-            if not _cholesky_solve(a, rhs, step, work):
-                lam *= 10.0
-                continue
-            small = True
-            for r in range(k):
-                q = idx[r]
-                t = min(hi[q], max(lo[q], p[q] + step[r]))
-                step[r] = t - p[q]
-                trial[q] = t
-                tol = STEP_TOL[q]
-                if q == PHOTONS or q == BACKGROUND:
-                    tol *= max(abs(p[q]), 1.0)
-                if abs(step[r]) > tol:
-                    small = False
-            if small:
-                accepted = True
-                break
-            at_p = False
-            if _evaluate(trial, coef, banks, wts, P, orient_free, geom, offs, loc, True,
-                         roi_norm, pw, planes, lines, kout, psf, dpsf, wbuf) == OK:
-                _expected(trial, psf, v, mu)
-                lnew = _loglik(z, mu)
-                if lnew >= lcur - 1e-12 * abs(lcur):
-                    accepted = True
-                    break
-            lam *= 10.0
-        if not accepted:
-            status = FAILED
-            break
-        if small:
-            status = CONVERGED
-            break
-        for r in range(k):
-            p[idx[r]] = trial[idx[r]]
-        at_p = True
-        change = lnew - lcur
-        lcur = lnew
-        lam = max(lam * 0.1, 1e-9)
-        if 0.0 <= change < LOGLIK_TOL:
-            status = CONVERGED
-            break
+            if idx[r] < THETA:
+                kpos += 1
+        at_p = _lm(p, trial, lcur, idx[:kpos], max_iter, z, v, coef, banks, wts, P,
+                   orient_free, lo, hi, geom, offs, loc, roi_norm, pw, planes, lines, kout,
+                   psf, dpsf, wbuf, mu, g[:kpos], fisher[:kpos, :kpos], a[:kpos, :kpos],
+                   work[:kpos, :kpos], step[:kpos], rhs[:kpos], held[:kpos], jac2, wpx, rpx,
+                   info2)
+        done = int(info2[1])
+        if not at_p:
+            _evaluate(p, coef, banks, wts, P, orient_free, geom, offs, loc, True, roi_norm,
+                      pw, planes, lines, kout, psf, dpsf, wbuf)
+            _expected(p, psf, v, mu)
+        lcur = _loglik(z, mu)
+    at_p = _lm(p, trial, lcur, idx, max(max_iter - done, 1), z, v, coef, banks, wts, P,
+               orient_free, lo, hi, geom, offs, loc, roi_norm, pw, planes, lines, kout, psf,
+               dpsf, wbuf, mu, g, fisher, a, work, step, rhs, held, jac2, wpx, rpx, info2)
+    status = int(info2[2])
+    it = done + int(info2[1])
     # Model, Fisher and CRB at the final estimate (re-evaluated only if the buffers hold
     # a rejected trial).
     if not at_p:
@@ -378,18 +449,19 @@ def fit_one(z, v, coef, banks, wts, P, orient_free, free, p0, lo, hi, geom, offs
     if _crb(fisher, sd, work, e, col):
         for r in range(k):
             crb_out[idx[r]] = sd[r]
-    elif status == CONVERGED:
+    else:  # no CRB at the estimate: the fit is not usable, whatever the loop said
         status = FAILED
     ll = 0.0
     for i in range(roi):
         for j in range(roi):
             ll += z[i, j] * math.log(mu[i, j]) - mu[i, j] - math.lgamma(z[i, j] + 1.0)
-    for q in (X, Y, D):
-        if free[q] and (p[q] <= lo[q] + 1e-9 * (1.0 + abs(lo[q]))
-                        or p[q] >= hi[q] - 1e-9 * (1.0 + abs(hi[q]))):
+    if status != FAILED:
+        for q in (X, Y, D):
+            if free[q] and (p[q] <= lo[q] + 1e-9 * (1.0 + abs(lo[q]))
+                            or p[q] >= hi[q] - 1e-9 * (1.0 + abs(hi[q]))):
+                status = HIT_BOUND
+        if free[PHOTONS] and p[PHOTONS] <= lo[PHOTONS] * (1.0 + 1e-9):
             status = HIT_BOUND
-    if free[PHOTONS] and p[PHOTONS] <= lo[PHOTONS] * (1.0 + 1e-9):
-        status = HIT_BOUND
     p_out[:] = p
     info[0] = ll
     info[1] = it
