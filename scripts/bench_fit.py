@@ -103,6 +103,12 @@ def main():
     scan_pts = 7
     flops = (report["xydNb_scan_mean_iterations"] + 2) * per_eval + scan_pts * 2 * 4 * ms * ms
     report["nominal_gflops_per_s"] = flops * main_rate / 1e9
+    try:  # a speed reference only, never a dependency
+        import picasso  # noqa: F401
+        report["picasso"] = ("importable, but its spline-MLE timing is not wired up yet; "
+                             "see the issue notes")
+    except ImportError:
+        report["picasso"] = "not importable here; no Picasso reference timing"
     mhz = _cpu_mhz()
     if mhz:
         # AVX2: 2 FMA units x 4 doubles x 2 flops per cycle per core.
