@@ -24,23 +24,14 @@ for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 import json  # noqa: E402
 import math  # noqa: E402
 import platform  # noqa: E402
-import time  # noqa: E402
 
 import numpy as np  # noqa: E402
+
+from _bench import best_time  # noqa: E402
 
 from psflut import DirectPSF, OpticalSystem, __version__  # noqa: E402
 from psflut.direct import subsample_offsets  # noqa: E402
 from psflut.simulate import simulate_rois  # noqa: E402
-
-
-def best_time(fn, repeat):
-    fn()  # warm-up (caches, BLAS start-up)
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
 
 
 def naive_roi(model, theta, phi, x, y, d, roi, q):

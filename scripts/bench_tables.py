@@ -20,6 +20,8 @@ import time
 import numba
 import numpy as np
 
+from _bench import best_time as _best_time
+
 from psflut import DirectPSF, __version__, build_table
 
 ap = argparse.ArgumentParser(description=__doc__,
@@ -30,13 +32,7 @@ args = ap.parse_args()
 
 
 def best_time(fn, repeat=args.repeat):
-    fn()  # warm-up: JIT compilation, caches
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
+    return _best_time(fn, repeat)
 
 
 def queries(table, n, seed=0, roi=17):

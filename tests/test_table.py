@@ -357,11 +357,13 @@ def test_bit_flips_anywhere_never_go_unnoticed(table, table_file, tmp_path):
     assert "error" in outcomes
 
 
-def test_wrong_format_version(table_file, tmp_path):
-    bad = _copy(table_file, tmp_path / "v2.h5")
+@pytest.mark.parametrize("version,match", [(2, "format version 2"), (1.5, "format version")])
+def test_wrong_format_version(table_file, tmp_path, version, match):
+    """Another version, or a non-integer one (1.5 must not pass as 1)."""
+    bad = _copy(table_file, tmp_path / "v.h5")
     with h5py.File(bad, "r+") as f:
-        f.attrs["format_version"] = 2
-    with pytest.raises(TableError, match="format version 2"):
+        f.attrs["format_version"] = version
+    with pytest.raises(TableError, match=match):
         PSFTable.open(bad)
 
 
@@ -411,14 +413,6 @@ def test_size_is_checked_against_stored_bytes(table_file, tmp_path):
         f.create_dataset("coefficients", shape=shape, dtype=np.float32,
                          chunks=(1, 1) + shape[2:])  # declared, never written
     with pytest.raises(TableError, match="expected .* uncompressed"):
-        PSFTable.open(bad)
-
-
-def test_format_version_must_be_an_integer(table_file, tmp_path):
-    bad = _copy(table_file, tmp_path / "v.h5")
-    with h5py.File(bad, "r+") as f:
-        f.attrs["format_version"] = 1.5
-    with pytest.raises(TableError, match="format version"):
         PSFTable.open(bad)
 
 
