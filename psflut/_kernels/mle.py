@@ -36,7 +36,7 @@ LOGLIK_TOL = 2e-6
 
 @njit(**JIT)
 def _evaluate(p, coef, banks, wts, P, orient_free, geom, offs, loc, deriv, roi_norm, pw,
-              planes, lines, kout, psf, dpsf, wbuf):
+              planes, lines, kout, psf, dpsf, wbuf, wgt):
     """PSF (R, R) and, if ``deriv``, its parameter derivatives dpsf (7, R, R)."""
     roi = loc.shape[0]
     c = 0.5 * (roi - 1)
@@ -49,7 +49,7 @@ def _evaluate(p, coef, banks, wts, P, orient_free, geom, offs, loc, deriv, roi_n
         w = wbuf if deriv else wbuf[:1]
     else:
         w = wts
-    st = roi_eval(coef, banks, w, tu, tv, td, offs, loc, deriv, pw, planes, lines, kout)
+    st = roi_eval(coef, banks, w, tu, tv, td, offs, loc, deriv, pw, planes, lines, kout, wgt)
     if st != OK:
         return st
     for i in range(roi):  # kout may be larger than this ROI (the scan's sub-ROI)
@@ -197,8 +197,8 @@ def _crb(fisher, out, work, e, col):
 
 @njit(**JIT)
 def _lm(p, trial, lcur, idx, max_iter, z, v, coef, banks, wts, P, orient_free, lo, hi, geom,
-        offs, loc, roi_norm, pw, planes, lines, kout, psf, dpsf, wbuf, mu, g, fisher, a,
-        work, step, rhs, held, jac2, wpx, rpx, info):
+        offs, loc, roi_norm, pw, planes, lines, kout, psf, dpsf, wbuf, wgt, mu, g, fisher,
+        a, work, step, rhs, held, jac2, wpx, rpx, info):
     """Levenberg-Marquardt over the parameters ``idx``, updating ``p`` in place.
 
     On entry psf, dpsf and mu hold the model at p and ``lcur`` its log-likelihood
@@ -268,7 +268,7 @@ def _lm(p, trial, lcur, idx, max_iter, z, v, coef, banks, wts, P, orient_free, l
                     pred -= 0.5 * step[r] * fisher[r, c] * step[c]
             at_p = False
             if _evaluate(trial, coef, banks, wts, P, orient_free, geom, offs, loc, True,
-                         roi_norm, pw, planes, lines, kout, psf, dpsf, wbuf) == OK:
+                         roi_norm, pw, planes, lines, kout, psf, dpsf, wbuf, wgt) == OK:
                 _expected(trial, psf, v, mu)
                 lnew = _loglik(z, mu)
                 if lnew >= lcur - 1e-12 * abs(lcur):
@@ -299,9 +299,16 @@ def _lm(p, trial, lcur, idx, max_iter, z, v, coef, banks, wts, P, orient_free, l
 
 
 @njit(**JIT)
+def work_size(roi, n_scan):
+    """Length of the float64 scratch ``fw`` of :func:`fit_one`."""
+    k, npx = N_PARAMS, roi * roi
+    return 3 * k * k + 6 * k + (k + 2) * npx + 2 * n_scan + 3 + 2 * k + 24
+
+
+@njit(**JIT)
 def fit_one(z, v, coef, banks, wts, P, orient_free, free, p0, lo, hi, geom, offs, loc,
             roi_norm, fit_n_in_scan, scan_d, scan_offs, scan_loc, max_iter, pw, planes, lines,
-            kout, psf, dpsf, wbuf, mu, p_out, crb_out, info):
+            kout, psf, dpsf, wbuf, mu, fw, iw, hw, p_out, crb_out, info):
     """Fit one ROI; results in ``p_out`` (7,), ``crb_out`` (7,) and ``info`` (3,).
 
     Parameters
@@ -327,35 +334,63 @@ def fit_one(z, v, coef, banks, wts, P, orient_free, free, p0, lo, hi, geom, offs
     scan_d : (m,) float64, defocus values of the start scan (nm); empty: no scan
     scan_offs, scan_loc : node map of the (smaller, centred) ROI the scan evaluates
     max_iter : int
+    fw, iw, hw : float64 (:func:`work_size`), int64 (7,) and bool (7,) scratch; nothing
+        is allocated per fit (the allocator's shared counters would serialise threads)
     info : (3,) float64 output: log-likelihood (with ln z!), iterations, status
     """
-    idx_all = np.empty(N_PARAMS, np.int64)
+    idx_all = iw
     k = 0
     for q in range(N_PARAMS):
         if free[q]:
             idx_all[k] = q
             k += 1
     idx = idx_all[:k]
-    g = np.empty(k)
-    fisher = np.empty((k, k))
     npx = z.size
-    jac2 = np.empty((k, npx))
-    wpx = np.empty(npx)
-    rpx = np.empty(npx)
-    a = np.empty((k, k))
-    work = np.empty((k, k))
-    step = np.empty(k)
-    rhs = np.empty(k)
-    held = np.zeros(k, np.bool_)
-    e = np.empty(k)
-    col = np.empty(k)
-    p = p0.copy()
-    trial = p0.copy()
+    ns = scan_d.shape[0]
+    o = 0
+    g = fw[o:o + k]
+    o += k
+    fisher = fw[o:o + k * k].reshape((k, k))
+    o += k * k
+    a = fw[o:o + k * k].reshape((k, k))
+    o += k * k
+    work = fw[o:o + k * k].reshape((k, k))
+    o += k * k
+    step = fw[o:o + k]
+    o += k
+    rhs = fw[o:o + k]
+    o += k
+    e = fw[o:o + k]
+    o += k
+    col = fw[o:o + k]
+    o += k
+    sd = fw[o:o + k]
+    o += k
+    jac2 = fw[o:o + k * npx].reshape((k, npx))
+    o += k * npx
+    wpx = fw[o:o + npx]
+    o += npx
+    rpx = fw[o:o + npx]
+    o += npx
+    lscan = fw[o:o + ns]
+    o += ns
+    nscan = fw[o:o + ns]
+    o += ns
+    info2 = fw[o:o + 3]
+    o += 3
+    p = fw[o:o + N_PARAMS]
+    o += N_PARAMS
+    trial = fw[o:o + N_PARAMS]
+    o += N_PARAMS
+    wgt = fw[o:o + 24].reshape((6, 4))
+    held = hw[:k]
+    held[:] = False
+    p[:] = p0
+    trial[:] = p0
     roi = z.shape[0]
 
     # Defocus scan on the central sub-ROI (scan_loc's size): the best likelihood over
     # scan_d, refined by a parabola. N follows the sub-ROI's background-corrected sum.
-    ns = scan_d.shape[0]
     if ns > 0:
         rs = scan_loc.shape[0]
         c0 = (roi - rs) // 2
@@ -369,12 +404,12 @@ def fit_one(z, v, coef, banks, wts, P, orient_free, free, p0, lo, hi, geom, offs
                 sub += zs[i, j] - vs[i, j] - p[BACKGROUND]
         best = -1
         lbest = -math.inf
-        lscan = np.full(ns, -math.inf)
-        nscan = np.empty(ns)
+        lscan[:] = -math.inf
         for si in range(ns):
             trial[D] = scan_d[si]
             if _evaluate(trial, coef, banks, wts, P, orient_free, geom, scan_offs, scan_loc,
-                         False, roi_norm, pw, planes, lines, kout, psf_s, dpsf, wbuf) != OK:
+                         False, roi_norm, pw, planes, lines, kout, psf_s, dpsf, wbuf,
+                         wgt) != OK:
                 continue
             if roi_norm:
                 trial[PHOTONS] = max(sub, 1.0)
@@ -401,7 +436,7 @@ def fit_one(z, v, coef, banks, wts, P, orient_free, free, p0, lo, hi, geom, offs
         trial[:] = p  # the scan changed N and d of the trial vector
 
     if _evaluate(p, coef, banks, wts, P, orient_free, geom, offs, loc, True, roi_norm, pw,
-                 planes, lines, kout, psf, dpsf, wbuf) != OK:
+                 planes, lines, kout, psf, dpsf, wbuf, wgt) != OK:
         info[2] = HIT_BOUND
         p_out[:] = p
         return
@@ -411,7 +446,6 @@ def fit_one(z, v, coef, banks, wts, P, orient_free, free, p0, lo, hi, geom, offs
         info[2] = FAILED
         p_out[:] = p
         return
-    info2 = np.empty(3)
     done = 0
     if orient_free:
         # Position, defocus, N and bg first, with the orientation held at its start:
@@ -423,29 +457,29 @@ def fit_one(z, v, coef, banks, wts, P, orient_free, free, p0, lo, hi, geom, offs
                 kpos += 1
         at_p = _lm(p, trial, lcur, idx[:kpos], max_iter, z, v, coef, banks, wts, P,
                    orient_free, lo, hi, geom, offs, loc, roi_norm, pw, planes, lines, kout,
-                   psf, dpsf, wbuf, mu, g[:kpos], fisher[:kpos, :kpos], a[:kpos, :kpos],
+                   psf, dpsf, wbuf, wgt, mu, g[:kpos], fisher[:kpos, :kpos], a[:kpos, :kpos],
                    work[:kpos, :kpos], step[:kpos], rhs[:kpos], held[:kpos], jac2, wpx, rpx,
                    info2)
         done = int(info2[1])
         if not at_p:
             _evaluate(p, coef, banks, wts, P, orient_free, geom, offs, loc, True, roi_norm,
-                      pw, planes, lines, kout, psf, dpsf, wbuf)
+                      pw, planes, lines, kout, psf, dpsf, wbuf, wgt)
             _expected(p, psf, v, mu)
         lcur = _loglik(z, mu)
     at_p = _lm(p, trial, lcur, idx, max(max_iter - done, 1), z, v, coef, banks, wts, P,
                orient_free, lo, hi, geom, offs, loc, roi_norm, pw, planes, lines, kout, psf,
-               dpsf, wbuf, mu, g, fisher, a, work, step, rhs, held, jac2, wpx, rpx, info2)
+               dpsf, wbuf, wgt, mu, g, fisher, a, work, step, rhs, held, jac2, wpx, rpx,
+               info2)
     status = int(info2[2])
     it = done + int(info2[1])
     # Model, Fisher and CRB at the final estimate (re-evaluated only if the buffers hold
     # a rejected trial).
     if not at_p:
         _evaluate(p, coef, banks, wts, P, orient_free, geom, offs, loc, True, roi_norm, pw,
-                  planes, lines, kout, psf, dpsf, wbuf)
+                  planes, lines, kout, psf, dpsf, wbuf, wgt)
         _expected(p, psf, v, mu)
     _grad_fisher(z, mu, psf, dpsf, p, idx, g, fisher, jac2, wpx, rpx)
     crb_out[:] = 0.0
-    sd = np.empty(k)
     if _crb(fisher, sd, work, e, col):
         for r in range(k):
             crb_out[idx[r]] = sd[r]
@@ -497,6 +531,9 @@ def fit_batch(z, v, coef, banks, wts, P, orient_free, free, p0, lo, hi, geom, of
         dpsf = np.zeros((N_PARAMS, roi, roi))
         wbuf = np.empty((3, 6))
         mu = np.empty((roi, roi))
+        fw = np.empty(work_size(roi, scan_d.shape[0]))
+        iw = np.empty(N_PARAMS, np.int64)
+        hw = np.zeros(N_PARAMS, np.bool_)
         for i in range(item * 8, min(n, (item + 1) * 8)):
             if bad[i]:
                 p_out[i] = p0[i]
@@ -507,5 +544,5 @@ def fit_batch(z, v, coef, banks, wts, P, orient_free, free, p0, lo, hi, geom, of
                 continue
             fit_one(z[i], v[i], coef, banks[i], wts[i], P, orient_free, free, p0[i], lo[i],
                     hi[i], geom, offs, loc, roi_norm, fit_n_in_scan, scan_d, scan_offs,
-                    scan_loc, max_iter, pw, planes, lines, kout, psf, dpsf, wbuf, mu,
-                    p_out[i], crb_out[i], info[i])
+                    scan_loc, max_iter, pw, planes, lines, kout, psf, dpsf, wbuf, mu, fw,
+                    iw, hw, p_out[i], crb_out[i], info[i])

@@ -60,8 +60,8 @@ def node_map(s, roi):
 
 
 def scratch_shapes(m, roi, n_comb, k):
-    """Shapes of the scratch arrays ``pw, planes, lines`` of :func:`roi_eval` (k banks)."""
-    return (1 + n_comb, k, 4), (1 + n_comb, m, m), (2 + n_comb, m, roi)
+    """Shapes of the scratch arrays ``pw, planes, lines, wgt`` of :func:`roi_eval` (k banks)."""
+    return (1 + n_comb, k, 4), (1 + n_comb, m, m), (2 + n_comb, m, roi), (6, 4)
 
 
 @njit(**JIT)
@@ -84,6 +84,11 @@ def _accumulate(planes, n_planes, pw, coef, banks, bd, bv, bu, offs):
         if not used:
             continue
         for z in range(4):
+            zused = False  # a defocus on a node has a zero weight for the fourth plane
+            for p in range(n_planes):
+                zused = zused or pw[p, b, z] != 0.0
+            if not zused:
+                continue
             plane = coef[banks[b], bd + z]
             for rv in range(m):
                 if contiguous:
@@ -124,7 +129,7 @@ def _contract_rows(src, w, first, dst):
 
 
 @njit(**JIT)
-def roi_eval(coef, banks, wts, tu, tv, td, offs, loc, deriv, pw, planes, lines, out):
+def roi_eval(coef, banks, wts, tu, tv, td, offs, loc, deriv, pw, planes, lines, out, wgt):
     """One ROI: value, derivatives in tu, tv, td, and extra weight combinations.
 
     Parameters
@@ -140,6 +145,8 @@ def roi_eval(coef, banks, wts, tu, tv, td, offs, loc, deriv, pw, planes, lines, 
     deriv : bool
         Compute the tu, tv, td derivatives of combination 0.
     pw, planes, lines : float64 scratch, shapes from :func:`scratch_shapes`
+    wgt : (6, 4) float64 scratch for the axis weights (no allocation per call: the
+        allocator's shared counters would serialise parallel callers)
     out : (3 + n_comb, roi, roi) float64
         ``out[0]`` value, ``out[1:4]`` d/dtu, d/dtv, d/dtd (if ``deriv``), ``out[4:]`` the
         further combinations.
@@ -173,7 +180,6 @@ def roi_eval(coef, banks, wts, tu, tv, td, offs, loc, deriv, pw, planes, lines, 
         if banks[b] < 0 or banks[b] >= coef.shape[0]:
             out[:] = 0.0
             return OUTSIDE
-    wgt = np.empty((6, 4))
     wu = wgt[0]
     dwu = wgt[1]
     wv = wgt[2]
@@ -238,6 +244,7 @@ def roi_eval_batch(coef, banks, wts, tu, tv, td, offs, loc, deriv, out, status):
         pw = np.empty((1 + n_comb, banks.shape[1], 4))
         planes = np.empty((1 + n_comb, m, m))
         lines = np.empty((2 + n_comb, m, roi))
+        wgt = np.empty((6, 4))
         for i in range(item * CHUNK, min(n, (item + 1) * CHUNK)):
             status[i] = roi_eval(coef, banks[i], wts[i], tu[i], tv[i], td[i], offs, loc,
-                                 deriv, pw, planes, lines, out[i])
+                                 deriv, pw, planes, lines, out[i], wgt)
