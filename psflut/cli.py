@@ -160,6 +160,17 @@ def _cmd_fit(args) -> int:
     return 0
 
 
+def _cmd_export_spline(args) -> int:
+    from .export import export_spline
+    from .table import PSFTable
+
+    table = PSFTable.open(args.table)
+    path = export_spline(table, args.theta, args.phi, args.output)
+    print(f"wrote {path}: one orientation (theta {args.theta:g}, phi {args.phi:g} rad) of "
+          f"{args.table} as per-voxel cubic polynomials ({path.stat().st_size / 1e6:.1f} MB)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
 
@@ -242,6 +253,17 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--max-iter", type=int, default=50, help="iterations at most (default 50)")
     f.add_argument("-o", "--output", required=True, help="output HDF5 file")
     f.set_defaults(func=_cmd_fit)
+
+    e = sub.add_parser("export-spline", help="write one orientation as a cubic-spline "
+                       "calibration (64 coefficients per voxel)",
+                       description="Convert one orientation of a table into per-voxel cubic "
+                       "polynomials, coeff (64, nx-1, ny-1, nz-1), the layout of SMAP / "
+                       "Picasso-style spline fitters (exact conversion of the B-spline).")
+    e.add_argument("table", help="PSF table")
+    e.add_argument("--theta", type=angle, required=True, help="inclination, rad")
+    e.add_argument("--phi", type=angle, required=True, help="azimuth, rad")
+    e.add_argument("-o", "--output", required=True, help="output HDF5 file")
+    e.set_defaults(func=_cmd_export_spline)
 
     d = sub.add_parser("demo", help="the main job on the built-in default optics",
                        description="Build or reuse the default PSF table and report its "
