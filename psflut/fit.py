@@ -459,30 +459,25 @@ def fit_rois(table, rois, theta, phi, params: str = "xydNb", background=None, ph
         raise InputError("rois is empty")
     theta = _as_per_roi("theta", theta, n)
     phi = _as_per_roi("phi", phi, n)
-    z, v = _camera_terms(camera, rois)
-    bad = ~np.all(np.isfinite(z), axis=(1, 2))
+    # Start values (rim background, sum, centroid) and the no-signal check happen in the
+    # kernel, per ROI and in parallel; here only what needs the whole array: bad rows.
     if camera is None:
-        bad |= np.any(z < 0, axis=(1, 2))
-    safe = np.where(bad[:, None, None], 0.0, z)
-    if background is None:
-        bg = np.maximum(estimate_background(safe), 0.0)
+        data = np.ascontiguousarray(rois, dtype=float)
+        v = np.zeros((1, roi, roi))
+        bad = ~np.isfinite(data).all(axis=(1, 2)) | (data < 0).any(axis=(1, 2))
     else:
+        z, v = _camera_terms(camera, rois)
+        bad = ~np.isfinite(z).all(axis=(1, 2))
+        data = np.ascontiguousarray(np.maximum(np.where(bad[:, None, None], 0.0, z) + v, 0.0))
+        v = np.ascontiguousarray(v, dtype=float)
+    p0 = np.zeros((n, 7))
+    if background is not None:
         bg = _as_per_roi("background", background, n)
         if np.any(bg < 0):
             raise InputError("background must be >= 0 (mean photons per pixel)")
-    signal = safe.sum(axis=(1, 2)) - bg * roi * roi
-    bad |= ~(signal > 0)
-    data = np.ascontiguousarray(np.maximum(safe + v, 0.0))
-    v = np.ascontiguousarray(np.broadcast_to(v, data.shape), dtype=float)
-
+        p0[:, BACKGROUND] = bg
     paper_mode = params == "xyd" and photons is None
-    p0 = np.zeros((n, 7))
-    yy, xx = np.mgrid[:roi, :roi] - (roi - 1) / 2.0
-    w = np.clip(safe - bg[:, None, None], 0, None)
-    wsum = np.maximum(w.sum(axis=(1, 2)), 1e-300)
     pix = table.optics.pixel_size_nm
-    p0[:, X] = np.clip((w * xx).sum(axis=(1, 2)) / wsum * pix, -0.9 * lim, 0.9 * lim)
-    p0[:, Y] = np.clip((w * yy).sum(axis=(1, 2)) / wsum * pix, -0.9 * lim, 0.9 * lim)
     g = table.grid
     try:
         p0[:, D] = 0.0 if d_start_nm is None else float(d_start_nm)
@@ -496,9 +491,6 @@ def fit_rois(table, rois, theta, phi, params: str = "xydNb", background=None, ph
         p0[:, PHOTONS] = _as_per_roi("photons", photons, n)
         if np.any(p0[:, PHOTONS] <= 0):
             raise InputError("photons must be > 0")
-    else:
-        p0[:, PHOTONS] = np.maximum(signal, _PHOTONS_FLOOR)
-    p0[:, BACKGROUND] = bg
     p0[:, THETA] = theta
     p0[:, PHI_IDX] = phi
     lo = np.empty((n, 7))
@@ -526,8 +518,10 @@ def fit_rois(table, rois, theta, phi, params: str = "xydNb", background=None, ph
     crb_out = np.zeros((n, 7))
     info = np.zeros((n, 3))
     mle.fit_batch(data, v, coef, banks, wts, table.P, orient_free, free, p0, lo, hi, geom,
-                  offs, loc, paper_mode, PHOTONS in idx, scan, scan_offs, scan_loc,
-                  int(max_iter), bad, p_out, crb_out, info)
+                  offs, loc, paper_mode, PHOTONS in idx, background is None,
+                  photons is not None, scan, scan_offs, scan_loc, int(max_iter), bad, p_out,
+                  crb_out, info)
+    bad = info[:, 2] == mle.BAD_INPUT
     p_out[bad] = 0.0
     if orient_free:
         for i in np.flatnonzero(~bad):

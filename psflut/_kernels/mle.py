@@ -307,8 +307,9 @@ def work_size(roi, n_scan):
 
 @njit(**JIT)
 def fit_one(z, v, coef, banks, wts, P, orient_free, free, p0, lo, hi, geom, offs, loc,
-            roi_norm, fit_n_in_scan, scan_d, scan_offs, scan_loc, max_iter, pw, planes, lines,
-            kout, psf, dpsf, wbuf, mu, fw, iw, hw, p_out, crb_out, info):
+            roi_norm, fit_n_in_scan, estimate_bg, n_fixed, scan_d, scan_offs, scan_loc,
+            max_iter, pw, planes, lines, kout, psf, dpsf, wbuf, mu, fw, iw, hw, p_out,
+            crb_out, info):
     """Fit one ROI; results in ``p_out`` (7,), ``crb_out`` (7,) and ``info`` (3,).
 
     Parameters
@@ -323,14 +324,20 @@ def fit_one(z, v, coef, banks, wts, P, orient_free, free, p0, lo, hi, geom, offs
         θ (and φ, as ``free`` says) are fitted; bank weights follow each iteration.
     free : (7,) bool
     p0 : (7,) float64
-        Start values (x, y from the centroid, N and bg estimates, orientation); d is
-        replaced by the scan's best value when ``scan_d`` is not empty.
+        Start values of d (replaced by the scan's best value when ``scan_d`` is not
+        empty), of bg (unless ``estimate_bg``), of N (if ``n_fixed``) and the
+        orientation; x, y start at the background-corrected centroid, N at the
+        background-corrected sum.
     lo, hi : (7,) float64, box bounds
     geom : (5,) float64, see G_* constants
     offs, loc : node map of the ROI size
     roi_norm : bool, the paper's ROI normalisation
     fit_n_in_scan : bool
         During the scan, set N for each defocus from the background-corrected sum.
+    estimate_bg : bool
+        Start bg at the mean of the ROI's one-pixel rim (minus v).
+    n_fixed : bool
+        N stays at p0's value (``photons=`` given); otherwise it starts at the sum.
     scan_d : (m,) float64, defocus values of the start scan (nm); empty: no scan
     scan_offs, scan_loc : node map of the (smaller, centred) ROI the scan evaluates
     max_iter : int
@@ -386,8 +393,42 @@ def fit_one(z, v, coef, banks, wts, P, orient_free, free, p0, lo, hi, geom, offs
     held = hw[:k]
     held[:] = False
     p[:] = p0
-    trial[:] = p0
     roi = z.shape[0]
+    # Start values: rim background, background-corrected sum and centroid. No signal
+    # above the background: nothing to fit.
+    if estimate_bg:
+        acc = 0.0
+        for j in range(roi):
+            acc += z[0, j] - v[0, j] + z[roi - 1, j] - v[roi - 1, j]
+        for i in range(1, roi - 1):
+            acc += z[i, 0] - v[i, 0] + z[i, roi - 1] - v[i, roi - 1]
+        p[BACKGROUND] = max(acc / (4 * roi - 4), 0.0)
+    c = 0.5 * (roi - 1)
+    signal = 0.0
+    sw = 0.0
+    sx = 0.0
+    sy = 0.0
+    for i in range(roi):
+        for j in range(roi):
+            w = z[i, j] - v[i, j] - p[BACKGROUND]
+            signal += w
+            if w > 0.0:
+                sw += w
+                sx += w * (j - c)
+                sy += w * (i - c)
+    if not (signal > 0.0):
+        p_out[:] = 0.0
+        crb_out[:] = 0.0
+        info[0] = 0.0
+        info[1] = 0.0
+        info[2] = BAD_INPUT
+        return
+    if sw > 0.0:
+        p[X] = max(-0.9 * hi[X], min(0.9 * hi[X], sx / sw * geom[G_PIXEL]))
+        p[Y] = max(-0.9 * hi[Y], min(0.9 * hi[Y], sy / sw * geom[G_PIXEL]))
+    if not n_fixed:
+        p[PHOTONS] = max(signal, lo[PHOTONS])
+    trial[:] = p
 
     # Defocus scan on the central sub-ROI (scan_loc's size): the best likelihood over
     # scan_d, refined by a parabola. N follows the sub-ROI's background-corrected sum.
@@ -504,13 +545,14 @@ def fit_one(z, v, coef, banks, wts, P, orient_free, free, p0, lo, hi, geom, offs
 
 @njit(**PARALLEL_JIT)
 def fit_batch(z, v, coef, banks, wts, P, orient_free, free, p0, lo, hi, geom, offs, loc,
-              roi_norm, fit_n_in_scan, scan_d, scan_offs, scan_loc, max_iter, bad, p_out,
-              crb_out, info):
+              roi_norm, fit_n_in_scan, estimate_bg, n_fixed, scan_d, scan_offs, scan_loc,
+              max_iter, bad, p_out, crb_out, info):
     """:func:`fit_one` for (n,) ROIs in parallel; ROI ``i`` writes only row ``i``.
 
     Parameters
     ----------
-    z, v : (n, R, R) float64
+    z : (n, R, R) float64
+    v : (n, R, R) or (1, R, R) float64 (one map shared by all ROIs)
     banks : (n, k) int64; wts : (n, 1, k) float64
     p0, lo, hi : (n, 7) float64
     bad : (n,) bool, ROIs not to fit (status BAD_INPUT)
@@ -542,7 +584,11 @@ def fit_batch(z, v, coef, banks, wts, P, orient_free, free, p0, lo, hi, geom, of
                 info[i, 1] = 0.0
                 info[i, 2] = BAD_INPUT
                 continue
-            fit_one(z[i], v[i], coef, banks[i], wts[i], P, orient_free, free, p0[i], lo[i],
-                    hi[i], geom, offs, loc, roi_norm, fit_n_in_scan, scan_d, scan_offs,
-                    scan_loc, max_iter, pw, planes, lines, kout, psf, dpsf, wbuf, mu, fw,
-                    iw, hw, p_out[i], crb_out[i], info[i])
+            iv = 0
+            if v.shape[0] > 1:
+                iv = i
+            fit_one(z[i], v[iv], coef, banks[i], wts[i], P,
+                    orient_free, free, p0[i], lo[i], hi[i], geom, offs, loc, roi_norm,
+                    fit_n_in_scan, estimate_bg, n_fixed, scan_d, scan_offs, scan_loc,
+                    max_iter, pw, planes, lines, kout, psf, dpsf, wbuf, mu, fw, iw, hw,
+                    p_out[i], crb_out[i], info[i])
