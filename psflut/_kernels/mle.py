@@ -13,7 +13,7 @@ import numpy as np
 from numba import njit, prange
 
 from ._flags import JIT, PARALLEL_JIT
-from .spline import OK, roi_eval
+from .spline import CHUNK, OK, roi_eval
 from .weights import basis_bank_weights
 
 X, Y, D, PHOTONS, BACKGROUND, THETA, PHI = range(7)
@@ -563,7 +563,7 @@ def fit_batch(z, v, coef, banks, wts, P, orient_free, free, p0, lo, hi, geom, of
     m = offs.shape[0]
     k = banks.shape[1]
     n_comb = 3 if orient_free else wts.shape[1]
-    n_items = (n + 7) // 8
+    n_items = (n + CHUNK - 1) // CHUNK
     for item in prange(n_items):
         pw = np.empty((1 + n_comb, k, 4))
         planes = np.empty((1 + n_comb, m, m))
@@ -576,7 +576,7 @@ def fit_batch(z, v, coef, banks, wts, P, orient_free, free, p0, lo, hi, geom, of
         fw = np.empty(work_size(roi, scan_d.shape[0]))
         iw = np.empty(N_PARAMS, np.int64)
         hw = np.zeros(N_PARAMS, np.bool_)
-        for i in range(item * 8, min(n, (item + 1) * 8)):
+        for i in range(item * CHUNK, min(n, (item + 1) * CHUNK)):
             if bad[i]:
                 p_out[i] = p0[i]
                 crb_out[i] = 0.0
