@@ -398,8 +398,9 @@ def fit_rois(table, rois, theta, phi, params: str = "xydNb", background=None, ph
         that are set to 0 for the likelihood. EMCCD excess noise is not modelled.
     max_iter : int
         Levenberg-Marquardt iterations at most (status MAX_ITERATIONS beyond).
-    d_start_nm : float, optional
-        Start every fit at this defocus instead of scanning.
+    d_start_nm : float or (n,) array_like, optional
+        Start the fits at this defocus (nm) instead of scanning (the paper's random
+        start, for example).
     scan_step_nm : float
         Step of the defocus scan over the table's usable range, nm.
 
@@ -479,12 +480,11 @@ def fit_rois(table, rois, theta, phi, params: str = "xydNb", background=None, ph
     paper_mode = params == "xyd" and photons is None
     pix = table.optics.pixel_size_nm
     g = table.grid
-    try:
-        p0[:, D] = 0.0 if d_start_nm is None else float(d_start_nm)
-    except (TypeError, ValueError):
-        raise InputError(f"d_start_nm must be a number (nm), got {d_start_nm!r}") from None
-    if not g.usable_d_min_nm <= p0[0, D] <= g.usable_d_max_nm:
-        raise InputError(f"d_start_nm {d_start_nm} outside the table's usable range")
+    if d_start_nm is not None:
+        p0[:, D] = _as_per_roi("d_start_nm", d_start_nm, n)
+        if np.any((p0[:, D] < g.usable_d_min_nm) | (p0[:, D] > g.usable_d_max_nm)):
+            raise InputError(f"d_start_nm outside the table's usable range "
+                             f"[{g.usable_d_min_nm:g}, {g.usable_d_max_nm:g}] nm")
     if photons is not None:
         if params != "xyd":
             raise InputError("photons can be fixed only with params='xyd'")

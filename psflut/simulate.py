@@ -17,6 +17,7 @@ import numpy as np
 from .direct import DirectPSF, check_oversampling, check_roi_size
 from .errors import InputError
 from .optics import OpticalSystem
+from .orientation import basis_weights, dipole_vector
 
 __all__ = ["GroundTruth", "simulate_rois", "MAX_LATTICE_PITCH_NM"]
 
@@ -73,8 +74,10 @@ def simulate_rois(optics: OpticalSystem | None, n: int, theta: float, phi: float
         None means ``OpticalSystem()``.
     n : int
         Number of ROIs.
-    theta, phi : float
-        True orientation, rad.
+    theta, phi : float or (n,) array_like
+        True orientation, rad: one for all ROIs, or one per ROI (e.g. random
+        orientations; then the six basis images are evaluated on the fine grid once and
+        combined per ROI, still exact to the direct model).
     d_nm : float
         Defocus, nm.
     photons : float
@@ -113,9 +116,9 @@ def simulate_rois(optics: OpticalSystem | None, n: int, theta: float, phi: float
         raise InputError(f"n must be a positive integer, got {n!r}")
     roi = check_roi_size(roi)
     q = check_oversampling(oversampling)
-    for name, value in (("theta", theta), ("phi", phi), ("d_nm", d_nm)):
-        if not np.isfinite(value):
-            raise InputError(f"{name} must be finite, got {value!r}")
+    if not np.isfinite(d_nm):
+        raise InputError(f"d_nm must be finite, got {d_nm!r}")
+    theta, phi = (_orientation(name, v, n) for name, v in (("theta", theta), ("phi", phi)))
     if not (np.isfinite(photons) and photons > 0):
         raise InputError(f"photons must be > 0, got {photons!r}")
     if not (np.isfinite(b) and b >= 0):
@@ -130,24 +133,38 @@ def simulate_rois(optics: OpticalSystem | None, n: int, theta: float, phi: float
     kx, ky, delta, psf = lattice_psfs(model, n, theta, phi, d_nm, roi, q, rng)
     if photons_in_roi:
         psf /= psf.sum(axis=(1, 2))[:, None, None]
-    n_photons = photons * (math.sin(theta) ** 2 if reduced_excitation else 1.0)
+    n_photons = photons * (np.sin(theta) ** 2 if reduced_excitation else np.ones(n))
     bg = float(b) ** 2
-    rois = rng.poisson(n_photons * psf + bg).astype(float)
+    rois = rng.poisson(n_photons[:, None, None] * psf + bg).astype(float)
 
     ones = np.ones(n)
-    theta_fit = theta + rng.normal(0.0, math.radians(noise[0]), n) if noise[0] else theta * ones
-    phi_fit = phi + rng.normal(0.0, math.radians(noise[1]), n) if noise[1] else phi * ones
+    theta_fit = theta + rng.normal(0.0, math.radians(noise[0]), n) if noise[0] else theta
+    phi_fit = phi + rng.normal(0.0, math.radians(noise[1]), n) if noise[1] else phi
     truth = GroundTruth(x_nm=kx * delta, y_nm=ky * delta, d_nm=d_nm * ones,
-                        photons=n_photons * ones, background=bg * ones,
-                        theta=theta * ones, phi=phi * ones,
+                        photons=n_photons, background=bg * ones, theta=theta, phi=phi,
                         theta_fit=np.asarray(theta_fit, float),
                         phi_fit=np.asarray(phi_fit, float))
     return rois, truth
 
 
-def lattice_psfs(model: DirectPSF, n: int, theta: float, phi: float, d_nm: float,
+def _orientation(name, value, n):
+    arr = np.asarray(value, float)
+    if arr.ndim == 0:
+        arr = np.full(n, float(arr))
+    if arr.shape != (n,):
+        raise InputError(f"{name} must be a number or an array of n = {n} values (rad), "
+                         f"got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise InputError(f"{name} must be finite")
+    return arr
+
+
+def lattice_psfs(model: DirectPSF, n: int, theta, phi, d_nm: float,
                  roi: int, q: int, rng: np.random.Generator):
     """Noise-free PSFs of ``n`` emitters at random lattice positions in the central 2×2 px.
+
+    ``theta`` and ``phi`` are floats or (n,) arrays, rad; when all equal the PSF is evaluated once on
+    the fine grid, otherwise the six basis images are, and combined per emitter.
 
     Returns
     -------
@@ -167,7 +184,15 @@ def lattice_psfs(model: DirectPSF, n: int, theta: float, phi: float, d_nm: float
     lo = sub[0] - big_k
     n_fine = int(round(sub[-1] - sub[0])) + 2 * big_k + 1
     fine_coords = (lo + np.arange(n_fine)) * delta
-    fine = model.samples(theta, phi, fine_coords, fine_coords, d_nm)  # (n_fine, n_fine)
+    theta, phi = (np.broadcast_to(np.asarray(v, float), (n,)) for v in (theta, phi))
+    single = bool(np.all(theta == theta[0]) and np.all(phi == phi[0]))
+    if single:
+        fine = model.samples(theta[0], phi[0], fine_coords, fine_coords, d_nm)[None]
+    else:
+        fine = model.basis_samples(fine_coords, fine_coords, d_nm)  # (6, n_fine, n_fine)
+        mu = dipole_vector(theta, phi)[0]  # (n, 3)
+        weights = basis_weights(mu) / np.einsum("ni,ij,nj->n", mu, model.pupil_power(),
+                                                mu)[:, None]
 
     kx = rng.integers(-big_k, big_k + 1, size=n)
     ky = rng.integers(-big_k, big_k + 1, size=n)
@@ -176,6 +201,7 @@ def lattice_psfs(model: DirectPSF, n: int, theta: float, phi: float, d_nm: float
     base = np.rint(sub - lo).astype(np.int64)
     psf = np.empty((n, roi, roi))
     for i in range(n):
-        psf[i] = fine[np.ix_(base - ky[i], base - kx[i])].reshape(roi, q, roi, q).mean(
-            axis=(1, 3))
+        block = fine[:, (base - ky[i])[:, None], base - kx[i]]
+        pix = block.reshape(-1, roi, q, roi, q).mean(axis=(2, 4))
+        psf[i] = pix[0] if single else np.tensordot(weights[i], pix, axes=1)
     return kx, ky, delta, psf

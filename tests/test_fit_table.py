@@ -179,10 +179,24 @@ def test_bad_arguments(table):
         fit_rois(table, rois, 1.0, 0.0, params=["xyd"])
     with pytest.raises(InputError, match="d_start_nm"):
         fit_rois(table, rois, 1.0, 0.0, d_start_nm="x")
+    with pytest.raises(InputError, match="usable range"):
+        fit_rois(table, rois, 1.0, 0.0, d_start_nm=[0.0, 1e4])
+    with pytest.raises(InputError, match="d_start_nm must be a scalar"):
+        fit_rois(table, rois, 1.0, 0.0, d_start_nm=[0.0, 1.0, 2.0])
     with pytest.raises(InputError, match="scan_step_nm"):
         fit_rois(table, rois, 1.0, 0.0, scan_step_nm=1e-3)
     with pytest.raises(InputError, match="background"):
         fit_rois(table, rois, 1.0, 0.0, background="a")
+
+
+def test_per_roi_defocus_starts(table, model):
+    # Per-ROI starts must reach each ROI's fit: the same result as a scalar start per ROI.
+    rois, _ = simulate_rois(table.optics, 6, 1.0, PHI, 200.0, 5e5, 10.0, rng=8, model=model)
+    starts = np.array([-400.0, -100.0, 0.0, 150.0, 300.0, 450.0])
+    res = fit_rois(table, rois, 1.0, PHI, d_start_nm=starts)
+    for i, d0 in enumerate(starts):
+        one = fit_rois(table, rois[i:i + 1], 1.0, PHI, d_start_nm=d0)
+        assert one.x_nm[0] == res.x_nm[i] and one.d_nm[0] == res.d_nm[i]
 
 
 def test_small_rois(table, model):

@@ -16,6 +16,32 @@ def test_lattice_psfs_equal_the_direct_model(model, q):
     assert np.max(np.abs(psf[:6] - ref)) <= 1e-12 * ref.max()
 
 
+def test_per_roi_orientations_equal_the_direct_model(model):
+    # Random orientations go through the six basis images; each ROI must still be the
+    # direct model's ROI at its own orientation and lattice position (rounding only).
+    rng = np.random.default_rng(4)
+    theta, phi = rng.uniform(0, math.pi, 12), rng.uniform(0, 2 * math.pi, 12)
+    kx, ky, delta, psf = lattice_psfs(model, 12, theta, phi, 250.0, 11, 3,
+                                      np.random.default_rng(1))
+    ref = model.roi(theta, phi, kx * delta, ky * delta, 250.0, roi=11, oversampling=3)
+    assert np.max(np.abs(psf - ref)) <= 1e-12 * ref.max()
+
+
+def test_per_roi_orientations_in_simulate_rois(model):
+    theta = np.array([0.2, 1.4] * 100)
+    rois, truth = simulate_rois(None, 200, theta, 0.3, 0.0, 5e5, 0.0, rng=3, model=model,
+                                roi=9, reduced_excitation=True)
+    assert np.array_equal(truth.theta, theta) and np.array_equal(truth.theta_fit, theta)
+    assert np.allclose(truth.photons, 5e5 * np.sin(theta) ** 2)
+    expected = truth.photons[:, None, None] * model.roi(theta, 0.3, truth.x_nm, truth.y_nm,
+                                                         0.0, roi=9)
+    for sel in (theta == 0.2, theta == 1.4):  # the 25x dimmer near-axial dipoles too
+        z = (rois[sel] - expected[sel]) / np.sqrt(expected[sel])
+        # 100 * 81 standardised Poisson residuals: mean 0, variance 1 within 5 std errors
+        assert abs(z.mean()) < 5 / math.sqrt(z.size)
+        assert z.var() == pytest.approx(1.0, abs=5 * math.sqrt(2 / z.size))
+
+
 def test_positions_uniform_in_central_two_by_two_pixels(model):
     _, truth = simulate_rois(None, 4000, 1.2, 0.1, 0.0, 1e4, 0.0, rng=3, model=model, roi=9)
     for v in (truth.x_nm, truth.y_nm):
@@ -66,6 +92,7 @@ def test_seeded_runs_are_reproducible(model):
     ({"n": 0}, "n must be"), ({"roi": 4}, "roi"), ({"photons": -1.0}, "photons"),
     ({"b": -2.0}, "b must be"), ({"oversampling": 0}, "oversampling"),
     ({"angle_noise_deg": (1.0,)}, "angle_noise_deg"), ({"d_nm": float("inf")}, "d_nm"),
+    ({"theta": [1.0, 2.0]}, "theta"), ({"phi": float("nan")}, "phi"),
 ])
 def test_bad_input(model, kwargs, match):
     args = dict(n=3, theta=1.0, phi=0.0, d_nm=0.0, photons=1e4, b=0.0)
