@@ -199,6 +199,23 @@ def test_per_roi_defocus_starts(table, model):
         assert one.x_nm[0] == res.x_nm[i] and one.d_nm[0] == res.d_nm[i]
 
 
+def test_symmetric_psf_without_astigmatism_never_fails():
+    """Without astigmatism L(d) = L(−d), so d = 0 is a stationary point with no
+    information; a scan start landing there must be retried, not reported FAILED."""
+    from psflut import DirectPSF, OpticalSystem
+    optics = OpticalSystem(zernike={})
+    t = build_table(optics, progress=False, roi_max_px=11, defocus_min_nm=-400.0,
+                    defocus_max_nm=400.0, defocus_step_nm=50.0)
+    m = DirectPSF(optics)
+    for d, theta in ((-300.0, 0.0), (0.0, math.pi / 2)):
+        rois, truth = simulate_rois(optics, 200, theta, PHI, d, 5e5, 300.0, roi=11, rng=4,
+                                    model=m, photons_in_roi=True)
+        res = fit_rois(t, rois, theta, PHI, params="xyd", background=9e4)
+        assert np.count_nonzero(res.status == FitStatus.FAILED) == 0, res.status_counts()
+        # the mirror image ±d is equally likely: |d| is what the data determine
+        assert abs(np.median(np.abs(res.d_nm)) - abs(d)) < 30.0
+
+
 def test_small_rois(table, model):
     for roi in (3, 5, 11):
         rois, truth = simulate_rois(table.optics, 30, math.pi / 2, PHI, -200.0, 5e5, 10.0,

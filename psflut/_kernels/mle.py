@@ -476,56 +476,68 @@ def fit_one(z, v, coef, banks, wts, P, orient_free, free, p0, lo, hi, geom, offs
         p[D] = max(lo[D], min(hi[D], p[D]))
         trial[:] = p  # the scan changed N and d of the trial vector
 
-    if _evaluate(p, coef, banks, wts, P, orient_free, geom, offs, loc, True, roi_norm, pw,
-                 planes, lines, kout, psf, dpsf, wbuf, wgt) != OK:
-        info[2] = HIT_BOUND
-        p_out[:] = p
-        return
-    _expected(p, psf, v, mu)
-    lcur = _loglik(z, mu)
-    if not math.isfinite(lcur):
-        info[2] = FAILED
-        p_out[:] = p
-        return
-    done = 0
-    if orient_free:
-        # Position, defocus, N and bg first, with the orientation held at its start:
-        # from a rough start, a joint step in θ, φ can be wild (the PSF's orientation and
-        # position derivatives are strongly correlated off the optimum).
-        kpos = 0
-        for r in range(k):
-            if idx[r] < THETA:
-                kpos += 1
-        at_p = _lm(p, trial, lcur, idx[:kpos], max_iter, z, v, coef, banks, wts, P,
-                   orient_free, lo, hi, geom, offs, loc, roi_norm, pw, planes, lines, kout,
-                   psf, dpsf, wbuf, wgt, mu, g[:kpos], fisher[:kpos, :kpos], a[:kpos, :kpos],
-                   work[:kpos, :kpos], step[:kpos], rhs[:kpos], held[:kpos], jac2, wpx, rpx,
-                   info2)
-        done = int(info2[1])
+    # A fit from the scan's start can fail on a stationary point without information
+    # (d = 0 of a PSF symmetric in defocus: no astigmatism). It is retried once, half a
+    # scan step away; p_out keeps the start meanwhile.
+    p_out[:] = p
+    it = 0
+    for attempt in range(2):
+        if attempt == 1:
+            p[:] = p_out
+            h = 0.5 * (scan_d[1] - scan_d[0])
+            p[D] = p[D] + h if p[D] + h <= hi[D] else p[D] - h
+        if _evaluate(p, coef, banks, wts, P, orient_free, geom, offs, loc, True, roi_norm,
+                     pw, planes, lines, kout, psf, dpsf, wbuf, wgt) != OK:
+            info[2] = HIT_BOUND
+            p_out[:] = p
+            return
+        _expected(p, psf, v, mu)
+        lcur = _loglik(z, mu)
+        if not math.isfinite(lcur):
+            info[2] = FAILED
+            p_out[:] = p
+            return
+        done = 0
+        if orient_free:
+            # Position, defocus, N and bg first, with the orientation held at its start:
+            # from a rough start, a joint step in θ, φ can be wild (the PSF's orientation
+            # and position derivatives are strongly correlated off the optimum).
+            kpos = 0
+            for r in range(k):
+                if idx[r] < THETA:
+                    kpos += 1
+            at_p = _lm(p, trial, lcur, idx[:kpos], max_iter, z, v, coef, banks, wts, P,
+                       orient_free, lo, hi, geom, offs, loc, roi_norm, pw, planes, lines,
+                       kout, psf, dpsf, wbuf, wgt, mu, g[:kpos], fisher[:kpos, :kpos],
+                       a[:kpos, :kpos], work[:kpos, :kpos], step[:kpos], rhs[:kpos],
+                       held[:kpos], jac2, wpx, rpx, info2)
+            done = int(info2[1])
+            if not at_p:
+                _evaluate(p, coef, banks, wts, P, orient_free, geom, offs, loc, True,
+                          roi_norm, pw, planes, lines, kout, psf, dpsf, wbuf, wgt)
+                _expected(p, psf, v, mu)
+            lcur = _loglik(z, mu)
+        at_p = _lm(p, trial, lcur, idx, max(max_iter - done, 1), z, v, coef, banks, wts,
+                   P, orient_free, lo, hi, geom, offs, loc, roi_norm, pw, planes, lines, kout,
+                   psf, dpsf, wbuf, wgt, mu, g, fisher, a, work, step, rhs, held, jac2, wpx,
+                   rpx, info2)
+        status = int(info2[2])
+        it += done + int(info2[1])
+        # Model, Fisher and CRB at the final estimate (re-evaluated only if the buffers
+        # hold a rejected trial).
         if not at_p:
             _evaluate(p, coef, banks, wts, P, orient_free, geom, offs, loc, True, roi_norm,
                       pw, planes, lines, kout, psf, dpsf, wbuf, wgt)
             _expected(p, psf, v, mu)
-        lcur = _loglik(z, mu)
-    at_p = _lm(p, trial, lcur, idx, max(max_iter - done, 1), z, v, coef, banks, wts, P,
-               orient_free, lo, hi, geom, offs, loc, roi_norm, pw, planes, lines, kout, psf,
-               dpsf, wbuf, wgt, mu, g, fisher, a, work, step, rhs, held, jac2, wpx, rpx,
-               info2)
-    status = int(info2[2])
-    it = done + int(info2[1])
-    # Model, Fisher and CRB at the final estimate (re-evaluated only if the buffers hold
-    # a rejected trial).
-    if not at_p:
-        _evaluate(p, coef, banks, wts, P, orient_free, geom, offs, loc, True, roi_norm, pw,
-                  planes, lines, kout, psf, dpsf, wbuf, wgt)
-        _expected(p, psf, v, mu)
-    _grad_fisher(z, mu, psf, dpsf, p, idx, g, fisher, jac2, wpx, rpx)
-    crb_out[:] = 0.0
-    if _crb(fisher, sd, work, e, col):
-        for r in range(k):
-            crb_out[idx[r]] = sd[r]
-    else:  # no CRB at the estimate: the fit is not usable, whatever the loop said
-        status = FAILED
+        _grad_fisher(z, mu, psf, dpsf, p, idx, g, fisher, jac2, wpx, rpx)
+        crb_out[:] = 0.0
+        if _crb(fisher, sd, work, e, col):
+            for r in range(k):
+                crb_out[idx[r]] = sd[r]
+        else:  # no CRB at the estimate: the fit is not usable, whatever the loop said
+            status = FAILED
+        if status != FAILED or ns < 2:
+            break
     ll = 0.0
     for i in range(roi):
         for j in range(roi):

@@ -1,0 +1,92 @@
+#!/usr/bin/env python
+"""Paper Fig. 3: fitting the dipole orientation together with the position.
+
+Astigmatism, N = 5·10⁵, b = 100, a random orientation per simulation (uniform on the
+hemisphere), 5000 simulations per defocus point. (a) θ and φ free; (b) φ known, θ free.
+The paper fits x, y, d and the angles with N and b known; the table fitter fits
+``xydNb+thetaphi`` and ``xydNb+theta`` (N and b free as well). Each fit starts from one
+uninformed orientation as in the paper: θ₀ = π/4 and, in (a), φ₀ uniform in [0, 2π).
+The CRB is the RMS over a sample of 300 of the simulated configurations.
+"""
+
+import math
+import time
+
+import numpy as np
+from _common import (axis, DEFOCUS_NM, draw_lines, error_stats, model_for, output, paper_optics,
+                     paper_table, parse, parser, pyplot, write_csv)
+from tqdm import tqdm
+
+from psflut.crb import crb_table
+from psflut.fit import fit_rois
+from psflut.simulate import simulate_rois
+
+B = 100.0
+PANELS = {"a": "xydNb+thetaphi", "b": "xydNb+theta"}
+CRB_SAMPLE = 300
+
+
+def main(argv=None):
+    args = parse(parser(__doc__, 5000), argv)
+    t0 = time.perf_counter()
+    optics = paper_optics()
+    table = paper_table(args, optics, "astig75")
+    model = model_for(args, optics)
+    rng = np.random.default_rng(args.seed)
+    rows = []
+    for d in tqdm(axis(args, DEFOCUS_NM), desc="fig3", unit="point"):
+        theta = np.arccos(rng.uniform(0.0, 1.0, args.n))  # uniform on the hemisphere
+        phi = rng.uniform(0.0, 2 * math.pi, args.n)
+        rois, truth = simulate_rois(None, args.n, theta, phi, float(d), 5e5, B, model=model,
+                                    rng=rng, photons_in_roi=True)
+        k = min(CRB_SAMPLE, args.n)
+        for panel, params in PANELS.items():
+            phi0 = rng.uniform(0.0, 2 * math.pi, args.n) if panel == "a" else phi
+            res = fit_rois(table, rois, math.pi / 4, phi0, params=params)
+            row = {"fig": "fig3", "panel": panel, "params": params, "d_nm": float(d)}
+            row.update(error_stats(res, truth))
+            # orientation error up to the μ ≡ −μ symmetry: the angle between the axes
+            mu_t = _axis(truth.theta, truth.phi)
+            mu_f = _axis(res.theta, res.phi if panel == "a" else phi)
+            ang = np.degrees(np.arccos(np.clip(np.abs(np.sum(mu_t * mu_f, 1)), 0, 1)))
+            row["median_axis_error_deg"] = float(np.median(ang))
+            crb = crb_table(table, theta[:k], phi[:k], truth.x_nm[:k], truth.y_nm[:k],
+                            truth.d_nm[:k], truth.photons[:k], truth.background[:k],
+                            params=params, photons_in_roi=True)
+            row.update({f"crb_{c}": float(np.sqrt(np.mean(crb[c] ** 2))) for c in "xyd"})
+            rows.append(row)
+    csv_path, png_path = output(args, "fig3", "csv"), output(args, "fig3", "png")
+    write_csv(rows, csv_path)
+    plot(rows, png_path, args.axial_term)
+    print(f"fig3: wrote {csv_path} and {png_path} in {time.perf_counter() - t0:.0f} s")
+    return rows
+
+
+def _axis(theta, phi):
+    return np.stack([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi),
+                     np.cos(theta)], axis=1)
+
+
+def plot(rows, path, axial_term):
+    plt = pyplot()
+    fig, axes = plt.subplots(2, 2, figsize=(7.5, 5.0), sharex=True, squeeze=False)
+    titles = {"a": "(a) θ, φ fitted", "b": "(b) φ known, θ fitted"}
+    for i, panel in enumerate(PANELS):
+        sel = [r for r in rows if r["panel"] == panel]
+        for j, keys in enumerate((("x", "y"), ("d",))):
+            ax = axes[i, j]
+            draw_lines(ax, [r["d_nm"] for r in sel], sel, keys)
+            ax.set_title(f"{titles[panel]}: {'lateral' if j == 0 else 'axial'}", fontsize=8)
+            ax.set_ylabel("nm")
+            if i == 1:
+                ax.set_xlabel("defocus d (nm)")
+            ax.legend(fontsize=6)
+    fig.suptitle(f"Fig. 3: orientation fitted, random orientations, b = 100 — σ solid, "
+                 f"bias dotted, CRB dashed ({axial_term} axial term)", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,12 @@
+#!/usr/bin/env python
+"""Paper figure S10: defocus sweep, parameters in _common.DEFOCUS_FIGURES["figS10"]."""
+
+from _common import run_defocus_figure
+
+
+def main(argv=None):
+    return run_defocus_figure("figS10", argv)
+
+
+if __name__ == "__main__":
+    main()

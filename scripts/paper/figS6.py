@@ -1,0 +1,12 @@
+#!/usr/bin/env python
+"""Paper figure S6: defocus sweep, parameters in _common.DEFOCUS_FIGURES["figS6"]."""
+
+from _common import run_defocus_figure
+
+
+def main(argv=None):
+    return run_defocus_figure("figS6", argv)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,61 @@
+#!/usr/bin/env python
+"""Reproduce every figure of Hinterer, Schneider et al. (PLoS One 2022) in one command.
+
+Runs each figure script of this folder in turn, in this process (tables are built once
+and reused), then ``compare_axial.py``. Options are passed to every script; ``--n``
+overrides each figure's own default (1000 fits per point; 1500 for S1, 5000 for Fig. 3).
+The full run takes about 25 minutes on 2 cores; see docs/paper-reproduction.md.
+"""
+
+import argparse
+import importlib
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+FIGURES = ("fig2", "figS2", "fig3", "fig4", "figS3", "figS4", "figS5", "fig5", "figS6",
+           "fig6", "fig7", "figS7", "figS8", "figS9", "figS10", "fig8", "figS1")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--n", type=int, help="fits per point for every figure")
+    ap.add_argument("--axial-term", choices=("exact", "hinterer2022"), default="exact")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out-dir", default="paper-figures")
+    ap.add_argument("--tables-dir", default="tables")
+    ap.add_argument("--coarse", action="store_true", help="every 5th x-axis point only")
+    ap.add_argument("--validate-n", type=int, default=500,
+                    help="configurations a newly built table is validated with")
+    ap.add_argument("--only", help="comma-separated subset, e.g. fig4,fig5")
+    args = ap.parse_args(argv)
+    names = FIGURES + ("compare_axial",)
+    if args.only:
+        names = tuple(n for n in args.only.split(",") if n)
+        unknown = set(names) - set(FIGURES) - {"compare_axial"}
+        if unknown:
+            ap.error(f"unknown figure(s) {', '.join(sorted(unknown))}; "
+                     f"choose from {', '.join(FIGURES)}, compare_axial")
+    common = ["--axial-term", args.axial_term, "--seed", str(args.seed),
+              "--out-dir", args.out_dir, "--tables-dir", args.tables_dir,
+              "--validate-n", str(args.validate_n)]
+    if args.n is not None:
+        common += ["--n", str(args.n)]
+    if args.coarse:
+        common.append("--coarse")
+    sys.path.insert(0, str(HERE))
+    t0 = time.perf_counter()
+    times = {}
+    for name in names:
+        t = time.perf_counter()
+        module = importlib.import_module(name)
+        module.main(["--out-dir", args.out_dir] if name == "compare_axial" else common)
+        times[name] = time.perf_counter() - t
+    print("\n".join(f"  {k:14s} {v:7.1f} s" for k, v in times.items()))
+    print(f"all figures in {time.perf_counter() - t0:.0f} s -> {args.out_dir}/")
+
+
+if __name__ == "__main__":
+    main()
