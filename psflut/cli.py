@@ -64,6 +64,15 @@ def _cmd_demo(args) -> int:
                     table_path=args.table)
 
 
+def _cmd_study_table_resolution(args) -> int:
+    from .study import AXES, table_resolution_study
+
+    axes = tuple(a for a in args.axes.split(",") if a) if args.axes else tuple(AXES)
+    table_resolution_study(args.recipe, axes=axes, quick=args.quick, out_dir=args.out_dir,
+                           report=args.report, command=" ".join(["psflut", *sys.argv[1:]]))
+    return 0
+
+
 def _cmd_build_tables(args) -> int:
     import time
     from pathlib import Path
@@ -264,6 +273,31 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--phi", type=angle, required=True, help="azimuth, rad")
     e.add_argument("-o", "--output", required=True, help="output HDF5 file")
     e.set_defaults(func=_cmd_export_spline)
+
+    st = sub.add_parser("study", help="studies: table-resolution",
+                        description="Studies that inform the defaults.")
+    st_sub = st.add_subparsers(dest="study", metavar="STUDY", parser_class=_Parser,
+                               required=True)
+    tr = st_sub.add_parser("table-resolution", help="accuracy and cost against table "
+                           "resolution (s, defocus step, sub-samples, orientation grid)",
+                           description="Build one table per resolution setting (one recipe "
+                           "axis varied at a time around the base recipe) and measure it "
+                           "against the direct model: model error (max, RMS, Poisson KL "
+                           "divergence at N = 5e5), CRB ratio, fit bias and sigma/CRB at "
+                           "b = 0 and the per-ROI difference from direct-model fits, file "
+                           "size, build time and fit speed. Writes a CSV, a PNG and a "
+                           "Markdown report with the recommendation. The full sweep takes "
+                           "about 15 minutes on 2 cores and needs ~5 GB of memory for the "
+                           "finest orientation grid.")
+    tr.add_argument("--recipe", metavar="TOML", help="base recipe (default: built-in)")
+    tr.add_argument("--axes", help="comma-separated subset of nodes_per_px, defocus_step_nm, "
+                    "subsamples_per_px, theta_step_deg (default all)")
+    tr.add_argument("--quick", action="store_true",
+                    help="two values per axis and small samples (a minute; smoke test)")
+    tr.add_argument("--out-dir", default="table-resolution",
+                    help="folder for the CSV and PNG (default ./table-resolution)")
+    tr.add_argument("--report", help="Markdown report (default OUT_DIR/table-resolution.md)")
+    tr.set_defaults(func=_cmd_study_table_resolution)
 
     d = sub.add_parser("demo", help="the main job on the built-in default optics",
                        description="Build or reuse the default PSF table and report its "

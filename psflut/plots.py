@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-__all__ = ["plot_example_psfs"]
+__all__ = ["plot_example_psfs", "plot_table_resolution"]
 
 THETAS = (("π/2", math.pi / 2), ("π/3", math.pi / 3), ("π/6", math.pi / 6), ("0", 0.0))
 
@@ -45,3 +45,64 @@ def plot_example_psfs(path, models, defocus_nm=(-500.0, 0.0, 500.0), phi=math.pi
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return np.asarray(path)
+
+
+def plot_table_resolution(rows, path, axes_labels):
+    """The table-resolution study: accuracy and cost against each recipe axis.
+
+    Columns are the varied axes (log x); rows: model error (max, RMS), KL divergence,
+    fits (paired difference from direct-model fits and max |bias|, in CRB units), cost
+    (file size and fit speed). The base recipe is marked with a ring.
+
+    Parameters
+    ----------
+    rows : list of dict
+        :func:`psflut.study.run_table_resolution` rows.
+    path : str or Path
+        PNG to write.
+    axes_labels : dict
+        Axis name -> x-axis label.
+    """
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = [a for a in axes_labels if any(r["axis"] == a for r in rows)]
+    fig, ax = plt.subplots(4, len(names), figsize=(3.4 * len(names), 9.0), squeeze=False)
+    for j, name in enumerate(names):
+        sel = sorted((r for r in rows if r["axis"] == name), key=lambda r: r["value"])
+        xs = [r["value"] for r in sel]
+        base = [r for r in sel if r["is_base"]]
+
+        def line(a, key, style, label, sel=sel, xs=xs, base=base):
+            a.plot(xs, [max(r[key], 1e-12) for r in sel], style, label=label)
+            for r in base:
+                a.plot(r["value"], max(r[key], 1e-12), "o", mfc="none", mec="k", ms=9)
+
+        line(ax[0, j], "max_error_rel", "o-", "max |T−D|/peak")
+        line(ax[0, j], "rms_error_rel", "s--", "RMS |T−D|/peak")
+        ax[0, j].axhline(1e-3, color="r", lw=0.7, ls=":", label="target 1e-3")
+        line(ax[1, j], "kl_mean", "o-", "mean KL (N = 5e5, b = 0)")
+        line(ax[2, j], "paired_p95_over_crb", "o-", "p95 |table − direct fit| / CRB")
+        line(ax[2, j], "max_bias_over_crb", "s--", "max |bias| / CRB")
+        ax[2, j].axhline(0.1, color="r", lw=0.7, ls=":", label="0.1 CRB")
+        line(ax[3, j], "file_bytes", "o-", "file size (bytes)")
+        speed = ax[3, j].twinx()
+        speed.plot(xs, [r["fits_per_s"] for r in sel], "g^-", label="fits/s")
+        speed.plot(xs, [r["fits_per_s_per_roi_orientation"] for r in sel], "gv:",
+                   label="fits/s, per-ROI θ")
+        speed.set_ylim(bottom=0)
+        speed.tick_params(axis="y", colors="g", labelsize=7)
+        for i in range(4):
+            ax[i, j].set_xscale("log")
+            ax[i, j].set_yscale("log")
+            ax[i, j].tick_params(labelsize=7)
+            if j == 0:
+                ax[i, j].legend(fontsize=6)
+        speed.legend(fontsize=6, loc="lower right")
+        ax[3, j].set_xlabel(axes_labels[name], fontsize=8)
+    fig.suptitle("PSF table resolution against the direct model (ring: base recipe)",
+                 fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -163,8 +163,9 @@ def lattice_psfs(model: DirectPSF, n: int, theta, phi, d_nm: float,
                  roi: int, q: int, rng: np.random.Generator):
     """Noise-free PSFs of ``n`` emitters at random lattice positions in the central 2×2 px.
 
-    ``theta`` and ``phi`` are floats or (n,) arrays, rad; when all equal the PSF is evaluated once on
-    the fine grid, otherwise the six basis images are, and combined per emitter.
+    ``theta`` and ``phi`` are floats or (n,) arrays, rad; when all equal the PSF is
+    evaluated once on the fine grid, otherwise the six basis images are, and combined per
+    emitter.
 
     Returns
     -------
