@@ -53,6 +53,8 @@ def main(argv=None):
         module = importlib.import_module(name)
         module.main(["--out-dir", args.out_dir] if name == "compare_axial" else common)
         times[name] = time.perf_counter() - t
+    from summarize import summarize
+    print(summarize(args.out_dir, "" if args.axial_term == "exact" else f"-{args.axial_term}"))
     print("\n".join(f"  {k:14s} {v:7.1f} s" for k, v in times.items()))
     print(f"all figures in {time.perf_counter() - t0:.0f} s -> {args.out_dir}/")
 
