@@ -20,6 +20,9 @@ import numpy as np
 
 from .errors import InputError
 
+_UMASK = os.umask(0o022)  # read once at import (os.umask only reads by setting)
+os.umask(_UMASK)
+
 __all__ = ["ROIS_FORMAT", "ROIS_FORMAT_VERSION", "FITS_FORMAT", "write_rois", "read_rois",
            "atomic_path", "write_fits", "read_orientations"]
 
@@ -53,6 +56,9 @@ def atomic_path(path):
         yield tmp
         with open(tmp, "rb+") as fh:
             os.fsync(fh.fileno())
+        # mkstemp creates 0600; a finished file gets the usual umask-based mode, so
+        # tables and results can be shared (other users, cluster workers).
+        os.chmod(tmp, 0o666 & ~_UMASK)
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)  # never leave a half-written file behind

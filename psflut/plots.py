@@ -94,9 +94,16 @@ def plot_table_resolution(rows, path, axes_labels):
         speed.set_ylim(bottom=0)
         speed.tick_params(axis="y", colors="g", labelsize=7)
         for i in range(4):
-            ax[i, j].set_xscale("log")
-            ax[i, j].set_yscale("log")
-            ax[i, j].tick_params(labelsize=7)
+            a = ax[i, j]
+            a.set_xscale("log")
+            a.set_yscale("log")
+            a.set_xticks(xs, [f"{v:g}" for v in xs])
+            a.minorticks_off()
+            lo, hi = a.get_ylim()
+            if hi / lo < 10:  # at least a decade: flat curves must look flat
+                mid = math.sqrt(lo * hi)
+                a.set_ylim(mid / 3.2, mid * 3.2)
+            a.tick_params(labelsize=7)
             if j == 0:
                 ax[i, j].legend(fontsize=6)
         speed.legend(fontsize=6, loc="lower right")

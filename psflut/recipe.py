@@ -79,7 +79,7 @@ class TableConfig:
     nodes_per_px: int = 2
     defocus_min_nm: float = -600.0
     defocus_max_nm: float = 600.0
-    defocus_step_nm: float = 10.0
+    defocus_step_nm: float = 50.0
     subsamples_per_node: int = 6
     margin_nodes: int = 3
     theta_step_deg: float = 5.0

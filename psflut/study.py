@@ -45,7 +45,7 @@ __all__ = ["AXES", "StudySettings", "INDISTINGUISHABLE", "run_table_resolution",
 AXES = {
     "nodes_per_px": ("spline nodes per pixel s (s·q ≥ 12 sub-samples per pixel)",
                      (1, 2, 4, 8)),
-    "defocus_step_nm": ("defocus step Δd (nm)", (5.0, 10.0, 25.0, 50.0, 100.0)),
+    "defocus_step_nm": ("defocus step Δd (nm)", (5.0, 10.0, 25.0, 50.0, 100.0, 200.0)),
     "subsamples_per_px": ("pixel-integration sub-samples per pixel s·q", (2, 4, 6, 12, 24)),
     "theta_step_deg": ("orientation grid θ step (°), φ step 2θ", (2.5, 5.0, 10.0, 15.0, 30.0)),
 }
@@ -162,7 +162,7 @@ class _References:
                                      self.y[:k], self.d[:k], st.photons, 0.0, roi=self.roi,
                                      params="xyd", oversampling=st.ref_subsamples)
         self.k_crb = k
-        # Fits: b = 0, N photons, the paper's four θ and three defocus values.
+        # Fits: b = 0, N photons, four orientations (THETAS, PHI), three defocus values.
         rois, truths, case_crb, self.cases = [], [], [], []
         for theta in THETAS:
             for d in DEFOCUS_NM:
@@ -181,9 +181,8 @@ class _References:
         n_cases = len(self.cases)
         self.case_of = np.repeat(np.arange(n_cases), st.n_fits)
         # Direct-model fits of the first n_direct ROIs of every case.
-        self.paired = np.concatenate([np.arange(n_direct_start, n_direct_start + st.n_direct)
-                                      for n_direct_start in range(0, n_cases * st.n_fits,
-                                                                  st.n_fits)])
+        self.paired = (np.arange(n_cases)[:, None] * st.n_fits
+                       + np.arange(st.n_direct)).ravel()
         est = []
         for i in tqdm(self.paired, desc="direct fits", unit="fit", disable=not progress,
                       leave=False):
@@ -207,12 +206,20 @@ def _measure(table, ref: _References, st: StudySettings) -> dict:
                    st.photons, 0.0, roi=ref.roi, params="xyd")
     ratio = np.concatenate([ct[c] / ref.crb_direct[c] for c in ("x", "y", "d")])
 
-    fit_rois(table, ref.rois[:64], ref.theta_fit[:64], PHI, **fit_kw)  # warm-up
-    t0 = time.perf_counter()
-    res = fit_rois(table, ref.rois, ref.theta_fit, PHI, **fit_kw)
-    speed = len(ref.rois) / (time.perf_counter() - t0)
-    est = np.stack([res.x_nm, res.y_nm, res.d_nm], axis=1)
-    ok = res.status == 0
+    # Shared orientation (one per call, the common case: one bank after combining).
+    fit_rois(table, ref.rois[:64], THETAS[0], PHI, **fit_kw)  # warm-up (compilation)
+    n = len(ref.rois)
+    est = np.empty((n, 3))
+    ok = np.empty(n, bool)
+    elapsed = 0.0
+    for theta in THETAS:
+        sel = ref.theta_fit == theta
+        t0 = time.perf_counter()
+        res = fit_rois(table, ref.rois[sel], theta, PHI, **fit_kw)
+        elapsed += time.perf_counter() - t0
+        est[sel] = np.stack([res.x_nm, res.y_nm, res.d_nm], axis=1)
+        ok[sel] = res.status == 0
+    speed = n / elapsed
     bias, sig = [], []
     for c in range(len(ref.cases)):
         sel = (ref.case_of == c) & ok
@@ -220,11 +227,13 @@ def _measure(table, ref: _References, st: StudySettings) -> dict:
         bias.append(np.abs(e.mean(axis=0)) / ref.case_crb[c])
         sig.append(e.std(axis=0) / ref.case_crb[c])
     paired = np.abs(est[ref.paired] - ref.direct_fit) / ref.case_crb[ref.case_of[ref.paired]]
-    # Per-ROI orientations (as with orientation noise): every ROI its own bank weights.
-    jitter = ref.theta_fit + 1e-6 * np.arange(len(ref.rois)) / len(ref.rois)
+    # Per-ROI orientations (orientation noise, per-molecule orientations): every ROI its
+    # own bank weights (6 basis banks, or 16 grid banks).
+    mixed = np.arange(0, n, max(1, n // 64))
+    fit_rois(table, ref.rois[mixed], ref.theta_fit[mixed], PHI, **fit_kw)  # warm-up
     t0 = time.perf_counter()
-    fit_rois(table, ref.rois, jitter, PHI, **fit_kw)
-    speed_per_roi = len(ref.rois) / (time.perf_counter() - t0)
+    fit_rois(table, ref.rois, ref.theta_fit, PHI, **fit_kw)
+    speed_per_roi = n / (time.perf_counter() - t0)
     return {"max_error_rel": float(err.max()), "rms_error_rel": float(np.sqrt(np.mean(err ** 2))),
             "kl_mean": float(kl.mean()), "nonpositive_values": int(np.sum(img <= 0)),
             "crb_ratio_max_dev": float(np.max(np.abs(ratio - 1.0))),
@@ -323,7 +332,8 @@ def recommend(rows: list[dict]) -> dict:
     dict
         ``basis``: the row of the smallest indistinguishable basis table (or None);
         ``grid``: the smallest indistinguishable orientation-grid row (or None);
-        ``base``: the base recipe's row; ``size_ratio`` grid/basis file size.
+        ``base``: the base recipe's row; ``size_ratio`` grid/basis file size; ``rows``;
+        ``values``: axis -> the swept values.
     """
     ok = [r for r in rows if indistinguishable(r)]
     basis = [r for r in ok if r["layout"] == "dipole-basis"]
@@ -332,7 +342,12 @@ def recommend(rows: list[dict]) -> dict:
     pick = min(basis, key=lambda r: r["file_bytes"]) if basis else None
     gpick = min(grid, key=lambda r: r["file_bytes"]) if grid else None
     ratio = gpick["file_bytes"] / base["file_bytes"] if (gpick and base) else None
-    return {"basis": pick, "grid": gpick, "base": base, "size_ratio": ratio}
+    values = {}
+    for r in rows:
+        if "axis" in r:
+            values.setdefault(r["axis"], []).append(r["value"])
+    return {"basis": pick, "grid": gpick, "base": base, "size_ratio": ratio, "rows": rows,
+            "values": {k: sorted(v) for k, v in values.items()}}
 
 
 def recommendation_text(rec: dict) -> str:
@@ -364,17 +379,33 @@ def recommendation_text(rec: dict) -> str:
                      f"{rec['base']['fits_per_s_per_roi_orientation']:.0f} for the basis.")
     else:
         lines.append("No orientation-grid table in the sweep meets it.")
+    for axis, ok in passing_values([r for r in rec["rows"] if "axis" in r]).items():
+        lines.append(f"{AXES[axis][0]}: meets it at {', '.join(f'{v:g}' for v in ok) or 'none'}"
+                     f" of {', '.join(f'{r:g}' for r in rec['values'][axis])}.")
     return "\n".join(lines)
+
+
+def passing_values(rows: list[dict]) -> dict:
+    """Axis -> the swept values whose table is indistinguishable (sorted)."""
+    out = {}
+    for r in rows:
+        out.setdefault(r["axis"], [])
+        if indistinguishable(r):
+            out[r["axis"]].append(r["value"])
+    return {k: sorted(v) for k, v in out.items()}
 
 
 def report_markdown(rows: list[dict], rec: dict, settings: StudySettings, plot_name: str,
                     csv_name: str, command: str) -> str:
     """The study's report (docs/table-resolution.md): recommendation, figure, table."""
     out = ["# Accuracy against table resolution", "",
-           f"Produced by `{command}` (psflut study table-resolution); every number below is "
-           f"in [`{csv_name}`]({csv_name}).", "",
+           f"Produced by `{command or 'psflut study table-resolution'}`; every number below "
+           f"is in [`{csv_name}`]({csv_name}).", "",
            "## Recommendation", "", *[f"- {line}" for line in
                                      recommendation_text(rec).splitlines()], "",
+           "A smaller table that also meets the criteria gains file size and memory only: "
+           "fit speed is set by s and the ROI size. The built-in default keeps a margin "
+           "below the coarsest step that meets them (README, \"Table resolution\").", "",
            f"![accuracy and cost against each resolution axis]({plot_name})", "",
            "## Method", "",
            "One recipe axis is varied at a time around the base recipe. References from the "
@@ -389,11 +420,15 @@ def report_markdown(rows: list[dict], rec: dict, settings: StudySettings, plot_n
            "known (model errors show most: nothing else absorbs them) for bias and σ/CRB; "
            f"the first {settings.n_direct} ROIs of every case also fitted with `fit_direct` "
            "(12² sub-samples) for the paired difference. Speeds: 2-core machine, after a "
-           "warm-up, all cases at once; `per-ROI θ` gives every ROI its own orientation "
-           "weights (orientation noise, per-molecule orientations).", "",
+           "warm-up, one call per orientation (the table collapsed to one bank); `per-ROI θ` "
+           "fits all cases in one call, every ROI with its own orientation weights "
+           "(orientation noise, per-molecule orientations: 6 basis or 16 grid banks). This "
+           "VM's timings vary by ±30 % between runs. The max |bias|/CRB of ~0.09 shared by "
+           "all good tables is the Monte-Carlo floor (12 cases x 3 coordinates, "
+           f"σ/√{settings.n_fits} each).", "",
            "## All tables", "",
            "| axis | value | layout | MB | build s | max err | RMS err | KL | CRB dev | "
-           "max |bias|/CRB | σ/CRB | paired p95/CRB | fits/s | per-ROI θ fits/s |",
+           "max \\|bias\\|/CRB | σ/CRB | paired p95/CRB | fits/s | per-ROI θ fits/s |",
            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         out.append(

@@ -20,7 +20,7 @@ from psflut.simulate import simulate_rois
 from psflut.status import FitStatus
 
 # A 17 px table over the paper's defocus range, coarse in d (the PSF is smooth in d:
-# 25 nm steps give the same error as 10 nm) so that it builds in a few seconds.
+# 25 nm steps give the same error as 10 or 50 nm) so that it builds in a few seconds.
 RECIPE = dict(defocus_min_nm=-600.0, defocus_max_nm=600.0, defocus_step_nm=25.0)
 PHI = math.pi / 4
 

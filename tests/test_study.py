@@ -8,7 +8,7 @@ import pytest
 
 from psflut import InputError, Recipe
 from psflut.cli import main
-from psflut.study import (AXES, INDISTINGUISHABLE, StudySettings, recommend,
+from psflut.study import (AXES, INDISTINGUISHABLE, StudySettings, passing_values, recommend,
                           run_table_resolution, variant)
 
 TINY = StudySettings(n_configs=20, n_crb=4, n_fits=20, n_direct=1)
@@ -36,7 +36,8 @@ def test_recommendation_rule():
     def row(layout, size, p95, err, base=False):
         return {"layout": layout, "file_bytes": size, "paired_p95_over_crb": p95,
                 "max_error_rel": err, "is_base": base, "fits_per_s_per_roi_orientation": 1.0}
-    rows = [row("dipole-basis", 6e6, 0.01, 1e-4, base=True), row("dipole-basis", 2e6, 0.02, 2e-4),
+    rows = [row("dipole-basis", 6e6, 0.01, 1e-4, base=True),
+            row("dipole-basis", 2e6, 0.02, 2e-4),
             row("dipole-basis", 1e6, 0.5, 2e-3), row("orientation-grid", 7e8, 0.02, 9e-4),
             row("orientation-grid", 3e7, 0.3, 5e-2)]
     rec = recommend(rows)
@@ -44,6 +45,9 @@ def test_recommendation_rule():
     assert rec["grid"]["file_bytes"] == 7e8
     assert rec["size_ratio"] == pytest.approx(7e8 / 6e6)
     assert INDISTINGUISHABLE["paired_p95_over_crb"] == 0.1
+    for i, r in enumerate(rows):
+        r.update(axis="a" if r["layout"] == "dipole-basis" else "b", value=float(i))
+    assert passing_values(rows) == {"a": [0.0, 1.0], "b": [3.0]}
 
 
 def test_study_measures_resolution_against_the_direct_model():

@@ -426,6 +426,15 @@ def test_store_validation_replaces_the_file_atomically(table, table_file, tmp_pa
     assert t2.validation["n"] == 5 and t2.sha256 == table.sha256
 
 
+def test_saved_files_follow_the_umask_not_mkstemp(table, tmp_path):
+    # mkstemp's 0600 would keep a shared table from other users and cluster workers
+    import os
+    old = os.umask(0o022)
+    os.umask(old)
+    mode = table.save(tmp_path / "shared.h5").stat().st_mode & 0o777
+    assert mode == 0o666 & ~old
+
+
 def test_build_or_open_never_overwrites_another_recipe(table_file, tmp_path):
     from psflut.table import build_or_open
     path = _copy(table_file, tmp_path / "other.h5")

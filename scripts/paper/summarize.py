@@ -25,7 +25,7 @@ def summarize(out_dir, suffix=""):
         group = "start" if "start" in rows[0] else "panel" if "panel" in rows[0] else None
         for g in sorted({r[group] for r in rows}) if group else [None]:
             sel = [r for r in rows if group is None or r[group] == g]
-            f = lambda k: [float(r[k]) for r in sel]  # noqa: E731
+            f = lambda k, sel=sel: [float(r[k]) for r in sel]  # noqa: E731
             ratios = [float(r[f"sigma_{k}"]) / float(r[f"crb_{k}"]) for r in sel
                       for k in "xyd" if f"crb_{k}" in r and float(r[f"crb_{k}"]) < 1e4]
             name = path.stem + (f" ({g})" if g else "")
