@@ -112,7 +112,7 @@ def _table_report(path, model, rng, echo):
     table, built = build_or_open(None, path, echo=echo)
     v = table.validation
     echo(f"table {path}: {'built' if built else 'reused'} in {time.perf_counter() - t0:.1f} s, "
-         f"{table.nbytes / 1e6:.0f} MB, {table.layout}")
+         f"{table.nbytes / 1e6:.1f} MB, {table.layout}")
     if all(k in v for k in (*TOLERANCES, "n", "passed")):
         deriv = max(v[f"deriv_{k}_max_rel"] for k in "xyd")
         crb = max(v[f"crb_{k}_max_dev"] for k in "xyd")
