@@ -30,6 +30,8 @@ def main(argv=None):
     ap.add_argument("--validate-n", type=int, default=500,
                     help="configurations a newly built table is validated with")
     ap.add_argument("--only", help="comma-separated subset, e.g. fig4,fig5")
+    ap.add_argument("--skip-existing", action="store_true",
+                    help="skip figures whose CSV and PNG exist (continue an interrupted run)")
     args = ap.parse_args(argv)
     names = FIGURES + ("compare_axial",)
     if args.only:
@@ -49,6 +51,12 @@ def main(argv=None):
     t0 = time.perf_counter()
     times = {}
     for name in names:
+        tag = name if name == "compare_axial" or args.axial_term == "exact" else \
+            f"{name}-{args.axial_term}"
+        done = all((Path(args.out_dir) / f"{tag}.{ext}").exists() for ext in ("csv", "png"))
+        if args.skip_existing and done:
+            print(f"{name}: done before, skipped")
+            continue
         t = time.perf_counter()
         module = importlib.import_module(name)
         module.main(["--out-dir", args.out_dir] if name == "compare_axial" else common)
