@@ -4,7 +4,7 @@
 Runs each figure script of this folder in turn, in this process (tables are built once
 and reused), then ``compare_axial.py``. Options are passed to every script; ``--n``
 overrides each figure's own default (1000 fits per point; 1500 for S1, 5000 for Fig. 3).
-The full run takes about 25 minutes on 2 cores; see docs/paper-reproduction.md.
+The full run takes about 17 minutes on 2 cores; see docs/paper-reproduction.md.
 """
 
 import argparse

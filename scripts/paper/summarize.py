@@ -42,7 +42,7 @@ def summarize(out_dir, suffix=""):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--out-dir", default="paper-figures")
-    ap.add_argument("--suffix", default="", help="e.g. -hinterer2022")
+    ap.add_argument("--suffix", default="", help="e.g. --suffix=-hinterer2022")
     args = ap.parse_args(argv)
     print(summarize(args.out_dir, args.suffix))
 
