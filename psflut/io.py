@@ -24,7 +24,9 @@ _UMASK = os.umask(0o022)  # read once at import (os.umask only reads by setting)
 os.umask(_UMASK)
 
 __all__ = ["ROIS_FORMAT", "ROIS_FORMAT_VERSION", "FITS_FORMAT", "write_rois", "read_rois",
-           "atomic_path", "write_fits", "read_orientations"]
+           "atomic_path", "write_fits", "read_orientations", "read_columns", "write_part",
+           "read_part", "write_localizations", "read_localizations", "write_picasso",
+           "write_thunderstorm"]
 
 FITS_FORMAT = "psflut-fits"
 FITS_FORMAT_VERSION = 1
@@ -154,6 +156,47 @@ def write_fits(path, result, attrs: dict) -> None:
             f.create_dataset(f"crb_{key}", data=value)
 
 
+def read_columns(path, required, max_rows=None) -> dict:
+    """Named numeric columns from a CSV with a header or an HDF5 file of 1-D datasets.
+
+    Every column in ``required`` must be present, equally long and finite; one line
+    naming the file and the missing column otherwise.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: no such file")
+    cols = {}
+    if path.suffix.lower() in (".h5", ".hdf5"):
+        try:
+            with h5py.File(path, "r") as f:
+                for k in required:
+                    if k not in f or not isinstance(f[k], h5py.Dataset) or f[k].ndim != 1:
+                        raise InputError(f"{path}: needs 1-D datasets {', '.join(required)} "
+                                         f"(missing {k!r})")
+                    cols[k] = np.asarray(f[k][:max_rows], float)
+        except OSError as exc:
+            raise InputError(f"{path}: not a readable HDF5 file ({exc})") from None
+    else:
+        try:
+            table = np.genfromtxt(path, delimiter=",", names=True, dtype=float,
+                                  max_rows=max_rows, deletechars="")
+        except (ValueError, TypeError) as exc:
+            raise InputError(f"{path}: not a CSV with a header ({exc})") from None
+        names = table.dtype.names or ()
+        for k in required:
+            if k not in names:
+                raise InputError(f"{path}: needs CSV columns {', '.join(required)} "
+                                 f"(missing {k!r}; header has {', '.join(names) or 'none'})")
+            cols[k] = np.atleast_1d(table[k]).astype(float)
+    lengths = {v.size for v in cols.values()}
+    if len(lengths) > 1:
+        raise InputError(f"{path}: columns {', '.join(required)} differ in length")
+    for k, v in cols.items():
+        if not np.all(np.isfinite(v)):
+            raise InputError(f"{path}: column {k!r} has missing, NaN or inf values")
+    return cols
+
+
 def read_orientations(path, n: int):
     """θ and φ per ROI (rad) from a CSV (header with ``theta`` and ``phi``) or an HDF5
     file (datasets ``theta`` and ``phi``); ``n`` rows expected.
@@ -162,25 +205,110 @@ def read_orientations(path, n: int):
     -------
     theta, phi : (n,) ndarray
     """
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: no such orientation file")
-    if path.suffix.lower() in (".h5", ".hdf5"):
-        try:
-            with h5py.File(path, "r") as f:
-                theta, phi = (np.asarray(f[k][...], float) for k in ("theta", "phi"))
-        except (OSError, KeyError) as exc:
-            raise InputError(f"{path}: needs datasets theta and phi ({exc})") from None
-    else:
-        try:
-            table = np.genfromtxt(path, delimiter=",", names=True, dtype=float,
-                                  max_rows=n + 1)
-            theta, phi = np.atleast_1d(table["theta"]), np.atleast_1d(table["phi"])
-        except (ValueError, TypeError) as exc:
-            raise InputError(f"{path}: needs a CSV header with theta and phi columns "
-                             f"({exc})") from None
-    if theta.shape != (n,) or phi.shape != (n,):
+    cols = read_columns(path, ("theta", "phi"), max_rows=n + 1)
+    theta, phi = cols["theta"], cols["phi"]
+    if theta.shape != (n,):
         raise InputError(f"{path}: {theta.size} orientations for {n} ROIs")
-    if not (np.all(np.isfinite(theta)) and np.all(np.isfinite(phi))):
-        raise InputError(f"{path}: theta and phi must be finite numbers (radians)")
     return theta, phi
+
+
+# -- localization files (psflut localize) -------------------------------------------------
+LOCS_FORMAT = "psflut-localizations"
+
+
+def write_part(path, cols: dict, counts: dict) -> None:
+    """One finished chunk: its columns and counts, written atomically."""
+    with atomic_path(path) as tmp:
+        with h5py.File(tmp, "w") as f:
+            for k, v in cols.items():
+                f.create_dataset(k, data=v)
+            for k, v in counts.items():
+                f.attrs[k] = int(v)
+
+
+def read_part(path, names) -> tuple[dict, dict]:
+    with h5py.File(path, "r") as f:
+        return ({k: f[k][()] for k in names},
+                {k: int(v) for k, v in f.attrs.items()})
+
+
+def write_localizations(path, cols: dict, units: dict, meta: dict, summary: dict) -> None:
+    """The native file: one dataset per column (with its unit), provenance, summary."""
+    with atomic_path(path) as tmp:
+        with h5py.File(tmp, "w") as f:
+            f.attrs["format"] = LOCS_FORMAT
+            f.attrs["format_version"] = 1
+            f.attrs["provenance"] = json.dumps(meta, sort_keys=True, default=str)
+            f.attrs["summary"] = json.dumps(summary, sort_keys=True)
+            from . import __version__
+            f.attrs["psflut_version"] = __version__
+            g = f.create_group("localizations")
+            for k, v in cols.items():
+                ds = g.create_dataset(k, data=v)
+                ds.attrs["unit"] = units.get(k, "")
+
+
+def read_localizations(path) -> tuple[dict, dict]:
+    """Columns and provenance of a native localization file."""
+    path = Path(path)
+    try:
+        with h5py.File(path, "r") as f:
+            if f.attrs.get("format") != LOCS_FORMAT:
+                raise InputError(f"{path}: not a psflut localization file")
+            cols = {k: v[()] for k, v in f["localizations"].items()}
+            return cols, json.loads(f.attrs["provenance"])
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read ({exc})") from None
+
+
+#: Picasso /locs fields: name -> (native column or None, dtype).
+PICASSO_FIELDS = (("frame", "u4"), ("x", "f4"), ("y", "f4"), ("photons", "f4"),
+                  ("sx", "f4"), ("sy", "f4"), ("bg", "f4"), ("lpx", "f4"), ("lpy", "f4"),
+                  ("z", "f4"), ("lpz", "f4"), ("log_likelihood", "f4"),
+                  ("iterations", "i4"), ("theta", "f4"), ("phi", "f4"))
+
+
+def write_picasso(path, cols: dict, frame_shape, n_frames: int, pixel_nm: float) -> Path:
+    """Picasso HDF5 (``/locs``) and its ``_locs.yaml`` sidecar; returns the YAML path.
+
+    x, y in camera pixels (pixel centre = integer, Picasso's convention), lpx, lpy the CRB
+    in pixels, z and lpz in nm, bg photons per pixel. ``sx``, ``sy`` (Gaussian widths,
+    which this model has none of) are 1 so Picasso's filters accept the file.
+    """
+    n = cols["frame"].size
+    locs = np.zeros(n, dtype=[(k, t) for k, t in PICASSO_FIELDS])
+    src = {"frame": cols["frame"], "x": cols["x_px"], "y": cols["y_px"],
+           "photons": cols["photons"], "sx": np.ones(n), "sy": np.ones(n),
+           "bg": cols["background"], "lpx": cols["crb_x_nm"] / pixel_nm,
+           "lpy": cols["crb_y_nm"] / pixel_nm, "z": cols["z_nm"], "lpz": cols["crb_z_nm"],
+           "log_likelihood": cols["loglik"], "iterations": cols["iterations"],
+           "theta": cols["theta"], "phi": cols["phi"]}
+    for k, _ in PICASSO_FIELDS:
+        locs[k] = src[k]
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        with h5py.File(tmp, "w") as f:
+            f.create_dataset("locs", data=locs)
+    yaml_path = path.with_suffix(".yaml")
+    text = (f"Frames: {int(n_frames)}\nHeight: {int(frame_shape[0])}\n"
+            f"Width: {int(frame_shape[1])}\nPixelsize: {float(pixel_nm)}\n"
+            "Generated by: psflut localize\n")
+    with atomic_path(yaml_path) as tmp:
+        tmp.write_text(text)
+    return yaml_path
+
+
+THUNDERSTORM_HEADER = ('"id","frame","x [nm]","y [nm]","z [nm]","intensity [photon]",'
+                       '"offset [photon]","uncertainty_xy [nm]","uncertainty_z [nm]"')
+
+
+def write_thunderstorm(path, cols: dict, pixel_nm: float) -> None:
+    """ThunderSTORM CSV: 1-based frames, nm from the image corner (+0.5 px)."""
+    n = cols["frame"].size
+    data = np.column_stack([np.arange(1, n + 1), cols["frame"] + 1,
+                            (cols["x_px"] + 0.5) * pixel_nm, (cols["y_px"] + 0.5) * pixel_nm,
+                            cols["z_nm"], cols["photons"], cols["background"],
+                            0.5 * (cols["crb_x_nm"] + cols["crb_y_nm"]), cols["crb_z_nm"]])
+    with atomic_path(path) as tmp:
+        np.savetxt(tmp, data, delimiter=",", header=THUNDERSTORM_HEADER, comments="",
+                   fmt=["%d", "%d"] + ["%.6g"] * 7)

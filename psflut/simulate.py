@@ -19,7 +19,7 @@ from .errors import InputError
 from .optics import OpticalSystem
 from .orientation import basis_weights, dipole_vector
 
-__all__ = ["GroundTruth", "simulate_rois", "MAX_LATTICE_PITCH_NM"]
+__all__ = ["GroundTruth", "simulate_rois", "MAX_LATTICE_PITCH_NM", "MovieTruth", "simulate_movie"]
 
 #: Largest pitch of the lattice on which true positions are drawn, nm.
 MAX_LATTICE_PITCH_NM = 1.0
@@ -206,3 +206,90 @@ def lattice_psfs(model: DirectPSF, n: int, theta, phi, d_nm: float,
         pix = block.reshape(-1, roi, q, roi, q).mean(axis=(2, 4))
         psf[i] = pix[0] if single else np.tensordot(weights[i], pix, axes=1)
     return kx, ky, delta, psf
+
+
+@dataclasses.dataclass(frozen=True)
+class MovieTruth:
+    """Ground truth of a simulated movie; every array has shape (k,), one per emitter.
+
+    ``x_px``, ``y_px`` are camera pixels (pixel centre = integer, x along columns),
+    ``d_nm`` the defocus, ``photons`` all collected photons, ``theta``/``phi`` the true
+    orientation and ``theta_noisy``/``phi_noisy`` what an orientation file reports.
+    """
+
+    frame: np.ndarray
+    x_px: np.ndarray
+    y_px: np.ndarray
+    d_nm: np.ndarray
+    photons: np.ndarray
+    theta: np.ndarray
+    phi: np.ndarray
+    theta_noisy: np.ndarray
+    phi_noisy: np.ndarray
+
+
+def simulate_movie(optics: OpticalSystem | None, n_frames: int, shape=(256, 256),
+                   per_frame: int = 20, photons=(5e4, 5e5), d_range_nm=(-400.0, 400.0),
+                   background: float = 100.0, angle_noise_deg: float = 2.0,
+                   camera_maps: dict | None = None, patch: int = 25, min_separation_px=None,
+                   oversampling: int = 9, rng=None, model: DirectPSF | None = None):
+    """A movie of isolated fixed dipoles, in camera ADU, with its ground truth.
+
+    Each frame holds ``per_frame`` emitters at random positions at least
+    ``min_separation_px`` apart (default ``patch``) and ``patch/2`` from the border,
+    random orientations (uniform on the hemisphere), defocus uniform in ``d_range_nm``,
+    photons log-uniform in ``photons``; each PSF is the direct model on a ``patch`` x
+    ``patch`` pixel square (``oversampling`` sub-samples). Background: ``background``
+    photons per pixel; Poisson noise, then ADU = gain · photons + offset + Normal(0,
+    variance) with the (h, w) ``camera_maps`` (``offset`` ADU, ``gain`` ADU per photon,
+    ``variance`` ADU²; default: ADU = photons).
+
+    Returns
+    -------
+    movie : (n_frames, h, w) float64, ADU
+    truth : MovieTruth
+    """
+    rng = np.random.default_rng(rng)
+    model = DirectPSF(optics) if model is None else model
+    h, w = shape
+    half = patch // 2
+    sep = patch if min_separation_px is None else min_separation_px
+    maps = camera_maps or {"offset": np.zeros(shape), "gain": np.ones(shape),
+                           "variance": np.zeros(shape)}
+    frames, xs, ys = [], [], []
+    for f in range(n_frames):
+        pts = []
+        for _ in range(200 * per_frame):
+            if len(pts) == per_frame:
+                break
+            p = rng.uniform([half + 1, half + 1], [w - half - 2, h - half - 2])
+            if all((p[0] - q[0]) ** 2 + (p[1] - q[1]) ** 2 >= sep * sep for q in pts):
+                pts.append(p)
+        frames += [f] * len(pts)
+        xs += [p[0] for p in pts]
+        ys += [p[1] for p in pts]
+    k = len(frames)
+    frame = np.asarray(frames, np.int64)
+    x, y = np.asarray(xs), np.asarray(ys)
+    theta = np.arccos(rng.uniform(0.0, 1.0, k))
+    phi = rng.uniform(0.0, 2 * math.pi, k)
+    d = rng.uniform(*d_range_nm, k)
+    n_ph = np.exp(rng.uniform(math.log(photons[0]), math.log(photons[1]), k))
+    pix = model.optics.pixel_size_nm
+    cx, cy = np.rint(x).astype(int), np.rint(y).astype(int)
+    expected = np.full((n_frames, h, w), float(background))
+    for lo in range(0, k, 64):
+        sl = slice(lo, lo + 64)
+        psf = model.roi(theta[sl], phi[sl], (x[sl] - cx[sl]) * pix, (y[sl] - cy[sl]) * pix,
+                        d[sl], roi=patch, oversampling=oversampling)
+        for j, i in enumerate(range(lo, min(lo + 64, k))):
+            expected[frame[i], cy[i] - half:cy[i] + half + 1,
+                     cx[i] - half:cx[i] + half + 1] += n_ph[i] * psf[j]
+    counts = rng.poisson(expected).astype(float)
+    movie = counts * maps["gain"] + maps["offset"] + rng.normal(
+        0.0, 1.0, counts.shape) * np.sqrt(maps["variance"])
+    noise = math.radians(angle_noise_deg)
+    truth = MovieTruth(frame=frame, x_px=x, y_px=y, d_nm=d, photons=n_ph, theta=theta,
+                       phi=phi, theta_noisy=theta + rng.normal(0.0, noise, k),
+                       phi_noisy=phi + rng.normal(0.0, noise, k))
+    return movie, truth

@@ -1,0 +1,124 @@
+"""Camera movies, read a range of frames at a time (never the whole movie in memory).
+
+TIFF / OME-TIFF (tifffile: memory-mapped when the file allows it, page by page
+otherwise), ``.npy`` stacks (memory-mapped, ``allow_pickle=False``) and HDF5 stacks (the
+dataset ``movie``, or the file's only 3-D dataset). Frames are (height, width) arrays of
+camera counts (ADU).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+
+__all__ = ["Movie", "open_movie"]
+
+
+class Movie:
+    """A read-only movie of ``n_frames`` frames of ``shape`` (height, width), ADU.
+
+    Use :func:`open_movie`; :meth:`read` returns frames ``[start, stop)`` as float64.
+    Opening is cheap and each call re-opens nothing: workers in other processes open
+    their own :class:`Movie` from the path.
+    """
+
+    def __init__(self, path, kind, n_frames, shape, reader):
+        self.path = Path(path)
+        self.kind = kind
+        self.n_frames = int(n_frames)
+        self.shape = tuple(int(s) for s in shape)
+        self._reader = reader
+
+    def read(self, start: int, stop: int) -> np.ndarray:
+        """Frames ``start`` … ``stop − 1`` as a (k, height, width) float64 array."""
+        if not 0 <= start <= stop <= self.n_frames:
+            raise InputError(f"{self.path}: frames {start}..{stop} outside 0..{self.n_frames}")
+        try:
+            return np.asarray(self._reader(start, stop), dtype=float)
+        except (OSError, ValueError, KeyError) as exc:
+            raise InputError(f"{self.path}: cannot read frames {start}..{stop} ({exc})") \
+                from None
+
+    def __repr__(self):
+        return f"Movie({str(self.path)!r}, {self.kind}, {self.n_frames} x {self.shape})"
+
+
+def open_movie(path) -> Movie:
+    """Open a TIFF/OME-TIFF, .npy or HDF5 movie; one-line errors for unreadable files."""
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"{p}: movie not found")
+    suffix = "".join(p.suffixes[-2:]).lower() if p.name.lower().endswith(".ome.tif") else \
+        p.suffix.lower()
+    try:
+        if suffix in (".tif", ".tiff", ".ome.tif"):
+            return _tiff(p)
+        if suffix == ".npy":
+            arr = np.load(p, mmap_mode="r", allow_pickle=False)
+            return _array(p, "npy", arr)
+        if suffix in (".h5", ".hdf5"):
+            return _hdf5(p)
+    except InputError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - any parser failure is the file's fault
+        raise InputError(f"{p}: not a readable movie ({type(exc).__name__}: {exc})") \
+            from None
+    raise InputError(f"{p}: unknown movie format {suffix!r} (use .tif, .ome.tif, .npy, .h5)")
+
+
+def _array(p, kind, arr):
+    if arr.ndim == 2:
+        arr = arr[None]
+    if arr.ndim != 3 or min(arr.shape) < 1:
+        raise InputError(f"{p}: a movie must be (frames, height, width), got {arr.shape}")
+    if not np.issubdtype(arr.dtype, np.number):
+        raise InputError(f"{p}: movie data must be numbers, got {arr.dtype}")
+    return Movie(p, kind, arr.shape[0], arr.shape[1:], lambda a, b: arr[a:b])
+
+
+def _tiff(p):
+    import tifffile
+
+    with tifffile.TiffFile(p) as tf:
+        series = tf.series[0]
+        shape = series.shape
+    if len(shape) == 2:
+        shape = (1,) + tuple(shape)
+    if len(shape) != 3:
+        raise InputError(f"{p}: expected one stack of 2-D frames, got shape {shape}")
+    try:
+        arr = tifffile.memmap(p, mode="r")
+        return _array(p, "tiff", arr.reshape(shape))
+    except (ValueError, OSError):
+        pass  # compressed or tiled: page by page
+
+    def read(a, b):
+        with tifffile.TiffFile(p) as tf:
+            return np.stack([tf.pages[i].asarray() for i in range(a, b)]) if b > a else \
+                np.empty((0,) + shape[1:])
+    return Movie(p, "tiff", shape[0], shape[1:], read)
+
+
+def _hdf5(p):
+    import h5py
+
+    with h5py.File(p, "r") as f:
+        if "movie" in f:
+            name = "movie"
+        else:
+            names = [k for k, v in f.items() if isinstance(v, h5py.Dataset) and v.ndim == 3]
+            if len(names) != 1:
+                raise InputError(f"{p}: no dataset 'movie' and not exactly one 3-D dataset")
+            name = names[0]
+        ds = f[name]
+        if ds.ndim != 3:
+            raise InputError(f"{p}: dataset {name!r} must be (frames, height, width)")
+        n, shape = ds.shape[0], ds.shape[1:]
+
+    def read(a, b):
+        with h5py.File(p, "r") as f:
+            return f[name][a:b]
+    return Movie(p, "hdf5", n, shape, read)
