@@ -73,6 +73,50 @@ def _cmd_study_table_resolution(args) -> int:
     return 0
 
 
+def _cmd_localize(args) -> int:
+    from .camera import Camera
+    from .localize import LocalizeSettings, dask_executor, localize, write_outputs
+
+    formats = tuple(f for f in args.format.split(",") if f)
+    bad = set(formats) - {"native", "picasso", "thunderstorm"}
+    if bad:
+        raise InputError(f"--format: unknown {', '.join(sorted(bad))} "
+                         "(native, picasso, thunderstorm)")
+    if args.orientation and (args.theta is not None or args.fit_orientation):
+        raise InputError("give one orientation source: --theta/--phi, --orientation or "
+                         "--fit-orientation")
+    camera = Camera.from_toml(args.camera) if args.camera else Camera()
+    settings = LocalizeSettings(chunk_frames=args.chunk_frames, threshold=args.threshold,
+                                theta=args.theta, phi=args.phi,
+                                params="xydNb+thetaphi" if args.fit_orientation else "xydNb")
+    executor, close = (dask_executor(args.workers, args.scheduler)
+                       if (args.workers or args.scheduler) else (None, None))
+    try:
+        s = localize(args.movie, args.table, args.output, camera, settings,
+                     orientation_path=args.orientation, executor=executor,
+                     resume=args.resume, radius_px=args.match_radius,
+                     provenance={"command": " ".join(["psflut", *sys.argv[1:]])})
+    finally:
+        if close:
+            close()
+    fits = ", ".join(f"{k} {v}" for k, v in s["fits"].items() if v)
+    print(f"{s['frames']} frames, {s['candidates']} candidates ({s['dropped_border']} at the "
+          f"border, {s['dropped_close']} too close to another, {s['no_orientation']} without "
+          f"an orientation dropped); fits: {fits or 'none'}; median CRB x "
+          f"{s['median_crb_x_nm']:.2f} nm; {s['localizations']} localizations in "
+          f"{s['seconds']:.1f} s ({s['per_second']:.0f}/s)")
+    for p in write_outputs(args.output, formats):
+        print(f"wrote {p}")
+    if args.plot:
+        from .io import read_localizations
+        from .plots import plot_localizations
+        cols, meta = read_localizations(args.output)
+        from pathlib import Path
+        png = plot_localizations(cols, meta, Path(args.output).with_suffix(".png"))
+        print(f"wrote {png}")
+    return 0
+
+
 def _cmd_build_tables(args) -> int:
     import time
     from pathlib import Path
@@ -273,6 +317,40 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--phi", type=angle, required=True, help="azimuth, rad")
     e.add_argument("-o", "--output", required=True, help="output HDF5 file")
     e.set_defaults(func=_cmd_export_spline)
+
+    lo = sub.add_parser("localize", help="localize a camera movie (TIFF, .npy, HDF5)",
+                        description="Detect, fit and write every emitter of a movie: camera "
+                        "ADU to photons, difference-of-Gaussians detection with a threshold "
+                        "in noise units, ROIs of the table's size, orientation per "
+                        "candidate, fit_rois, native HDF5 (+ Picasso / ThunderSTORM). Work "
+                        "goes in chunks of frames, each saved as it finishes beside the "
+                        "output: --resume continues an interrupted run.")
+    lo.add_argument("movie", help="TIFF / OME-TIFF, .npy or HDF5 stack of frames (ADU)")
+    lo.add_argument("--table", required=True, help="PSF table (psflut build-tables)")
+    lo.add_argument("--camera", metavar="TOML", help="[camera]: baseline (ADU), sensitivity "
+                    "(electrons/ADU), em_gain, quantum_efficiency; optional sCMOS maps "
+                    "offset (ADU), variance (ADU^2), gain (ADU per electron!) as .npy/HDF5 "
+                    "(default: ADU = photons)")
+    lo.add_argument("--theta", type=angle, help="inclination of every emitter, rad")
+    lo.add_argument("--phi", type=angle, help="azimuth of every emitter, rad")
+    lo.add_argument("--orientation", metavar="FILE", help="per-molecule orientations: CSV "
+                    "or HDF5 with frame (0-based), x, y (camera px), theta, phi (rad)")
+    lo.add_argument("--match-radius", type=float, default=3.0,
+                    help="orientation-file match radius, px (default 3)")
+    lo.add_argument("--fit-orientation", action="store_true",
+                    help="fit theta and phi too (dipole-basis tables)")
+    lo.add_argument("-o", "--output", required=True, help="native localization HDF5")
+    lo.add_argument("--format", default="native", help="comma-separated: native (always), "
+                    "picasso (OUT_locs.hdf5 + .yaml), thunderstorm (OUT.csv)")
+    lo.add_argument("--chunk-frames", type=int, default=200, help="frames per work unit")
+    lo.add_argument("--threshold", type=float, default=6.0,
+                    help="detection threshold, in units of the filtered image's noise")
+    lo.add_argument("--resume", action="store_true", help="continue an interrupted run")
+    lo.add_argument("--workers", type=int, help="run on a local Dask cluster of N workers")
+    lo.add_argument("--scheduler", metavar="ADDRESS", help="run on an existing Dask cluster")
+    lo.add_argument("--plot", action="store_true", help="PNG: rendered image, CRB and z "
+                    "histograms")
+    lo.set_defaults(func=_cmd_localize)
 
     st = sub.add_parser("study", help="studies: table-resolution",
                         description="Studies that inform the defaults.")

@@ -343,7 +343,7 @@ def chunks(n_frames: int, chunk_frames: int):
 def localize(movie_path, table_path, output, camera: Camera | None = None,
              settings: LocalizeSettings | None = None, orientation_path=None,
              executor: Executor | None = None, resume: bool = False, progress: bool = True,
-             provenance: dict | None = None, echo=print) -> dict:
+             provenance: dict | None = None, echo=print, radius_px: float = 3.0) -> dict:
     """Localize a whole movie; writes ``output`` (native HDF5) and returns a summary.
 
     Parameters
@@ -389,7 +389,7 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
     camera.maps(movie.shape)                  # shape and unit checks of the map files
     orient_free = "theta" in settings.params
     if orientation_path is not None:
-        OrientationTable(orientation_path)    # missing columns fail here
+        OrientationTable(orientation_path, radius_px)  # missing columns fail here
     elif not orient_free and (settings.theta is None or settings.phi is None):
         raise InputError("give --theta and --phi, an orientation file, or fit the orientation")
     output = Path(output)
@@ -411,7 +411,8 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
     try:
         futures = {executor.submit(process_chunk, str(movie_path), str(table_path), camera,
                                    settings, a, b, None if orientation_path is None
-                                   else str(orientation_path)): i for i, a, b in todo}
+                                   else str(orientation_path), radius_px): i
+                   for i, a, b in todo}
         from concurrent.futures import as_completed
         for fut in tqdm(as_completed(futures), total=len(futures), desc="localize",
                         unit="chunk", disable=not progress):
@@ -445,3 +446,83 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
     write_localizations(output, all_cols, COLUMNS, meta, summary)
     shutil.rmtree(parts)
     return summary
+
+
+def dask_executor(workers: int | None = None, scheduler: str | None = None):
+    """A Dask ``distributed`` executor: a local cluster of ``workers`` processes, or the
+    scheduler at ``scheduler``. Returns (executor, close)."""
+    try:
+        from distributed import Client, LocalCluster
+    except ImportError:
+        raise InputError("--workers/--scheduler need Dask: pip install 'psflut[dask]'") \
+            from None
+    if scheduler:
+        client = Client(scheduler)
+        cluster = None
+    else:
+        cluster = LocalCluster(n_workers=int(workers), threads_per_worker=1,
+                               processes=True, dashboard_address=None)
+        client = Client(cluster)
+
+    def close():
+        client.close()
+        if cluster is not None:
+            cluster.close()
+    return client.get_executor(), close
+
+
+def write_outputs(native_path, formats=("native",), echo=print) -> list[Path]:
+    """Convert the native file to Picasso and/or ThunderSTORM files beside it."""
+    from .io import read_localizations, write_picasso, write_thunderstorm
+
+    cols, meta = read_localizations(native_path)
+    native_path = Path(native_path)
+    stem = native_path.with_suffix("")
+    written = [native_path]
+    pix = float(meta["pixel_size_nm"])
+    if "picasso" in formats:
+        loc = stem.with_name(stem.name + "_locs.hdf5")
+        from .movie import open_movie
+        n_frames = open_movie(meta["movie"]).n_frames if Path(meta["movie"]).exists() \
+            else int(cols["frame"].max() + 1 if cols["frame"].size else 0)
+        yaml = write_picasso(loc, cols, meta["frame_shape"], n_frames, pix)
+        written += [loc, yaml]
+    if "thunderstorm" in formats:
+        csv_path = stem.with_suffix(".csv")
+        write_thunderstorm(csv_path, cols, pix)
+        written.append(csv_path)
+    return written
+
+
+def match_localizations(truth_frame, truth_x, truth_y, frame, x, y, radius: float):
+    """One-to-one matching of localizations to ground truth, per frame (EPFL 2016 rules:
+    greedy by distance, pairs farther than ``radius`` are not matched).
+
+    Parameters
+    ----------
+    truth_frame, truth_x, truth_y : (k,) arrays
+    frame, x, y : (m,) arrays
+        Same units as ``radius``.
+
+    Returns
+    -------
+    (p, 2) int ndarray
+        Index pairs (truth, localization).
+    """
+    pairs = []
+    for f in np.unique(truth_frame):
+        a = np.flatnonzero(truth_frame == f)
+        b = np.flatnonzero(frame == f)
+        if not b.size:
+            continue
+        dist = np.hypot(truth_x[a, None] - x[None, b], truth_y[a, None] - y[None, b])
+        used_a, used_b = set(), set()
+        for flat in np.argsort(dist, axis=None):
+            i, j = divmod(int(flat), b.size)
+            if dist[i, j] > radius:
+                break
+            if i not in used_a and j not in used_b:
+                used_a.add(i)
+                used_b.add(j)
+                pairs.append((a[i], b[j]))
+    return np.array(pairs, dtype=int).reshape(-1, 2)

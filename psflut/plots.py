@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-__all__ = ["plot_example_psfs", "plot_table_resolution"]
+__all__ = ["plot_example_psfs", "plot_table_resolution", "plot_localizations"]
 
 THETAS = (("π/2", math.pi / 2), ("π/3", math.pi / 3), ("π/6", math.pi / 6), ("0", 0.0))
 
@@ -113,3 +113,36 @@ def plot_table_resolution(rows, path, axes_labels):
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def plot_localizations(cols, meta, path, render_nm: float = 10.0):
+    """Rendered super-resolution image, CRB histogram and z histogram of a localization
+    file (converged fits only). Returns ``path``."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ok = cols["status"] == 0
+    pix = float(meta["pixel_size_nm"])
+    h, w = meta["frame_shape"]
+    fig, ax = plt.subplots(1, 3, figsize=(13, 4.2))
+    nx, ny = max(1, int(w * pix / render_nm)), max(1, int(h * pix / render_nm))
+    img, _, _ = np.histogram2d(cols["y_nm"][ok], cols["x_nm"][ok], bins=(ny, nx),
+                               range=((-0.5 * pix, (h - 0.5) * pix), (-0.5 * pix, (w - 0.5) * pix)))
+    ax[0].imshow(img, cmap="magma", vmax=max(1.0, np.percentile(img[img > 0], 99)
+                                             if np.any(img > 0) else 1.0),
+                 extent=(-0.5 * pix / 1e3, (w - 0.5) * pix / 1e3, (h - 0.5) * pix / 1e3,
+                         -0.5 * pix / 1e3))
+    ax[0].set_title(f"{ok.sum()} localizations, {render_nm:g} nm pixels", fontsize=9)
+    ax[0].set_xlabel("x (µm)")
+    ax[0].set_ylabel("y (µm)")
+    for k, c in (("crb_x_nm", "C0"), ("crb_y_nm", "C1")):
+        ax[1].hist(cols[k][ok], bins=50, histtype="step", color=c, label=k)
+    ax[1].set_xlabel("CRB (nm)")
+    ax[1].legend(fontsize=8)
+    ax[2].hist(cols["z_nm"][ok], bins=50, color="C2")
+    ax[2].set_xlabel("z = fitted defocus (nm)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -1,0 +1,113 @@
+#!/usr/bin/env python
+"""End-to-end check and throughput of ``psflut localize`` (issue 6), JSON on stdout.
+
+Simulates a movie with the direct model (9 sub-samples): ``--frames`` frames of 256 x 256
+pixels, ~20 isolated fixed dipoles per frame at random positions and orientations
+(uniform on the hemisphere), defocus in [−400, 400] nm, N = 5·10⁴ … 5·10⁵ (log-uniform),
+100 background photons per pixel, an sCMOS camera with per-pixel offset / gain /
+variance maps; the pipeline gets the orientations with 2° noise (``--angle-noise``).
+Reports detection recall, precision and Jaccard at 250 nm matching (EPFL 2016 rules),
+lateral and axial RMSE against the RMS of the CRBs, and localizations per second. A
+warm-up run on the first chunk compiles the kernels first. In-process (2 threads);
+``--workers N`` also times a local Dask cluster of N workers when Dask is installed.
+"""
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from psflut.camera import Camera
+from psflut.io import read_localizations
+from psflut.localize import (LocalizeSettings, dask_executor, localize,
+                             match_localizations, process_chunk)
+from psflut.simulate import simulate_movie
+from psflut.table import build_or_open
+
+ap = argparse.ArgumentParser(description=__doc__,
+                             formatter_class=argparse.RawDescriptionHelpFormatter)
+ap.add_argument("--frames", type=int, default=1000)
+ap.add_argument("--per-frame", type=int, default=20)
+ap.add_argument("--angle-noise", type=float, default=2.0, help="degrees (default 2)")
+ap.add_argument("--workers", type=int, default=0, help="also time a local Dask cluster")
+ap.add_argument("--table", default="tables/paper-na07-astig75.h5")
+ap.add_argument("--seed", type=int, default=0)
+args = ap.parse_args()
+
+
+def main():
+    table, _ = build_or_open(None, args.table, progress=False)
+    pix = table.optics.pixel_size_nm
+    rng = np.random.default_rng(args.seed)
+    shape = (256, 256)
+    maps = {"offset": 100 + rng.normal(0, 3, shape),
+            "gain": 2.0 * (1 + 0.05 * rng.normal(size=shape)),
+            "variance": rng.gamma(2.0, 2.0, shape)}
+    t0 = time.perf_counter()
+    movie, truth = simulate_movie(table.optics, args.frames, shape, per_frame=args.per_frame,
+                                  camera_maps=maps, angle_noise_deg=args.angle_noise,
+                                  rng=rng)
+    t_sim = time.perf_counter() - t0
+    out = {"frames": args.frames, "emitters": int(truth.frame.size),
+           "simulate_s": round(t_sim, 1)}
+    with tempfile.TemporaryDirectory() as tmp:
+        d = Path(tmp)
+        np.save(d / "movie.npy", movie.astype(np.float32))
+        del movie
+        for k, v in maps.items():
+            np.save(d / f"{k}.npy", v)
+        cam = Camera.from_dict({"offset": str(d / "offset.npy"), "gain": str(d / "gain.npy"),
+                                "variance": str(d / "variance.npy")})
+        with open(d / "orient.csv", "w") as fh:
+            fh.write("frame,x,y,theta,phi\n")
+            for i in range(truth.frame.size):
+                fh.write(f"{truth.frame[i]},{truth.x_px[i]:.4f},{truth.y_px[i]:.4f},"
+                         f"{truth.theta_noisy[i]:.6f},{truth.phi_noisy[i]:.6f}\n")
+        settings = LocalizeSettings(chunk_frames=100)
+        runs = {"in_process": None}
+        if args.workers:
+            runs[f"dask_{args.workers}_workers"] = args.workers
+        for name, workers in runs.items():
+            ex, close = dask_executor(workers) if workers else (None, None)
+            try:
+                # warm-up: compile the kernels on two frames
+                process_chunk(str(d / "movie.npy"), args.table, cam, settings, 0, 2,
+                              str(d / "orient.csv"))
+                t0 = time.perf_counter()
+                summary = localize(d / "movie.npy", args.table, d / f"{name}.h5", cam,
+                                   settings, orientation_path=d / "orient.csv", executor=ex,
+                                   progress=True, echo=lambda *_: None)
+                wall = time.perf_counter() - t0
+            finally:
+                if close:
+                    close()
+            cols, _ = read_localizations(d / f"{name}.h5")
+            pairs = match_localizations(truth.frame, truth.x_px * pix, truth.y_px * pix,
+                                        cols["frame"], cols["x_nm"], cols["y_nm"], 250.0)
+            tp = len(pairs)
+            t, c = pairs[:, 0], pairs[:, 1]
+            lat = np.concatenate([(cols["x_px"][c] - truth.x_px[t]) * pix,
+                                  (cols["y_px"][c] - truth.y_px[t]) * pix])
+            crb = np.concatenate([cols["crb_x_nm"][c], cols["crb_y_nm"][c]])
+            out[name] = {
+                "recall": tp / truth.frame.size, "precision": tp / max(cols["frame"].size, 1),
+                "jaccard": tp / (truth.frame.size + cols["frame"].size - tp),
+                "rmse_lateral_nm": float(np.sqrt(np.mean(lat ** 2))),
+                "rms_crb_lateral_nm": float(np.sqrt(np.mean(crb ** 2))),
+                "rmse_axial_nm": float(np.sqrt(np.mean((cols["z_nm"][c] - truth.d_nm[t])
+                                                       ** 2))),
+                "rms_crb_axial_nm": float(np.sqrt(np.mean(cols["crb_z_nm"][c] ** 2))),
+                "fits": summary["fits"], "wall_s": round(wall, 1),
+                "localizations_per_s": round(cols["frame"].size / wall)}
+            out[name]["rmse_over_crb_lateral"] = (out[name]["rmse_lateral_nm"]
+                                                  / out[name]["rms_crb_lateral_nm"])
+    json.dump(out, sys.stdout, indent=1)
+    print()
+
+
+if __name__ == "__main__":
+    main()

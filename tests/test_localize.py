@@ -1,0 +1,242 @@
+"""The movie pipeline: camera, movie readers, output conventions, an end-to-end run on a
+direct-model movie with an sCMOS camera, executors, and kill-and-resume."""
+
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import h5py
+import numpy as np
+import pytest
+import tifffile
+
+from psflut import ConfigError, InputError
+from psflut.camera import Camera
+from psflut.cli import main
+from psflut.io import read_localizations, write_picasso, write_thunderstorm
+from psflut.localize import LocalizeSettings, localize, match_localizations
+from psflut.movie import open_movie
+from psflut.simulate import simulate_movie
+
+SHAPE = (96, 96)
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory, default_table_file):
+    """A 40-frame sCMOS movie of 4 isolated dipoles per frame, its camera and truth."""
+    d = tmp_path_factory.mktemp("scene")
+    rng = np.random.default_rng(11)
+    maps = {"offset": 100 + rng.normal(0, 2, SHAPE),
+            "gain": 2.0 * (1 + 0.05 * rng.normal(size=SHAPE)),
+            "variance": rng.uniform(2, 8, SHAPE)}
+    movie, truth = simulate_movie(None, 40, SHAPE, per_frame=4, camera_maps=maps, rng=12,
+                                  angle_noise_deg=0.0)
+    np.save(d / "movie.npy", movie.astype(np.float32))
+    for k, v in maps.items():
+        np.save(d / f"{k}.npy", v)
+    (d / "camera.toml").write_text('[camera]\noffset = "offset.npy"\n'
+                                   'variance = "variance.npy"\ngain = "gain.npy"\n')
+    with open(d / "orient.csv", "w") as fh:
+        fh.write("frame,x,y,theta,phi\n")
+        for i in range(truth.frame.size):
+            fh.write(f"{truth.frame[i]},{truth.x_px[i]},{truth.y_px[i]},"
+                     f"{truth.theta_noisy[i]},{truth.phi_noisy[i]}\n")
+    return d, truth, default_table_file
+
+
+def _run(scene, out, **kw):
+    d, _, table = scene
+    return localize(d / "movie.npy", table, out, Camera.from_toml(d / "camera.toml"),
+                    LocalizeSettings(chunk_frames=kw.pop("chunk_frames", 8)),
+                    orientation_path=d / "orient.csv", progress=False, echo=lambda *_: None,
+                    **kw)
+
+
+def _match(truth, cols, pix=108.0):
+    return match_localizations(truth.frame, truth.x_px * pix, truth.y_px * pix,
+                               cols["frame"], cols["x_px"] * pix, cols["y_px"] * pix, 250.0)
+
+
+def test_end_to_end_recall_jaccard_and_rmse_at_the_crb(scene, tmp_path):
+    _, truth, _ = scene
+    summary = _run(scene, tmp_path / "locs.h5")
+    cols, meta = read_localizations(tmp_path / "locs.h5")
+    pairs = _match(truth, cols)
+    tp = len(pairs)
+    recall = tp / truth.frame.size
+    jaccard = tp / (truth.frame.size + cols["frame"].size - tp)
+    assert recall >= 0.99 and jaccard >= 0.98, (recall, jaccard, summary)
+    t, c = pairs[:, 0], pairs[:, 1]
+    err = np.hypot((cols["x_px"][c] - truth.x_px[t]) * 108, (cols["y_px"][c] - truth.y_px[t])
+                   * 108) / math.sqrt(2)
+    rmse = math.sqrt(np.mean(err ** 2))
+    rms_crb = math.sqrt(np.mean((cols["crb_x_nm"][c] ** 2 + cols["crb_y_nm"][c] ** 2) / 2))
+    # the issue's 15 % target, plus ~2 standard errors of an RMS over 2 x 160 errors (8 %)
+    assert 0.8 < rmse / rms_crb < 1.25, (rmse, rms_crb)
+    assert np.all(cols["status"] == 0)
+    for v in cols.values():
+        assert np.all(np.isfinite(v))
+    assert meta["table_sha256"] and meta["frame_shape"] == list(SHAPE)
+    assert np.all(np.diff(cols["frame"]) >= 0)  # sorted by frame
+
+
+def test_executors_give_identical_results(scene, tmp_path):
+    _run(scene, tmp_path / "a.h5", chunk_frames=5)
+    with ThreadPoolExecutor(max_workers=1) as ex:
+        _run(scene, tmp_path / "b.h5", chunk_frames=5, executor=ex)
+    a, _ = read_localizations(tmp_path / "a.h5")
+    b, _ = read_localizations(tmp_path / "b.h5")
+    for k in a:
+        assert np.array_equal(a[k], b[k]), k
+
+
+def test_kill_and_resume_loses_and_duplicates_nothing(scene, tmp_path):
+    d, _, table = scene
+    args = [sys.executable, "-m", "psflut.cli", "localize", str(d / "movie.npy"), "--table",
+            str(table), "--camera", str(d / "camera.toml"), "--orientation",
+            str(d / "orient.csv"), "--chunk-frames", "1"]
+    ref = tmp_path / "ref.h5"
+    assert subprocess.run(args + ["-o", str(ref)], capture_output=True).returncode == 0
+    out = tmp_path / "killed.h5"
+    parts = tmp_path / "killed.h5.parts"
+    proc = subprocess.Popen(args + ["-o", str(out)], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    t0 = time.time()
+    while time.time() - t0 < 120 and len(list(parts.glob("chunk_*.h5"))) < 5:
+        time.sleep(0.02)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    done = len(list(parts.glob("chunk_*.h5")))
+    assert 5 <= done < 40 and not out.exists(), done  # killed mid-way
+    res = subprocess.run(args + ["-o", str(out)], capture_output=True, text=True)
+    assert res.returncode == 2 and "--resume" in res.stderr  # refuses to start over silently
+    res = subprocess.run(args + ["-o", str(out), "--resume"], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    a, _ = read_localizations(ref)
+    b, _ = read_localizations(out)
+    for k in a:
+        assert np.array_equal(a[k], b[k]), k
+    assert not parts.exists()
+
+
+def test_camera_conversions_and_errors(tmp_path):
+    cam = Camera(baseline=100.0, sensitivity=0.5, em_gain=10.0, quantum_efficiency=0.8)
+    m = cam.maps((2, 3))
+    # photons = (ADU − baseline) · sensitivity / (em_gain · QE)
+    adu = 100.0 + 1000.0
+    assert (adu - m["offset"][0, 0]) / m["gain"][0, 0] == pytest.approx(1000 * 0.5 / 8.0)
+    # a gain map is ADU per electron: the inverse of sensitivity
+    np.save(tmp_path / "g.npy", np.full((2, 3), 2.0))
+    (tmp_path / "c.toml").write_text('[camera]\ngain = "g.npy"\n')
+    mapped = Camera.from_toml(tmp_path / "c.toml").maps((2, 3))
+    assert np.allclose(mapped["gain"], Camera(sensitivity=0.5).maps((2, 3))["gain"])
+    with pytest.raises(InputError, match="shape"):
+        Camera.from_toml(tmp_path / "c.toml").maps((4, 4))
+    (tmp_path / "bad.toml").write_text("[camera]\nbaseline_adu = 3\n")
+    with pytest.raises(ConfigError, match="unknown camera key.*baseline_adu"):
+        Camera.from_toml(tmp_path / "bad.toml")
+    with pytest.raises(ConfigError, match="quantum_efficiency"):
+        Camera(quantum_efficiency=1.5)
+    with pytest.raises(ConfigError, match="sensitivity"):
+        Camera(sensitivity=0.0)
+
+
+def test_movie_formats_read_the_same_frames(tmp_path):
+    rng = np.random.default_rng(3)
+    data = rng.integers(0, 4000, (7, 20, 24)).astype(np.uint16)
+    tifffile.imwrite(tmp_path / "m.tif", data)
+    tifffile.imwrite(tmp_path / "c.tif", data, compression="zlib")  # not memory-mappable
+    np.save(tmp_path / "m.npy", data)
+    with h5py.File(tmp_path / "m.h5", "w") as f:
+        f["movie"] = data
+    for name in ("m.tif", "c.tif", "m.npy", "m.h5"):
+        mv = open_movie(tmp_path / name)
+        assert mv.n_frames == 7 and mv.shape == (20, 24), name
+        assert np.array_equal(mv.read(2, 5), data[2:5].astype(float)), name
+    with pytest.raises(InputError, match="not found"):
+        open_movie(tmp_path / "nope.tif")
+    (tmp_path / "x.txt").write_text("no")
+    with pytest.raises(InputError, match="unknown movie format"):
+        open_movie(tmp_path / "x.txt")
+    (tmp_path / "broken.tif").write_bytes(b"II*\x00garbage")
+    with pytest.raises(InputError, match="broken.tif"):
+        open_movie(tmp_path / "broken.tif")
+
+
+def test_output_pixel_conventions_round_trip(tmp_path):
+    cols = {"frame": np.array([0, 3]), "x_px": np.array([10.25, 0.0]),
+            "y_px": np.array([5.5, 7.0]), "photons": np.array([1e4, 2e4]),
+            "background": np.array([100.0, 90.0]), "crb_x_nm": np.array([2.0, 3.0]),
+            "crb_y_nm": np.array([4.0, 5.0]), "z_nm": np.array([-100.0, 50.0]),
+            "crb_z_nm": np.array([8.0, 9.0]), "loglik": np.array([-1.0, -2.0]),
+            "iterations": np.array([3, 4]), "theta": np.array([0.1, 0.2]),
+            "phi": np.array([0.3, 0.4])}
+    yaml = write_picasso(tmp_path / "a_locs.hdf5", cols, (64, 80), 10, 108.0)
+    with h5py.File(tmp_path / "a_locs.hdf5", "r") as f:
+        locs = f["locs"][()]
+    assert locs.dtype["frame"] == np.uint32 and list(locs["frame"]) == [0, 3]
+    # Picasso: camera pixels, pixel centre = integer (the native convention): unchanged
+    assert np.allclose(locs["x"], cols["x_px"]) and np.allclose(locs["y"], cols["y_px"])
+    assert np.allclose(locs["lpx"], cols["crb_x_nm"] / 108.0)
+    text = yaml.read_text()
+    assert "Width: 80" in text and "Height: 64" in text and "Frames: 10" in text
+    write_thunderstorm(tmp_path / "a.csv", cols, 108.0)
+    lines = (tmp_path / "a.csv").read_text().splitlines()
+    assert lines[0].startswith('"id","frame","x [nm]"')
+    ts = np.loadtxt(tmp_path / "a.csv", delimiter=",", skiprows=1)
+    # ThunderSTORM: 1-based frames, nm from the image corner (+0.5 px): back to pixels
+    assert list(ts[:, 1]) == [1, 4]
+    assert np.allclose(ts[:, 2] / 108.0 - 0.5, cols["x_px"])
+    assert np.allclose(ts[:, 3] / 108.0 - 0.5, cols["y_px"])
+
+
+def test_bad_inputs_fail_before_any_work(scene, tmp_path, capsys):
+    d, _, table = scene
+    base = ["localize", str(d / "movie.npy"), "--table", str(table), "-o",
+            str(tmp_path / "o.h5")]
+    cases = [
+        (["localize", str(tmp_path / "none.tif"), "--table", str(table), "-o",
+          str(tmp_path / "o.h5"), "--theta", "1", "--phi", "0"], "movie not found"),
+        (base + ["--theta", "1", "--phi", "0", "--camera", str(tmp_path / "c.toml")],
+         "shape"),
+        (base + ["--orientation", str(tmp_path / "o.csv")], "missing 'phi'"),
+        (base, "give --theta and --phi"),
+        (base + ["--theta", "1", "--phi", "0", "--format", "xml"], "--format"),
+    ]
+    np.save(tmp_path / "offset.npy", np.zeros((5, 5)))
+    (tmp_path / "c.toml").write_text('[camera]\noffset = "offset.npy"\n')
+    (tmp_path / "o.csv").write_text("frame,x,y,theta\n0,1,2,3\n")
+    for args, message in cases:
+        assert main(args) == 2, args
+        err = capsys.readouterr().err
+        assert message in err and len(err.strip().splitlines()) == 1, err
+    small = tmp_path / "small.npy"
+    np.save(small, np.zeros((2, 12, 12)))
+    assert main(["localize", str(small), "--table", str(table), "-o", str(tmp_path / "s.h5"),
+                 "--theta", "1", "--phi", "0"]) == 2
+    assert "smaller than" in capsys.readouterr().err
+    assert not list(tmp_path.glob("*.parts"))
+
+
+def test_matching_is_one_to_one_within_the_radius():
+    tf, tx, ty = np.array([0, 0, 1]), np.array([0.0, 100.0, 0.0]), np.array([0.0, 0, 0])
+    # two localizations near truth 0 (the closer wins), one 300 away, one in frame 1
+    f, x, y = np.array([0, 0, 0, 1]), np.array([10.0, 30.0, 400.0, 5.0]), np.zeros(4)
+    pairs = match_localizations(tf, tx, ty, f, x, y, 250.0)
+    assert sorted(map(tuple, pairs)) == [(0, 0), (1, 1), (2, 3)]
+
+
+def test_dask_is_optional():
+    pytest.importorskip("psflut")
+    try:
+        import distributed  # noqa: F401
+    except ImportError:
+        with pytest.raises(InputError, match="pip install"):
+            from psflut.localize import dask_executor
+            dask_executor(workers=2)
+    else:  # pragma: no cover - exercised where Dask is installed
+        pytest.skip("Dask installed: the executor path is covered by the pipeline tests")
