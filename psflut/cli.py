@@ -87,7 +87,7 @@ def _cmd_localize(args) -> int:
                          "--fit-orientation")
     camera = Camera.from_toml(args.camera) if args.camera else Camera()
     settings = LocalizeSettings(chunk_frames=args.chunk_frames, threshold=args.threshold,
-                                theta=args.theta, phi=args.phi,
+                                theta=args.theta, phi=args.phi, background=args.background,
                                 params="xydNb+thetaphi" if args.fit_orientation else "xydNb")
     executor, close = (dask_executor(args.workers, args.scheduler)
                        if (args.workers or args.scheduler) else (None, None))
@@ -345,6 +345,9 @@ def build_parser() -> argparse.ArgumentParser:
     lo.add_argument("--chunk-frames", type=int, default=200, help="frames per work unit")
     lo.add_argument("--threshold", type=float, default=6.0,
                     help="detection threshold, in units of the filtered image's noise")
+    lo.add_argument("--background", choices=("rim", "median"), default="rim",
+                    help="each ROI's background start: its rim (default) or the chunk's "
+                    "temporal median")
     lo.add_argument("--resume", action="store_true", help="continue an interrupted run")
     lo.add_argument("--workers", type=int, help="run on a local Dask cluster of N workers")
     lo.add_argument("--scheduler", metavar="ADDRESS", help="run on an existing Dask cluster")

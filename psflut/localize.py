@@ -65,6 +65,9 @@ class LocalizeSettings:
         One orientation for every candidate, rad (or an orientation file instead).
     params : str
         Fit parameter set (``xydNb`` default; ``xydNb+thetaphi`` fits the orientation).
+    background : {"rim", "median"}
+        Start value of each ROI's background: the mean of its one-pixel rim, or of the
+        chunk's per-pixel temporal median (photons; for sparse, blinking emitters).
     """
 
     chunk_frames: int = 200
@@ -76,8 +79,11 @@ class LocalizeSettings:
     theta: float | None = None
     phi: float | None = None
     params: str = "xydNb"
+    background: str = "rim"
 
     def __post_init__(self):
+        if self.background not in ("rim", "median"):
+            raise InputError(f"background must be 'rim' or 'median', got {self.background!r}")
         if not (isinstance(self.chunk_frames, int) and self.chunk_frames >= 1):
             raise InputError(f"chunk_frames must be a positive integer, got {self.chunk_frames!r}")
         if not (math.isfinite(self.threshold) and self.threshold > 0):
@@ -250,6 +256,9 @@ def process_chunk(movie_path, table_path, camera: Camera, settings: LocalizeSett
     pieces, counts = [], {"candidates": 0, "dropped_border": 0, "dropped_close": 0,
                           "no_orientation": 0, "refitted": 0}
     orient = _open_orientations(str(orientation_path), radius_px) if orientation_path else None
+    median = None
+    if settings.background == "median":
+        median = np.median((frames - maps["offset"]) / maps["gain"], axis=0)
     for k in range(frames.shape[0]):
         photons, read_var = photons_and_noise(frames[k], maps)
         rows, cols, nb, nc = detect(photons, read_var, settings, roi)
@@ -264,9 +273,12 @@ def process_chunk(movie_path, table_path, camera: Camera, settings: LocalizeSett
             theta = np.full(rows.size, settings.theta)
             phi = np.full(rows.size, settings.phi)
         if rows.size:
+            bg = (extract_rois(median, rows, cols, roi).mean(axis=(1, 2)) if median is not None
+                  else np.full(rows.size, np.nan))
             pieces.append((start + k, rows, cols, theta, phi,
                            extract_rois(frames[k], rows, cols, roi),
-                           {m: extract_rois(v, rows, cols, roi) for m, v in maps.items()}))
+                           {m: extract_rois(v, rows, cols, roi) for m, v in maps.items()},
+                           np.maximum(bg, 0.0)))
     out = {c: np.zeros(0) for c in COLUMNS}
     if pieces:
         frame_idx = np.concatenate([np.full(p[1].size, p[0]) for p in pieces])
@@ -276,7 +288,9 @@ def process_chunk(movie_path, table_path, camera: Camera, settings: LocalizeSett
         phi = np.concatenate([p[4] for p in pieces])
         rois = np.concatenate([p[5] for p in pieces])
         cam = {m: np.concatenate([p[6][m] for p in pieces]) for m in maps}
-        res = fit_rois(table, rois, theta, phi, params=settings.params, camera=cam)
+        bg = np.concatenate([p[7] for p in pieces]) if median is not None else None
+        res = fit_rois(table, rois, theta, phi, params=settings.params, camera=cam,
+                       background=bg)
         pix = table.optics.pixel_size_nm
         # A ROI whose fit reached the table's lateral offset bound was centred off the
         # emitter (the maximum of a donut-like PSF sits on its ring): re-centre it on the
@@ -296,7 +310,7 @@ def process_chunk(movie_path, table_path, camera: Camera, settings: LocalizeSett
                                  for i, f in enumerate(local)])
             new_cam = {m: extract_rois(v, nr, nc, roi) for m, v in maps.items()}
             again = fit_rois(table, new_rois, theta[redo], phi[redo], params=settings.params,
-                             camera=new_cam)
+                             camera=new_cam, background=None if bg is None else bg[redo])
             better = again.loglik > res.loglik[redo]
             take = redo[better]
             rows[take], cols[take] = nr[better], nc[better]

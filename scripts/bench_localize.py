@@ -7,7 +7,9 @@ pixels, ~20 isolated fixed dipoles per frame at random positions and orientation
 100 background photons per pixel, an sCMOS camera with per-pixel offset / gain /
 variance maps; the pipeline gets the orientations with 2° noise (``--angle-noise``).
 Reports detection recall, precision and Jaccard at 250 nm matching (EPFL 2016 rules),
-lateral and axial RMSE against the RMS of the CRBs, and localizations per second. A
+lateral and axial RMSE against the RMS of the CRBs (and the lateral RMSE against the
+value predicted with the orientation error: CRB plus the first-order shift an
+orientation error of σ causes), and localizations per second. A
 warm-up run on the first chunk compiles the kernels first. In-process (2 threads);
 ``--workers N`` also times a local Dask cluster of N workers when Dask is installed.
 """
@@ -37,6 +39,31 @@ ap.add_argument("--workers", type=int, default=0, help="also time a local Dask c
 ap.add_argument("--table", default="tables/paper-na07-astig75.h5")
 ap.add_argument("--seed", type=int, default=0)
 args = ap.parse_args()
+
+
+def predicted_lateral_rmse(table, truth, idx, background, sigma_deg):
+    """RMS over emitters of the lateral error a bias-free ML fit is expected to have when
+    the orientation it is given is off by Normal(0, σ) in θ and φ: the CRB plus the
+    first-order shift of the estimate, δξ = F⁻¹ Jᵀ W (∂μ/∂θ δθ + ∂μ/∂φ δφ), for the
+    ``xydNb`` parameters at the true values (the camera's read noise is ignored here)."""
+    sig = np.radians(sigma_deg)
+    pix = table.optics.pixel_size_nm
+    cx, cy = np.rint(truth.x_px[idx]), np.rint(truth.y_px[idx])
+    img, g = table.roi(truth.theta[idx], truth.phi[idx], (truth.x_px[idx] - cx) * pix,
+                       (truth.y_px[idx] - cy) * pix, truth.d_nm[idx], derivatives=True)
+    n = truth.photons[idx][:, None, None]
+    mu = n * img + background
+    jac = np.stack([n * g["x"], n * g["y"], n * g["d"], img, np.ones_like(img)], axis=1)
+    jac = jac.reshape(len(idx), 5, -1)
+    w = 1.0 / mu.reshape(len(idx), -1)
+    fisher = np.einsum("nip,np,njp->nij", jac, w, jac)
+    cov = np.linalg.inv(fisher)
+    var = cov[:, 0, 0] + cov[:, 1, 1]
+    for key in ("theta", "phi"):
+        dmu = (n * g[key]).reshape(len(idx), -1)
+        shift = np.einsum("nij,njp,np,np->ni", cov, jac, w, dmu)
+        var = var + (shift[:, 0] ** 2 + shift[:, 1] ** 2) * sig ** 2
+    return float(np.sqrt(np.mean(var / 2)))
 
 
 def main():
@@ -105,6 +132,9 @@ def main():
                 "localizations_per_s": round(cols["frame"].size / wall)}
             out[name]["rmse_over_crb_lateral"] = (out[name]["rmse_lateral_nm"]
                                                   / out[name]["rms_crb_lateral_nm"])
+            pred = predicted_lateral_rmse(table, truth, t, 100.0, args.angle_noise)
+            out[name]["predicted_lateral_rmse_nm"] = pred
+            out[name]["rmse_over_predicted_lateral"] = out[name]["rmse_lateral_nm"] / pred
     json.dump(out, sys.stdout, indent=1)
     print()
 

@@ -94,6 +94,21 @@ def test_executors_give_identical_results(scene, tmp_path):
         assert np.array_equal(a[k], b[k]), k
 
 
+def test_temporal_median_background_start_reaches_the_same_fits(scene, tmp_path):
+    d, _, table = scene
+    a = _run(scene, tmp_path / "rim.h5")
+    localize(d / "movie.npy", table, tmp_path / "med.h5", Camera.from_toml(d / "camera.toml"),
+             LocalizeSettings(chunk_frames=8, background="median"),
+             orientation_path=d / "orient.csv", progress=False, echo=lambda *_: None)
+    ra, _ = read_localizations(tmp_path / "rim.h5")
+    rb, _ = read_localizations(tmp_path / "med.h5")
+    assert a["localizations"] == rb["frame"].size
+    # only the start differs: the optimum is the same to far below the CRB
+    assert np.max(np.abs(ra["x_nm"] - rb["x_nm"]) / ra["crb_x_nm"]) < 0.01
+    with pytest.raises(InputError, match="background"):
+        LocalizeSettings(background="mode")
+
+
 def test_kill_and_resume_loses_and_duplicates_nothing(scene, tmp_path):
     d, _, table = scene
     args = [sys.executable, "-m", "psflut.cli", "localize", str(d / "movie.npy"), "--table",
@@ -230,13 +245,16 @@ def test_matching_is_one_to_one_within_the_radius():
     assert sorted(map(tuple, pairs)) == [(0, 0), (1, 1), (2, 3)]
 
 
-def test_dask_is_optional():
-    pytest.importorskip("psflut")
+def test_dask_cluster_gives_identical_results(scene, tmp_path):
+    pytest.importorskip("distributed")
+    from psflut.localize import dask_executor
+    _run(scene, tmp_path / "threads.h5", chunk_frames=5)
+    ex, close = dask_executor(workers=2)
     try:
-        import distributed  # noqa: F401
-    except ImportError:
-        with pytest.raises(InputError, match="pip install"):
-            from psflut.localize import dask_executor
-            dask_executor(workers=2)
-    else:  # pragma: no cover - exercised where Dask is installed
-        pytest.skip("Dask installed: the executor path is covered by the pipeline tests")
+        _run(scene, tmp_path / "dask.h5", chunk_frames=5, executor=ex)
+    finally:
+        close()
+    a, _ = read_localizations(tmp_path / "threads.h5")
+    b, _ = read_localizations(tmp_path / "dask.h5")
+    for k in a:
+        assert np.array_equal(a[k], b[k]), k
