@@ -82,12 +82,17 @@ def _cmd_localize(args) -> int:
     if bad:
         raise InputError(f"--format: unknown {', '.join(sorted(bad))} "
                          "(native, picasso, thunderstorm)")
-    if args.orientation and (args.theta is not None or args.fit_orientation):
-        raise InputError("give one orientation source: --theta/--phi, --orientation or "
-                         "--fit-orientation")
+    sources = [args.orientation is not None, args.theta is not None, args.fit_orientation,
+               args.polarization is not None]
+    if sum(sources) > 1:
+        raise InputError("give one orientation source: --theta/--phi, --orientation, "
+                         "--polarization or --fit-orientation")
     camera = Camera.from_toml(args.camera) if args.camera else Camera()
     settings = LocalizeSettings(chunk_frames=args.chunk_frames, threshold=args.threshold,
                                 theta=args.theta, phi=args.phi, background=args.background,
+                                detector="gradient" if args.min_net_gradient else "dog",
+                                min_net_gradient=args.min_net_gradient or 5000.0,
+                                box_px=args.box,
                                 params="xydNb+thetaphi" if args.fit_orientation else "xydNb")
     executor, close = (dask_executor(args.workers, args.scheduler)
                        if (args.workers or args.scheduler) else (None, None))
@@ -95,14 +100,17 @@ def _cmd_localize(args) -> int:
         s = localize(args.movie, args.table, args.output, camera, settings,
                      orientation_path=args.orientation, executor=executor,
                      resume=args.resume, radius_px=args.match_radius,
+                     polarization=args.polarization,
                      provenance={"command": " ".join(["psflut", *sys.argv[1:]])})
     finally:
         if close:
             close()
     fits = ", ".join(f"{k} {v}" for k, v in s["fits"].items() if v)
+    amb = s.get("orientation_ambiguous", 0)
+    amb = f", {amb} with an ambiguous polarisation orientation" if amb else ""
     print(f"{s['frames']} frames, {s['candidates']} candidates ({s['dropped_border']} at the "
           f"border, {s['dropped_close']} too close to another, {s['no_orientation']} without "
-          f"an orientation dropped); fits: {fits or 'none'}; median CRB x "
+          f"an orientation dropped{amb}); fits: {fits or 'none'}; median CRB x "
           f"{s['median_crb_x_nm']:.2f} nm; {s['localizations']} localizations in "
           f"{s['seconds']:.1f} s ({s['per_second']:.0f}/s)")
     for p in write_outputs(args.output, formats):
@@ -335,6 +343,10 @@ def build_parser() -> argparse.ArgumentParser:
     lo.add_argument("--phi", type=angle, help="azimuth of every emitter, rad")
     lo.add_argument("--orientation", metavar="FILE", help="per-molecule orientations: CSV "
                     "or HDF5 with frame (0-based), x, y (camera px), theta, phi (rad)")
+    lo.add_argument("--polarization", nargs=2, metavar=("A", "B"), help="two movies under "
+                    "excitation polarised along x and along y, frame for frame with MOVIE: "
+                    "phi from their ratio, theta from their sum against the brightest; the "
+                    "fit picks among the four axes they cannot tell apart")
     lo.add_argument("--match-radius", type=float, default=3.0,
                     help="orientation-file match radius, px (default 3)")
     lo.add_argument("--fit-orientation", action="store_true",
@@ -345,6 +357,9 @@ def build_parser() -> argparse.ArgumentParser:
     lo.add_argument("--chunk-frames", type=int, default=200, help="frames per work unit")
     lo.add_argument("--threshold", type=float, default=6.0,
                     help="detection threshold, in units of the filtered image's noise")
+    lo.add_argument("--min-net-gradient", type=float, metavar="G",
+                    help="detect with Picasso's box / net-gradient rule instead (photons)")
+    lo.add_argument("--box", type=int, default=7, help="box size for --min-net-gradient, px")
     lo.add_argument("--background", choices=("rim", "median"), default="rim",
                     help="each ROI's background start: its rim (default) or the chunk's "
                     "temporal median")

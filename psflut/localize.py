@@ -68,6 +68,15 @@ class LocalizeSettings:
     background : {"rim", "median"}
         Start value of each ROI's background: the mean of its one-pixel rim, or of the
         chunk's per-pixel temporal median (photons; for sparse, blinking emitters).
+    polarization_max_photons : float or None
+        With two polarisation channels: the background-corrected photons (per channel)
+        of an in-plane dipole along that channel's polarisation; default the 99th
+        percentile of the chunk's summed brightness.
+    detector : {"dog", "gradient"}
+        Difference of Gaussians with a noise-unit threshold (default), or Picasso's
+        rule: maxima of the net gradient (the image gradient projected onto the unit
+        vectors towards a ``box_px`` box's centre, summed) above ``min_net_gradient``
+        (photons per pixel, on photon-converted frames).
     """
 
     chunk_frames: int = 200
@@ -80,8 +89,16 @@ class LocalizeSettings:
     phi: float | None = None
     params: str = "xydNb"
     background: str = "rim"
+    polarization_max_photons: float | None = None
+    detector: str = "dog"
+    box_px: int = 7
+    min_net_gradient: float = 5000.0
 
     def __post_init__(self):
+        if self.detector not in ("dog", "gradient"):
+            raise InputError(f"detector must be 'dog' or 'gradient', got {self.detector!r}")
+        if not (isinstance(self.box_px, int) and self.box_px >= 3 and self.box_px % 2):
+            raise InputError(f"box_px must be an odd integer >= 3, got {self.box_px!r}")
         if self.background not in ("rim", "median"):
             raise InputError(f"background must be 'rim' or 'median', got {self.background!r}")
         if not (isinstance(self.chunk_frames, int) and self.chunk_frames >= 1):
@@ -117,18 +134,23 @@ def detect(photons, read_var, settings: LocalizeSettings, roi: int):
     """
     from scipy import ndimage
 
-    s1, s2 = settings.sigma_px
-    dog = ndimage.gaussian_filter(photons, s1) - ndimage.gaussian_filter(photons, s2)
-    # Local background: a smooth low-percentile map (robust to the emitters), then the
-    # noise of the filtered image from the DoG kernel's energy.
-    bg = _background_map(photons)
-    energy = _dog_energy(s1, s2)
-    noise = np.sqrt(np.maximum(bg, 0.0) + read_var) * math.sqrt(energy)
     r = settings.nms_radius_px
-    peak = ndimage.maximum_filter(dog, size=2 * r + 1, mode="nearest")
-    mask = (dog == peak) & (dog > settings.threshold * noise)
-    rows, cols = np.nonzero(mask)
-    rows, cols = _recentre(np.maximum(dog, 0.0), rows, cols, r)
+    if settings.detector == "gradient":
+        score = net_gradient(photons, settings.box_px)
+        size = settings.box_px
+        limit = settings.min_net_gradient
+    else:
+        s1, s2 = settings.sigma_px
+        score = ndimage.gaussian_filter(photons, s1) - ndimage.gaussian_filter(photons, s2)
+        # Local background: a smooth low-percentile map (robust to the emitters), then
+        # the noise of the filtered image from the DoG kernel's energy.
+        bg = _background_map(photons)
+        limit = settings.threshold * np.sqrt(np.maximum(bg, 0.0) + read_var) * math.sqrt(
+            _dog_energy(s1, s2))
+        size = 2 * r + 1
+    peak = ndimage.maximum_filter(score, size=size, mode="nearest")
+    rows, cols = np.nonzero((score == peak) & (score > limit))
+    rows, cols = _recentre(np.maximum(score, 0.0), rows, cols, r)
     half = roi // 2
     h, w = photons.shape
     inside = (rows >= half) & (rows < h - half) & (cols >= half) & (cols < w - half)
@@ -140,6 +162,21 @@ def detect(photons, read_var, settings: LocalizeSettings, roi: int):
         close = d2.min(axis=1) < sep * sep
     keep = inside & ~close
     return rows[keep], cols[keep], int(np.sum(~inside)), int(np.sum(inside & close))
+
+
+def net_gradient(img, box: int) -> np.ndarray:
+    """Picasso's net gradient at every pixel: Σ over the ``box`` x ``box`` neighbourhood
+    (centre excluded) of the image gradient projected onto the unit vector pointing from
+    that pixel to the centre. Large and positive at the centre of a spot."""
+    from scipy import ndimage
+    gy, gx = np.gradient(img)
+    h = box // 2
+    ky, kx = np.mgrid[-h:h + 1, -h:h + 1].astype(float)
+    norm = np.hypot(kx, ky)
+    norm[h, h] = np.inf
+    # the pixel at offset k from the centre contributes g(r + k) · (−k/|k|)
+    return (ndimage.correlate(gx, -kx / norm, mode="nearest")
+            + ndimage.correlate(gy, -ky / norm, mode="nearest"))
 
 
 def _recentre(img, rows, cols, r):
@@ -241,9 +278,42 @@ def _open_orientations(path, radius):
     return OrientationTable(path, radius)
 
 
+def polarization_orientations(i_a, i_b, i_max):
+    """Orientation candidates from two orthogonal excitation polarisations (x, then y).
+
+    Excitation ∝ cos²(angle to the field): I_A ∝ sin²θ cos²φ, I_B ∝ sin²θ sin²φ, so
+    φ₀ = atan(√(I_B/I_A)) and sin²θ = (I_A + I_B)/I_max, with I_max the brightness of
+    an in-plane dipole along a polarisation. Only |cos φ|, |sin φ| and |cos θ| are
+    determined: the four axes φ ∈ {φ₀, −φ₀, π − φ₀, π + φ₀} at θ₀ look alike in
+    intensity (±φ and the tilt sign) and differ in the PSF; the fit picks one.
+
+    Returns
+    -------
+    theta : (n,) ndarray
+    phis : (4, n) ndarray
+    """
+    i_a, i_b = np.maximum(i_a, 0.0), np.maximum(i_b, 0.0)
+    phi0 = np.arctan2(np.sqrt(i_b), np.sqrt(i_a))
+    theta = np.arcsin(np.sqrt(np.clip((i_a + i_b) / i_max, 0.0, 1.0)))
+    return theta, np.stack([phi0, -phi0, np.pi - phi0, np.pi + phi0])
+
+
+def _channel_photons(frames, maps, rows, cols, roi):
+    """Background-corrected photons of each ROI (rim median as background)."""
+    photons = extract_rois((frames - maps["offset"]) / maps["gain"], rows, cols, roi)
+    rim = np.concatenate([photons[:, 0], photons[:, -1], photons[:, 1:-1, 0],
+                          photons[:, 1:-1, -1]], axis=1)
+    return photons.sum(axis=(1, 2)) - np.median(rim, axis=1) * roi * roi
+
+
 def process_chunk(movie_path, table_path, camera: Camera, settings: LocalizeSettings,
-                  start: int, stop: int, orientation_path=None, radius_px: float = 3.0):
-    """Detect, extract, fit frames ``start`` … ``stop − 1``; returns columns and counts."""
+                  start: int, stop: int, orientation_path=None, radius_px: float = 3.0,
+                  polarization=None):
+    """Detect, extract, fit frames ``start`` … ``stop − 1``; returns columns and counts.
+
+    ``polarization``: two movie paths (excitation polarised along x, along y), frame for
+    frame with the movie, instead of an orientation file or constants.
+    """
     from .fit import fit_rois
     from .movie import open_movie
     from .status import FitStatus
@@ -256,6 +326,9 @@ def process_chunk(movie_path, table_path, camera: Camera, settings: LocalizeSett
     pieces, counts = [], {"candidates": 0, "dropped_border": 0, "dropped_close": 0,
                           "no_orientation": 0, "refitted": 0}
     orient = _open_orientations(str(orientation_path), radius_px) if orientation_path else None
+    pol = None
+    if polarization is not None:
+        pol = [open_movie(p).read(start, stop) for p in polarization]
     median = None
     if settings.background == "median":
         median = np.median((frames - maps["offset"]) / maps["gain"], axis=0)
@@ -265,7 +338,10 @@ def process_chunk(movie_path, table_path, camera: Camera, settings: LocalizeSett
         counts["candidates"] += rows.size + nb + nc
         counts["dropped_border"] += nb
         counts["dropped_close"] += nc
-        if orient is not None:
+        if pol is not None:  # filled in below, with the whole chunk's brightness
+            theta = np.stack([_channel_photons(c[k], maps, rows, cols, roi) for c in pol])
+            phi = np.zeros(rows.size)
+        elif orient is not None:
             theta, phi, found = orient.match(start + k, cols, rows)
             counts["no_orientation"] += int(np.sum(~found))
             rows, cols, theta, phi = rows[found], cols[found], theta[found], phi[found]
@@ -284,13 +360,31 @@ def process_chunk(movie_path, table_path, camera: Camera, settings: LocalizeSett
         frame_idx = np.concatenate([np.full(p[1].size, p[0]) for p in pieces])
         rows = np.concatenate([p[1] for p in pieces])
         cols = np.concatenate([p[2] for p in pieces])
-        theta = np.concatenate([p[3] for p in pieces])
-        phi = np.concatenate([p[4] for p in pieces])
         rois = np.concatenate([p[5] for p in pieces])
         cam = {m: np.concatenate([p[6][m] for p in pieces]) for m in maps}
         bg = np.concatenate([p[7] for p in pieces]) if median is not None else None
-        res = fit_rois(table, rois, theta, phi, params=settings.params, camera=cam,
-                       background=bg)
+        phi = np.concatenate([p[4] for p in pieces])
+        if pol is None:
+            theta = np.concatenate([p[3] for p in pieces])
+            res = fit_rois(table, rois, theta, phi, params=settings.params, camera=cam,
+                           background=bg)
+        else:
+            bright = np.concatenate([p[3] for p in pieces], axis=1)  # (2, n)
+            i_max = settings.polarization_max_photons or float(
+                np.percentile(bright.sum(axis=0), 99))
+            theta, phis = polarization_orientations(bright[0], bright[1], i_max)
+            fits = [fit_rois(table, rois, theta, ph, params=settings.params, camera=cam,
+                             background=bg) for ph in phis]
+            ll = np.stack([f.loglik for f in fits])
+            ll[np.stack([f.status for f in fits]) >= FitStatus.BAD_INPUT] = -np.inf
+            best = ll.argmax(axis=0)
+            second = np.sort(ll, axis=0)[-2]
+            counts["orientation_ambiguous"] = int(np.sum(ll.max(axis=0) - second < 1.0))
+            res = fits[0]
+            for c in range(1, 4):
+                sel = best == c
+                res = _replace_rows(res, np.flatnonzero(sel), fits[c], sel)
+            phi = phis[best, np.arange(best.size)]
         pix = table.optics.pixel_size_nm
         # A ROI whose fit reached the table's lateral offset bound was centred off the
         # emitter (the maximum of a donut-like PSF sits on its ring): re-centre it on the
@@ -357,7 +451,8 @@ def chunks(n_frames: int, chunk_frames: int):
 def localize(movie_path, table_path, output, camera: Camera | None = None,
              settings: LocalizeSettings | None = None, orientation_path=None,
              executor: Executor | None = None, resume: bool = False, progress: bool = True,
-             provenance: dict | None = None, echo=print, radius_px: float = 3.0) -> dict:
+             provenance: dict | None = None, echo=print, radius_px: float = 3.0,
+             polarization=None) -> dict:
     """Localize a whole movie; writes ``output`` (native HDF5) and returns a summary.
 
     Parameters
@@ -402,7 +497,15 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
                          "ROI of the table")
     camera.maps(movie.shape)                  # shape and unit checks of the map files
     orient_free = "theta" in settings.params
-    if orientation_path is not None:
+    if polarization is not None:
+        if orientation_path is not None or len(polarization) != 2:
+            raise InputError("--polarization takes two movies and excludes --orientation")
+        for p in polarization:
+            m = open_movie(p)
+            if (m.n_frames, m.shape) != (movie.n_frames, movie.shape):
+                raise InputError(f"{p}: {m.n_frames} frames of {m.shape}, the movie has "
+                                 f"{movie.n_frames} of {movie.shape}")
+    elif orientation_path is not None:
         OrientationTable(orientation_path, radius_px)  # missing columns fail here
     elif not orient_free and (settings.theta is None or settings.phi is None):
         raise InputError("give --theta and --phi, an orientation file, or fit the orientation")
@@ -425,7 +528,9 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
     try:
         futures = {executor.submit(process_chunk, str(movie_path), str(table_path), camera,
                                    settings, a, b, None if orientation_path is None
-                                   else str(orientation_path), radius_px): i
+                                   else str(orientation_path), radius_px,
+                                   None if polarization is None
+                                   else tuple(map(str, polarization))): i
                    for i, a, b in todo}
         from concurrent.futures import as_completed
         for fut in tqdm(as_completed(futures), total=len(futures), desc="localize",

@@ -19,7 +19,8 @@ from .errors import InputError
 from .optics import OpticalSystem
 from .orientation import basis_weights, dipole_vector
 
-__all__ = ["GroundTruth", "simulate_rois", "MAX_LATTICE_PITCH_NM", "MovieTruth", "simulate_movie"]
+__all__ = ["GroundTruth", "simulate_rois", "MAX_LATTICE_PITCH_NM", "MovieTruth",
+           "simulate_movie", "render_movie"]
 
 #: Largest pitch of the lattice on which true positions are drawn, nm.
 MAX_LATTICE_PITCH_NM = 1.0
@@ -275,21 +276,44 @@ def simulate_movie(optics: OpticalSystem | None, n_frames: int, shape=(256, 256)
     phi = rng.uniform(0.0, 2 * math.pi, k)
     d = rng.uniform(*d_range_nm, k)
     n_ph = np.exp(rng.uniform(math.log(photons[0]), math.log(photons[1]), k))
-    pix = model.optics.pixel_size_nm
-    cx, cy = np.rint(x).astype(int), np.rint(y).astype(int)
-    expected = np.full((n_frames, h, w), float(background))
-    for lo in range(0, k, 64):
-        sl = slice(lo, lo + 64)
-        psf = model.roi(theta[sl], phi[sl], (x[sl] - cx[sl]) * pix, (y[sl] - cy[sl]) * pix,
-                        d[sl], roi=patch, oversampling=oversampling)
-        for j, i in enumerate(range(lo, min(lo + 64, k))):
-            expected[frame[i], cy[i] - half:cy[i] + half + 1,
-                     cx[i] - half:cx[i] + half + 1] += n_ph[i] * psf[j]
-    counts = rng.poisson(expected).astype(float)
-    movie = counts * maps["gain"] + maps["offset"] + rng.normal(
-        0.0, 1.0, counts.shape) * np.sqrt(maps["variance"])
+    movie = render_movie(model, n_frames, shape, frame, x, y, theta, phi, d, n_ph,
+                         background, maps, rng, patch, oversampling)
     noise = math.radians(angle_noise_deg)
     truth = MovieTruth(frame=frame, x_px=x, y_px=y, d_nm=d, photons=n_ph, theta=theta,
                        phi=phi, theta_noisy=theta + rng.normal(0.0, noise, k),
                        phi_noisy=phi + rng.normal(0.0, noise, k))
     return movie, truth
+
+
+def render_movie(model: DirectPSF, n_frames: int, shape, frame, x_px, y_px, theta, phi,
+                 d_nm, photons, background: float, camera_maps: dict, rng, patch: int = 25,
+                 oversampling: int = 9) -> np.ndarray:
+    """Noisy camera frames (ADU) of given emitters: each the direct model on a ``patch``
+    square, plus ``background`` photons per pixel; Poisson, then gain, offset and
+    Normal read noise from ``camera_maps`` (see :func:`simulate_movie`).
+
+    Parameters
+    ----------
+    frame, x_px, y_px, theta, phi, d_nm, photons : (k,) arrays
+        Emitters: frame index, camera-pixel position (pixel centre = integer), orientation
+        (rad), defocus (nm), photons (all collected).
+    """
+    rng = np.random.default_rng(rng)
+    h, w = shape
+    half = patch // 2
+    pix = model.optics.pixel_size_nm
+    x_px, y_px = np.asarray(x_px, float), np.asarray(y_px, float)
+    cx, cy = np.rint(x_px).astype(int), np.rint(y_px).astype(int)
+    expected = np.full((n_frames, h, w), float(background))
+    k = len(frame)
+    for lo in range(0, k, 64):
+        sl = slice(lo, lo + 64)
+        psf = model.roi(theta[sl], phi[sl], (x_px[sl] - cx[sl]) * pix,
+                        (y_px[sl] - cy[sl]) * pix, d_nm[sl], roi=patch,
+                        oversampling=oversampling)
+        for j, i in enumerate(range(lo, min(lo + 64, k))):
+            expected[frame[i], cy[i] - half:cy[i] + half + 1,
+                     cx[i] - half:cx[i] + half + 1] += photons[i] * psf[j]
+    counts = rng.poisson(expected).astype(float)
+    return counts * camera_maps["gain"] + camera_maps["offset"] + rng.normal(
+        0.0, 1.0, counts.shape) * np.sqrt(camera_maps["variance"])

@@ -84,6 +84,66 @@ def test_end_to_end_recall_jaccard_and_rmse_at_the_crb(scene, tmp_path):
     assert np.all(np.diff(cols["frame"]) >= 0)  # sorted by frame
 
 
+def test_net_gradient_detector_finds_the_same_emitters(scene, tmp_path):
+    d, truth, table = scene
+    localize(d / "movie.npy", table, tmp_path / "g.h5", Camera.from_toml(d / "camera.toml"),
+             LocalizeSettings(chunk_frames=8, detector="gradient", min_net_gradient=5000.0),
+             orientation_path=d / "orient.csv", progress=False, echo=lambda *_: None)
+    cols, _ = read_localizations(tmp_path / "g.h5")
+    pairs = _match(truth, cols)
+    # Picasso's rule at its usual 5000 misses the dimmest, most defocused few (157 of 160
+    # measured); every detection is a real emitter
+    assert len(pairs) / truth.frame.size >= 0.97 and len(pairs) == cols["frame"].size
+
+
+def test_net_gradient_peaks_at_a_spot_centre():
+    from psflut.localize import net_gradient
+    y, x = np.mgrid[:31, :31]
+    ng = net_gradient(np.exp(-((x - 12) ** 2 + (y - 17) ** 2) / 8.0), 7)
+    assert np.unravel_index(ng.argmax(), ng.shape) == (17, 12) and ng[17, 12] > 0
+
+
+def test_polarization_channels_give_the_orientation(tmp_path, default_table_file):
+    """Two excitation polarisations (x, y) give θ and φ up to the four axes they cannot
+    tell apart; the fit must pick the right one for almost every emitter."""
+    from psflut import DirectPSF
+    from psflut.simulate import render_movie
+    model = DirectPSF()
+    unit = {"offset": np.zeros(SHAPE), "gain": np.ones(SHAPE), "variance": np.zeros(SHAPE)}
+    _, truth = simulate_movie(None, 30, SHAPE, per_frame=4, photons=(3e5, 3e5), rng=21,
+                              oversampling=1)  # positions and orientations only
+    st2 = np.sin(truth.theta) ** 2
+    args = (model, 30, SHAPE, truth.frame, truth.x_px, truth.y_px, truth.theta, truth.phi,
+            truth.d_nm)
+    channels = {"a": truth.photons * st2 * np.cos(truth.phi) ** 2,
+                "b": truth.photons * st2 * np.sin(truth.phi) ** 2,
+                "movie": truth.photons * st2}
+    for seed, (name, n) in enumerate(channels.items()):
+        np.save(tmp_path / f"{name}.npy", render_movie(*args, n, 20.0, unit, seed))
+    dim = st2 < 0.1  # barely excited by either polarisation: not detectable, not expected
+    summary = localize(tmp_path / "movie.npy", default_table_file, tmp_path / "p.h5",
+                       settings=LocalizeSettings(chunk_frames=30),
+                       polarization=(tmp_path / "a.npy", tmp_path / "b.npy"),
+                       progress=False, echo=lambda *_: None)
+    cols, _ = read_localizations(tmp_path / "p.h5")
+    pairs = _match(truth, cols)
+    assert len(pairs) >= 0.97 * np.sum(~dim), summary
+    t, c = pairs[:, 0], pairs[:, 1]
+
+    def axis(th, ph):
+        return np.stack([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)], 1)
+    cosang = np.abs(np.sum(axis(truth.theta[t], truth.phi[t]) * axis(cols["theta"][c],
+                                                                        cols["phi"][c]), 1))
+    err_deg = np.degrees(np.arccos(np.clip(cosang, 0, 1)))
+    # the intensity estimate carries photon noise (~1-3°); a wrong axis is ≥ 10° off
+    # except near θ = 0 or 90° or φ on an axis, where the four coincide
+    assert np.median(err_deg) < 5.0 and np.mean(err_deg < 10.0) >= 0.9, np.sort(err_deg)[-10:]
+    with pytest.raises(InputError, match="frames"):
+        np.save(tmp_path / "short.npy", np.zeros((3,) + SHAPE))
+        localize(tmp_path / "movie.npy", default_table_file, tmp_path / "q.h5",
+                 polarization=(tmp_path / "a.npy", tmp_path / "short.npy"), progress=False)
+
+
 def test_executors_give_identical_results(scene, tmp_path):
     _run(scene, tmp_path / "a.h5", chunk_frames=5)
     with ThreadPoolExecutor(max_workers=1) as ex:
