@@ -345,9 +345,10 @@ def process_chunk(movie_path, table_path, camera: Camera, settings: LocalizeSett
             theta, phi, found = orient.match(start + k, cols, rows)
             counts["no_orientation"] += int(np.sum(~found))
             rows, cols, theta, phi = rows[found], cols[found], theta[found], phi[found]
-        else:
-            theta = np.full(rows.size, settings.theta)
-            phi = np.full(rows.size, settings.phi)
+        else:  # constants; for a fitted orientation without them, an uninformed start
+            theta = np.full(rows.size, math.pi / 4 if settings.theta is None
+                            else settings.theta)
+            phi = np.full(rows.size, math.pi / 4 if settings.phi is None else settings.phi)
         if rows.size:
             bg = (extract_rois(median, rows, cols, roi).mean(axis=(1, 2)) if median is not None
                   else np.full(rows.size, np.nan))

@@ -129,6 +129,9 @@ def main():
                                                        ** 2))),
                 "rms_crb_axial_nm": float(np.sqrt(np.mean(cols["crb_z_nm"][c] ** 2))),
                 "fits": summary["fits"], "wall_s": round(wall, 1),
+                "counts": {k: summary[k] for k in ("candidates", "dropped_border",
+                                                   "dropped_close", "no_orientation",
+                                                   "refitted")},
                 "localizations_per_s": round(cols["frame"].size / wall)}
             out[name]["rmse_over_crb_lateral"] = (out[name]["rmse_lateral_nm"]
                                                   / out[name]["rms_crb_lateral_nm"])

@@ -144,6 +144,19 @@ def test_polarization_channels_give_the_orientation(tmp_path, default_table_file
                  polarization=(tmp_path / "a.npy", tmp_path / "short.npy"), progress=False)
 
 
+def test_fitted_orientation_runs_from_an_uninformed_start(scene, tmp_path):
+    d, truth, table = scene
+    localize(d / "movie.npy", table, tmp_path / "f.h5", Camera.from_toml(d / "camera.toml"),
+             LocalizeSettings(chunk_frames=40, params="xydNb+thetaphi"), progress=False,
+             echo=lambda *_: None)
+    cols, _ = read_localizations(tmp_path / "f.h5")
+    pairs = _match(truth, cols)
+    assert len(pairs) >= 0.95 * truth.frame.size
+    # θ is fitted (reported in [0, π/2]) and mostly right; Fig. 3 shows its cost
+    err = np.abs(np.cos(cols["theta"][pairs[:, 1]]) - np.cos(truth.theta[pairs[:, 0]]))
+    assert np.median(err) < 0.1 and cols["theta"].max() <= math.pi / 2 + 1e-9
+
+
 def test_executors_give_identical_results(scene, tmp_path):
     _run(scene, tmp_path / "a.h5", chunk_frames=5)
     with ThreadPoolExecutor(max_workers=1) as ex:
