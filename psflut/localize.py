@@ -493,6 +493,10 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
     if table.max_offset_nm(roi) < 0:
         raise InputError(f"{table_path}: serves ROIs up to {table.config.roi_max_px} px, "
                          f"not {roi}")
+    pix = table.optics.pixel_size_nm
+    if movie.pixel_size_nm and abs(movie.pixel_size_nm / pix - 1) > 0.01:
+        raise InputError(f"{movie_path}: pixel size {movie.pixel_size_nm:g} nm in the file, "
+                         f"the table {table_path} is for {pix:g} nm")
     if min(movie.shape) < roi:
         raise InputError(f"{movie_path}: frames {movie.shape} are smaller than the {roi} px "
                          "ROI of the table")

@@ -25,8 +25,10 @@ class Movie:
     their own :class:`Movie` from the path.
     """
 
-    def __init__(self, path, kind, n_frames, shape, reader):
+    def __init__(self, path, kind, n_frames, shape, reader, pixel_size_nm=None):
         self.path = Path(path)
+        #: Pixel size recorded in the file (OME-TIFF PhysicalSizeX), nm, or None.
+        self.pixel_size_nm = pixel_size_nm
         self.kind = kind
         self.n_frames = int(n_frames)
         self.shape = tuple(int(s) for s in shape)
@@ -85,13 +87,16 @@ def _tiff(p):
     with tifffile.TiffFile(p) as tf:
         series = tf.series[0]
         shape = series.shape
+        pixel_nm = _ome_pixel_nm(tf.ome_metadata) if tf.is_ome else None
     if len(shape) == 2:
         shape = (1,) + tuple(shape)
     if len(shape) != 3:
         raise InputError(f"{p}: expected one stack of 2-D frames, got shape {shape}")
     try:
         arr = tifffile.memmap(p, mode="r")
-        return _array(p, "tiff", arr.reshape(shape))
+        movie = _array(p, "tiff", arr.reshape(shape))
+        movie.pixel_size_nm = pixel_nm
+        return movie
     except (ValueError, OSError):
         pass  # compressed or tiled: page by page
 
@@ -99,7 +104,7 @@ def _tiff(p):
         with tifffile.TiffFile(p) as tf:
             return np.stack([tf.pages[i].asarray() for i in range(a, b)]) if b > a else \
                 np.empty((0,) + shape[1:])
-    return Movie(p, "tiff", shape[0], shape[1:], read)
+    return Movie(p, "tiff", shape[0], shape[1:], read, pixel_nm)
 
 
 def _hdf5(p):
@@ -122,3 +127,16 @@ def _hdf5(p):
         with h5py.File(p, "r") as f:
             return f[name][a:b]
     return Movie(p, "hdf5", n, shape, read)
+
+
+def _ome_pixel_nm(xml):
+    """PhysicalSizeX of the first OME Pixels element, nm (None if absent)."""
+    import re
+    if not xml:
+        return None
+    m = re.search(r'<Pixels\b[^>]*\bPhysicalSizeX="([0-9.eE+-]+)"', xml)
+    if not m:
+        return None
+    unit = re.search(r'<Pixels\b[^>]*\bPhysicalSizeXUnit="([^"]+)"', xml)
+    scale = {"nm": 1.0, "µm": 1e3, "um": 1e3, "mm": 1e6}.get(unit.group(1) if unit else "µm")
+    return float(m.group(1)) * scale if scale else None

@@ -302,6 +302,13 @@ def test_bad_inputs_fail_before_any_work(scene, tmp_path, capsys):
         assert main(args) == 2, args
         err = capsys.readouterr().err
         assert message in err and len(err.strip().splitlines()) == 1, err
+    ome = tmp_path / "px.ome.tif"
+    tifffile.imwrite(ome, np.zeros((2, 40, 40), np.uint16), ome=True,
+                     metadata={"axes": "TYX", "PhysicalSizeX": 0.216, "PhysicalSizeY": 0.216})
+    assert open_movie(ome).pixel_size_nm == pytest.approx(216.0)
+    assert main(["localize", str(ome), "--table", str(table), "-o", str(tmp_path / "p.h5"),
+                 "--theta", "1", "--phi", "0"]) == 2
+    assert "pixel size 216 nm" in capsys.readouterr().err
     small = tmp_path / "small.npy"
     np.save(small, np.zeros((2, 12, 12)))
     assert main(["localize", str(small), "--table", str(table), "-o", str(tmp_path / "s.h5"),
