@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import json
 import math
 import shutil
 import time
@@ -480,7 +481,7 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
     """
     from tqdm import tqdm
 
-    from .io import read_part, write_localizations, write_part
+    from .io import atomic_path, read_part, write_localizations, write_part
     from .movie import open_movie
     from .status import FitStatus
     from .table import PSFTable
@@ -521,7 +522,25 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
     if parts.exists() and not resume:
         raise InputError(f"{parts} exists from an interrupted run: use --resume to continue "
                          "it, or delete it to start again")
+    # The run's identity: a resumed run must be the same run, or parts would mix.
+    movie_path, table_path = Path(movie_path).resolve(), Path(table_path).resolve()
+    if orientation_path is not None:
+        orientation_path = Path(orientation_path).resolve()
+    if polarization is not None:
+        polarization = tuple(Path(p).resolve() for p in polarization)
+    identity = json.dumps({"movie": str(movie_path), "frames": movie.n_frames,
+                           "table": table.sha256, "camera": camera.sha256(),
+                           "settings": dataclasses.asdict(settings),
+                           "orientation": str(orientation_path), "radius_px": radius_px,
+                           "polarization": str(polarization)}, sort_keys=True)
     parts.mkdir(exist_ok=True)
+    stamp = parts / "run.json"
+    if stamp.exists() and stamp.read_text() != identity:
+        raise InputError(f"{parts} belongs to a run with other inputs or settings; delete it "
+                         "to start again")
+    if not stamp.exists():
+        with atomic_path(stamp) as tmp:
+            tmp.write_text(identity)
     work = chunks(movie.n_frames, settings.chunk_frames)
     todo = [(i, a, b) for i, (a, b) in enumerate(work)
             if not (parts / f"chunk_{i:06d}.h5").exists()]
@@ -546,13 +565,13 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
         if own:
             executor.shutdown(wait=True, cancel_futures=True)
     seconds = time.perf_counter() - t0
-    all_cols, totals = None, {}
+    pieces, totals = [], {}
     for i in range(len(work)):
         cols, counts = read_part(parts / f"chunk_{i:06d}.h5", tuple(COLUMNS))
-        all_cols = cols if all_cols is None else {k: np.concatenate([all_cols[k], cols[k]])
-                                                  for k in COLUMNS}
+        pieces.append(cols)
         for k, v in counts.items():
             totals[k] = totals.get(k, 0) + v
+    all_cols = {k: np.concatenate([p[k] for p in pieces]) for k in COLUMNS}
     order = np.lexsort((all_cols["x_px"], all_cols["y_px"], all_cols["frame"]))
     all_cols = {k: v[order] for k, v in all_cols.items()}
     summary = {"frames": movie.n_frames, **totals,

@@ -202,6 +202,9 @@ def test_kill_and_resume_loses_and_duplicates_nothing(scene, tmp_path):
     assert 5 <= done < 40 and not out.exists(), done  # killed mid-way
     res = subprocess.run(args + ["-o", str(out)], capture_output=True, text=True)
     assert res.returncode == 2 and "--resume" in res.stderr  # refuses to start over silently
+    res = subprocess.run(args + ["-o", str(out), "--resume", "--threshold", "7"],
+                         capture_output=True, text=True)
+    assert res.returncode == 2 and "other inputs or settings" in res.stderr  # not mixed
     res = subprocess.run(args + ["-o", str(out), "--resume"], capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
     a, _ = read_localizations(ref)
