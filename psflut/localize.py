@@ -39,7 +39,7 @@ COLUMNS = {
     "crb_x_nm": "nm", "crb_y_nm": "nm", "crb_z_nm": "nm", "crb_photons": "photons",
     "crb_background": "photons per pixel", "loglik": "log-likelihood",
     "iterations": "", "status": "psflut.status.FitStatus", "theta": "rad (used)",
-    "phi": "rad (used)",
+    "phi": "rad (used)", "molecule_id": "id from the orientation file, or -1",
 }
 
 
@@ -231,19 +231,33 @@ def extract_rois(frame, rows, cols, roi):
 
 # -- orientation files -------------------------------------------------------------------
 class OrientationTable:
-    """Per-molecule orientations matched to candidates by (frame, x, y) within a radius.
+    """Per-molecule orientations matched to candidates by position within a radius.
 
     The file: CSV with a header or HDF5 datasets; columns ``frame`` (0-based), ``x``,
-    ``y`` (camera pixels, pixel centre = integer), ``theta``, ``phi`` (rad).
+    ``y`` (camera pixels, pixel centre = integer), ``theta``, ``phi`` (rad): matched in
+    that frame; or ``id``, ``x``, ``y``, ``theta``, ``phi`` without ``frame``: one
+    fixed molecule per id, matched in every frame (fixed dipoles do not move), and its id
+    reported with each localization. Other columns (uncertainties, ...) are ignored.
     """
 
     REQUIRED = ("frame", "x", "y", "theta", "phi")
+    BY_ID = ("id", "x", "y", "theta", "phi")
 
     def __init__(self, path, radius_px: float = 3.0):
         from .io import read_columns
         self.path = Path(path)
-        cols = read_columns(self.path, self.REQUIRED)
+        try:
+            cols = read_columns(self.path, self.REQUIRED)
+        except InputError as exc:
+            if "missing 'frame'" not in str(exc):
+                raise
+            try:
+                cols = read_columns(self.path, self.BY_ID)
+            except InputError:
+                raise exc from None
+            cols["frame"] = np.full(cols["id"].size, -1.0)  # every frame
         self.radius = float(radius_px)
+        cols.setdefault("id", np.full(cols["frame"].size, -1.0))
         order = np.argsort(cols["frame"], kind="stable")
         self.cols = {k: np.asarray(v, float)[order] for k, v in cols.items()}
         frames = self.cols["frame"].astype(np.int64)
@@ -252,19 +266,22 @@ class OrientationTable:
         self.starts = {int(f): (int(a), int(b)) for f, a, b in zip(uniq, first, last)}
 
     def match(self, frame, x, y):
-        """(theta, phi, found) for candidates of one frame at pixel positions x, y."""
+        """(theta, phi, found, id) for candidates of one frame at pixel positions x, y."""
         n = len(x)
         theta, phi, found = np.zeros(n), np.zeros(n), np.zeros(n, bool)
-        if frame not in self.starts or n == 0:
-            return theta, phi, found
-        a, b = self.starts[frame]
+        ids = np.full(n, -1, np.int64)
+        key = -1 if -1 in self.starts else frame
+        if key not in self.starts or n == 0:
+            return theta, phi, found, ids
+        a, b = self.starts[key]
         fx, fy = self.cols["x"][a:b], self.cols["y"][a:b]
         d2 = (np.asarray(x)[:, None] - fx[None]) ** 2 + (np.asarray(y)[:, None] - fy[None]) ** 2
         j = d2.argmin(axis=1)
         found = d2[np.arange(n), j] <= self.radius ** 2
         theta = self.cols["theta"][a:b][j]
         phi = self.cols["phi"][a:b][j]
-        return theta, phi, found
+        ids = np.where(found, self.cols["id"][a:b][j], -1).astype(np.int64)
+        return theta, phi, found, ids
 
 
 # -- one chunk -----------------------------------------------------------------------------
@@ -327,6 +344,7 @@ def process_chunk(movie_path, table_path, camera: Camera, settings: LocalizeSett
     pieces, counts = [], {"candidates": 0, "dropped_border": 0, "dropped_close": 0,
                           "no_orientation": 0, "refitted": 0}
     orient = _open_orientations(str(orientation_path), radius_px) if orientation_path else None
+    mol_ids = []
     pol = None
     if polarization is not None:
         pol = [open_movie(p).read(start, stop) for p in polarization]
@@ -343,14 +361,18 @@ def process_chunk(movie_path, table_path, camera: Camera, settings: LocalizeSett
             theta = np.stack([_channel_photons(c[k], maps, rows, cols, roi) for c in pol])
             phi = np.zeros(rows.size)
         elif orient is not None:
-            theta, phi, found = orient.match(start + k, cols, rows)
+            theta, phi, found, mol = orient.match(start + k, cols, rows)
             counts["no_orientation"] += int(np.sum(~found))
             rows, cols, theta, phi = rows[found], cols[found], theta[found], phi[found]
+            mol = mol[found]
         else:  # constants; for a fitted orientation without them, an uninformed start
             theta = np.full(rows.size, math.pi / 4 if settings.theta is None
                             else settings.theta)
             phi = np.full(rows.size, math.pi / 4 if settings.phi is None else settings.phi)
+        if orient is None:
+            mol = np.full(rows.size, -1, np.int64)
         if rows.size:
+            mol_ids.append(mol)
             bg = (extract_rois(median, rows, cols, roi).mean(axis=(1, 2)) if median is not None
                   else np.full(rows.size, np.nan))
             pieces.append((start + k, rows, cols, theta, phi,
@@ -423,9 +445,10 @@ def process_chunk(movie_path, table_path, camera: Camera, settings: LocalizeSett
                "crb_background": crb.get("background", 0 * x_px), "loglik": res.loglik,
                "iterations": res.iterations, "status": res.status,
                "theta": res.theta if "theta" in settings.params else theta,
-               "phi": res.phi if "phi" in settings.params else phi}
-    out = {k: np.asarray(v, np.int64 if k in ("frame", "iterations", "status") else float)
-           for k, v in out.items()}
+               "phi": res.phi if "phi" in settings.params else phi,
+               "molecule_id": np.concatenate(mol_ids)}
+    ints = ("frame", "iterations", "status", "molecule_id")
+    out = {k: np.asarray(v, np.int64 if k in ints else float) for k, v in out.items()}
     return out, counts
 
 

@@ -157,6 +157,33 @@ def test_fitted_orientation_runs_from_an_uninformed_start(scene, tmp_path):
     assert np.median(err) < 0.1 and cols["theta"].max() <= math.pi / 2 + 1e-9
 
 
+def test_fixed_molecules_matched_by_id_in_every_frame(tmp_path, default_table_file):
+    from psflut import DirectPSF
+    from psflut.simulate import render_movie
+    unit = {"offset": np.zeros(SHAPE), "gain": np.ones(SHAPE), "variance": np.zeros(SHAPE)}
+    x, y = np.array([20.3, 70.1, 30.6, 65.2]), np.array([25.4, 30.2, 70.7, 68.9])
+    theta, phi = np.array([1.4, 1.0, 0.6, 1.2]), np.array([0.3, 2.0, 4.0, 5.5])
+    n_frames = 6
+    rep = lambda a: np.tile(a, n_frames)  # noqa: E731
+    movie = render_movie(DirectPSF(), n_frames, SHAPE, np.repeat(np.arange(n_frames), 4),
+                         rep(x), rep(y), rep(theta), rep(phi), np.zeros(4 * n_frames),
+                         np.full(4 * n_frames, 2e5), 50.0, unit, 5)
+    np.save(tmp_path / "m.npy", movie)
+    with open(tmp_path / "mol.csv", "w") as fh:
+        fh.write("id,x,y,theta,phi,theta_sd\n")  # an extra column is ignored
+        for i in range(4):
+            fh.write(f"{10 + i},{x[i]},{y[i]},{theta[i]},{phi[i]},0.01\n")
+    localize(tmp_path / "m.npy", default_table_file, tmp_path / "o.h5",
+             orientation_path=tmp_path / "mol.csv", progress=False, echo=lambda *_: None)
+    cols, _ = read_localizations(tmp_path / "o.h5")
+    assert cols["frame"].size == 4 * n_frames
+    for i in range(4):
+        sel = cols["molecule_id"] == 10 + i
+        assert sel.sum() == n_frames
+        assert np.allclose(cols["x_px"][sel], x[i], atol=0.05)  # CRB ~1 nm = 0.01 px
+        assert np.allclose(cols["theta"][sel], theta[i])
+
+
 def test_executors_give_identical_results(scene, tmp_path):
     _run(scene, tmp_path / "a.h5", chunk_frames=5)
     with ThreadPoolExecutor(max_workers=1) as ex:
