@@ -93,6 +93,7 @@ def _cmd_localize(args) -> int:
                                 detector="gradient" if args.min_net_gradient else "dog",
                                 min_net_gradient=args.min_net_gradient or 5000.0,
                                 box_px=args.box,
+                                polarization_max_photons=args.polarization_max_photons,
                                 params="xydNb+thetaphi" if args.fit_orientation else "xydNb")
     executor, close = (dask_executor(args.workers, args.scheduler)
                        if (args.workers or args.scheduler) else (None, None))
@@ -347,6 +348,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "excitation polarised along x and along y, frame for frame with MOVIE: "
                     "phi from their ratio, theta from their sum against the brightest; the "
                     "fit picks among the four axes they cannot tell apart")
+    lo.add_argument("--polarization-max-photons", type=float, metavar="I_MAX",
+                    help="photons of an in-plane dipole along a polarisation, per channel "
+                    "(default: the chunk's 99th percentile of the summed brightness)")
     lo.add_argument("--match-radius", type=float, default=3.0,
                     help="orientation-file match radius, px (default 3)")
     lo.add_argument("--fit-orientation", action="store_true",

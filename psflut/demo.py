@@ -6,7 +6,9 @@ system (NA 0.7, Z6 = 0.7 rad, N = 5·10⁵, φ = π/4) with the direct model for
 inclinations at three defocus values, localizes every ROI with the table fitter
 (``fit_rois``, ``xydNb``, defocus-scan start), and prints bias and precision against the
 CRB, the fraction converged and the speed, next to the direct-model fitter on a few of
-the same ROIs. Writes a figure of example PSFs like the paper's Fig. 1.
+the same ROIs. Writes a figure of example PSFs like the paper's Fig. 1. Finally runs the
+movie pipeline (``psflut localize``) on a small simulated sCMOS movie and prints recall,
+Jaccard, lateral RMSE against the CRB and the speed.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ from .errors import InputError
 from .fit import fit_direct, fit_rois
 from .optics import OpticalSystem
 from .plots import THETAS, plot_example_psfs
-from .simulate import simulate_rois
+from .simulate import simulate_movie, simulate_rois
 from .status import FitStatus
 from .table import TOLERANCES, build_or_open
 
@@ -103,7 +105,58 @@ def run_demo(n_per_point: int = 1000, b: float = 100.0, out_dir="psflut-demo", s
     plot_example_psfs(png, {"no astigmatism": DirectPSF(optics.replace(zernike={})),
                             "astigmatism Z6 0.7 rad": model})
     echo(f"figure: {png}")
+    _movie_report(table_path, out, rng, model, echo)
     return 0 if all(r[11] == 1.0 for r in rows) else 1
+
+
+def _movie_report(table_path, out, rng, model, echo, n_frames=50, shape=(128, 128),
+                  per_frame=8):
+    """The movie pipeline on a small direct-model movie with an sCMOS camera."""
+    from .camera import Camera
+    from .io import read_localizations
+    from .localize import LocalizeSettings, localize, match_localizations
+    from .plots import plot_localizations
+
+    d = out / "movie"
+    d.mkdir(exist_ok=True)
+    maps = {"offset": 100 + rng.normal(0, 3, shape),
+            "gain": 2.0 * (1 + 0.05 * rng.normal(size=shape)),
+            "variance": rng.gamma(2.0, 2.0, shape)}
+    movie, truth = simulate_movie(model.optics, n_frames, shape, per_frame=per_frame,
+                                  camera_maps=maps, angle_noise_deg=0.0, rng=rng, model=model)
+    np.save(d / "movie.npy", movie.astype(np.float32))
+    for k, v in maps.items():
+        np.save(d / f"{k}.npy", v)
+    (d / "camera.toml").write_text('[camera]\noffset = "offset.npy"\n'
+                                   'variance = "variance.npy"\ngain = "gain.npy"\n')
+    with open(d / "orientations.csv", "w") as fh:
+        fh.write("frame,x,y,theta,phi\n")
+        for i in range(truth.frame.size):
+            fh.write(f"{truth.frame[i]},{truth.x_px[i]:.4f},{truth.y_px[i]:.4f},"
+                     f"{truth.theta[i]:.6f},{truth.phi[i]:.6f}\n")
+    locs = d / "movie_locs.h5"
+    locs.unlink(missing_ok=True)
+    s = localize(d / "movie.npy", table_path, locs, Camera.from_toml(d / "camera.toml"),
+                 LocalizeSettings(chunk_frames=10), orientation_path=d / "orientations.csv",
+                 progress=False, echo=lambda *_: None)
+    cols, meta = read_localizations(locs)
+    pix = model.optics.pixel_size_nm
+    pairs = match_localizations(truth.frame, truth.x_px * pix, truth.y_px * pix,
+                                cols["frame"], cols["x_nm"], cols["y_nm"], 250.0)
+    t, c = pairs[:, 0], pairs[:, 1]
+    err = np.concatenate([(cols["x_px"][c] - truth.x_px[t]) * pix,
+                          (cols["y_px"][c] - truth.y_px[t]) * pix])
+    crb = np.concatenate([cols["crb_x_nm"][c], cols["crb_y_nm"][c]])
+    tp = len(pairs)
+    echo(f"\nmovie pipeline (psflut localize): {n_frames} frames of {shape[0]}x{shape[1]} px, "
+         f"{truth.frame.size} dipoles (N 5e4–5e5, d ±400 nm, 100 bg photons/px), sCMOS "
+         f"camera maps, orientations from a file: recall {tp / truth.frame.size:.1%}, "
+         f"Jaccard {tp / (truth.frame.size + cols['frame'].size - tp):.3f}, lateral RMSE "
+         f"{np.sqrt(np.mean(err ** 2)):.2f} nm against an RMS CRB of "
+         f"{np.sqrt(np.mean(crb ** 2)):.2f} nm, {s['localizations'] / s['seconds']:,.0f} "
+         f"localizations/s")
+    png = plot_localizations(cols, meta, d / "movie_locs.png")
+    echo(f"files: {locs}, {png}")
 
 
 def _table_report(path, model, rng, echo):

@@ -129,8 +129,10 @@ def plot_localizations(cols, meta, path, render_nm: float = 10.0):
     nx, ny = max(1, int(w * pix / render_nm)), max(1, int(h * pix / render_nm))
     img, _, _ = np.histogram2d(cols["y_nm"][ok], cols["x_nm"][ok], bins=(ny, nx),
                                range=((-0.5 * pix, (h - 0.5) * pix), (-0.5 * pix, (w - 0.5) * pix)))
-    ax[0].imshow(img, cmap="magma", vmax=max(1.0, np.percentile(img[img > 0], 99)
-                                             if np.any(img > 0) else 1.0),
+    from scipy import ndimage
+    # each localization as a Gaussian of 2 render pixels, so sparse data stay visible
+    img = ndimage.gaussian_filter(img, 2.0)
+    ax[0].imshow(img, cmap="magma", vmax=max(img.max() * 0.5, 1e-12),
                  extent=(-0.5 * pix / 1e3, (w - 0.5) * pix / 1e3, (h - 0.5) * pix / 1e3,
                          -0.5 * pix / 1e3))
     ax[0].set_title(f"{ok.sum()} localizations, {render_nm:g} nm pixels", fontsize=9)
