@@ -91,7 +91,7 @@ def test_net_gradient_detector_finds_the_same_emitters(scene, tmp_path):
              orientation_path=d / "orient.csv", progress=False, echo=lambda *_: None)
     cols, _ = read_localizations(tmp_path / "g.h5")
     pairs = _match(truth, cols)
-    # Picasso's rule at its usual 5000 misses the dimmest, most defocused few (157 of 160
+    # Picasso's rule at its usual 5000 misses a few (157 of 160
     # measured); every detection is a real emitter
     assert len(pairs) / truth.frame.size >= 0.97 and len(pairs) == cols["frame"].size
 
