@@ -113,7 +113,7 @@ def _movie_report(table_path, out, rng, model, echo, n_frames=50, shape=(128, 12
                   per_frame=8):
     """The movie pipeline on a small direct-model movie with an sCMOS camera."""
     from .camera import Camera
-    from .io import read_localizations
+    from .io import read_localizations, write_movie_scene
     from .localize import LocalizeSettings, localize, match_localizations
     from .plots import plot_localizations
 
@@ -124,20 +124,11 @@ def _movie_report(table_path, out, rng, model, echo, n_frames=50, shape=(128, 12
             "variance": rng.gamma(2.0, 2.0, shape)}
     movie, truth = simulate_movie(model.optics, n_frames, shape, per_frame=per_frame,
                                   camera_maps=maps, angle_noise_deg=0.0, rng=rng, model=model)
-    np.save(d / "movie.npy", movie.astype(np.float32))
-    for k, v in maps.items():
-        np.save(d / f"{k}.npy", v)
-    (d / "camera.toml").write_text('[camera]\noffset = "offset.npy"\n'
-                                   'variance = "variance.npy"\ngain = "gain.npy"\n')
-    with open(d / "orientations.csv", "w") as fh:
-        fh.write("frame,x,y,theta,phi\n")
-        for i in range(truth.frame.size):
-            fh.write(f"{truth.frame[i]},{truth.x_px[i]:.4f},{truth.y_px[i]:.4f},"
-                     f"{truth.theta[i]:.6f},{truth.phi[i]:.6f}\n")
+    files = write_movie_scene(d, movie, truth, maps, noisy_orientations=False)
     locs = d / "movie_locs.h5"
     locs.unlink(missing_ok=True)
-    s = localize(d / "movie.npy", table_path, locs, Camera.from_toml(d / "camera.toml"),
-                 LocalizeSettings(chunk_frames=10), orientation_path=d / "orientations.csv",
+    s = localize(files["movie"], table_path, locs, Camera.from_toml(files["camera"]),
+                 LocalizeSettings(chunk_frames=10), orientation_path=files["orientations"],
                  progress=False, echo=lambda *_: None)
     cols, meta = read_localizations(locs)
     pix = model.optics.pixel_size_nm

@@ -26,7 +26,7 @@ os.umask(_UMASK)
 __all__ = ["ROIS_FORMAT", "ROIS_FORMAT_VERSION", "FITS_FORMAT", "write_rois", "read_rois",
            "atomic_path", "write_fits", "read_orientations", "read_columns", "write_part",
            "read_part", "write_localizations", "read_localizations", "write_picasso",
-           "write_thunderstorm"]
+           "write_thunderstorm", "write_movie_scene"]
 
 FITS_FORMAT = "psflut-fits"
 FITS_FORMAT_VERSION = 1
@@ -312,3 +312,30 @@ def write_thunderstorm(path, cols: dict, pixel_nm: float) -> None:
     with atomic_path(path) as tmp:
         np.savetxt(tmp, data, delimiter=",", header=THUNDERSTORM_HEADER, comments="",
                    fmt=["%d", "%d"] + ["%.6g"] * 7)
+
+
+def write_movie_scene(folder, movie, truth, camera_maps, noisy_orientations=True) -> dict:
+    """Write a simulated movie as a user would have it: ``movie.npy`` (float32 ADU), the
+    sCMOS maps (``offset.npy``, ``variance.npy``, ``gain.npy``), ``camera.toml`` naming
+    them, and ``orientations.csv`` (frame, x, y, theta, phi: the noisy orientations of
+    :class:`psflut.simulate.MovieTruth`, or the true ones).
+
+    Returns
+    -------
+    dict
+        ``movie``, ``camera``, ``orientations``: the paths.
+    """
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    np.save(folder / "movie.npy", np.asarray(movie, np.float32))
+    for k in ("offset", "variance", "gain"):
+        np.save(folder / f"{k}.npy", camera_maps[k])
+    (folder / "camera.toml").write_text('[camera]\noffset = "offset.npy"\n'
+                                        'variance = "variance.npy"\ngain = "gain.npy"\n')
+    theta = truth.theta_noisy if noisy_orientations else truth.theta
+    phi = truth.phi_noisy if noisy_orientations else truth.phi
+    rows = np.column_stack([truth.frame, truth.x_px, truth.y_px, theta, phi])
+    np.savetxt(folder / "orientations.csv", rows, delimiter=",", comments="",
+               header="frame,x,y,theta,phi", fmt=["%d", "%.4f", "%.4f", "%.6f", "%.6f"])
+    return {"movie": folder / "movie.npy", "camera": folder / "camera.toml",
+            "orientations": folder / "orientations.csv"}

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from psflut.camera import Camera
-from psflut.io import read_localizations
+from psflut.io import read_localizations, write_movie_scene
 from psflut.localize import (LocalizeSettings, dask_executor, localize,
                              match_localizations, process_chunk)
 from psflut.simulate import simulate_movie
@@ -83,17 +83,9 @@ def main():
            "simulate_s": round(t_sim, 1)}
     with tempfile.TemporaryDirectory() as tmp:
         d = Path(tmp)
-        np.save(d / "movie.npy", movie.astype(np.float32))
+        files = write_movie_scene(d, movie, truth, maps)
         del movie
-        for k, v in maps.items():
-            np.save(d / f"{k}.npy", v)
-        cam = Camera.from_dict({"offset": str(d / "offset.npy"), "gain": str(d / "gain.npy"),
-                                "variance": str(d / "variance.npy")})
-        with open(d / "orient.csv", "w") as fh:
-            fh.write("frame,x,y,theta,phi\n")
-            for i in range(truth.frame.size):
-                fh.write(f"{truth.frame[i]},{truth.x_px[i]:.4f},{truth.y_px[i]:.4f},"
-                         f"{truth.theta_noisy[i]:.6f},{truth.phi_noisy[i]:.6f}\n")
+        cam = Camera.from_toml(files["camera"])
         settings = LocalizeSettings(chunk_frames=100)
         runs = {"in_process": None}
         if args.workers:
@@ -102,11 +94,11 @@ def main():
             ex, close = dask_executor(workers) if workers else (None, None)
             try:
                 # warm-up: compile the kernels on two frames
-                process_chunk(str(d / "movie.npy"), args.table, cam, settings, 0, 2,
-                              str(d / "orient.csv"))
+                process_chunk(str(files["movie"]), args.table, cam, settings, 0, 2,
+                              str(files["orientations"]))
                 t0 = time.perf_counter()
-                summary = localize(d / "movie.npy", args.table, d / f"{name}.h5", cam,
-                                   settings, orientation_path=d / "orient.csv", executor=ex,
+                summary = localize(files["movie"], args.table, d / f"{name}.h5", cam,
+                                   settings, orientation_path=files["orientations"], executor=ex,
                                    progress=True, echo=lambda *_: None)
                 wall = time.perf_counter() - t0
             finally:

@@ -17,7 +17,8 @@ import tifffile
 from psflut import ConfigError, InputError
 from psflut.camera import Camera
 from psflut.cli import main
-from psflut.io import read_localizations, write_picasso, write_thunderstorm
+from psflut.io import (read_localizations, write_movie_scene, write_picasso,
+                       write_thunderstorm)
 from psflut.localize import LocalizeSettings, localize, match_localizations
 from psflut.movie import open_movie
 from psflut.simulate import simulate_movie
@@ -35,16 +36,7 @@ def scene(tmp_path_factory, default_table_file):
             "variance": rng.uniform(2, 8, SHAPE)}
     movie, truth = simulate_movie(None, 40, SHAPE, per_frame=4, camera_maps=maps, rng=12,
                                   angle_noise_deg=0.0)
-    np.save(d / "movie.npy", movie.astype(np.float32))
-    for k, v in maps.items():
-        np.save(d / f"{k}.npy", v)
-    (d / "camera.toml").write_text('[camera]\noffset = "offset.npy"\n'
-                                   'variance = "variance.npy"\ngain = "gain.npy"\n')
-    with open(d / "orient.csv", "w") as fh:
-        fh.write("frame,x,y,theta,phi\n")
-        for i in range(truth.frame.size):
-            fh.write(f"{truth.frame[i]},{truth.x_px[i]},{truth.y_px[i]},"
-                     f"{truth.theta_noisy[i]},{truth.phi_noisy[i]}\n")
+    write_movie_scene(d, movie, truth, maps)
     return d, truth, default_table_file
 
 
@@ -52,7 +44,7 @@ def _run(scene, out, **kw):
     d, _, table = scene
     return localize(d / "movie.npy", table, out, Camera.from_toml(d / "camera.toml"),
                     LocalizeSettings(chunk_frames=kw.pop("chunk_frames", 8)),
-                    orientation_path=d / "orient.csv", progress=False, echo=lambda *_: None,
+                    orientation_path=d / "orientations.csv", progress=False, echo=lambda *_: None,
                     **kw)
 
 
@@ -104,7 +96,7 @@ def test_net_gradient_detector_finds_the_same_emitters(scene, tmp_path):
     d, truth, table = scene
     localize(d / "movie.npy", table, tmp_path / "g.h5", Camera.from_toml(d / "camera.toml"),
              LocalizeSettings(chunk_frames=8, detector="gradient", min_net_gradient=5000.0),
-             orientation_path=d / "orient.csv", progress=False, echo=lambda *_: None)
+             orientation_path=d / "orientations.csv", progress=False, echo=lambda *_: None)
     cols, _ = read_localizations(tmp_path / "g.h5")
     pairs = _match(truth, cols)
     # Picasso's rule at its usual 5000 misses a few (157 of 160
@@ -215,7 +207,7 @@ def test_temporal_median_background_start_reaches_the_same_fits(scene, tmp_path)
     a = _run(scene, tmp_path / "rim.h5")
     localize(d / "movie.npy", table, tmp_path / "med.h5", Camera.from_toml(d / "camera.toml"),
              LocalizeSettings(chunk_frames=8, background="median"),
-             orientation_path=d / "orient.csv", progress=False, echo=lambda *_: None)
+             orientation_path=d / "orientations.csv", progress=False, echo=lambda *_: None)
     ra, _ = read_localizations(tmp_path / "rim.h5")
     rb, _ = read_localizations(tmp_path / "med.h5")
     assert a["localizations"] == rb["frame"].size
@@ -229,7 +221,7 @@ def test_kill_and_resume_loses_and_duplicates_nothing(scene, tmp_path):
     d, _, table = scene
     args = [sys.executable, "-m", "psflut.cli", "localize", str(d / "movie.npy"), "--table",
             str(table), "--camera", str(d / "camera.toml"), "--orientation",
-            str(d / "orient.csv"), "--chunk-frames", "1"]
+            str(d / "orientations.csv"), "--chunk-frames", "1"]
     ref = tmp_path / "ref.h5"
     assert subprocess.run(args + ["-o", str(ref)], capture_output=True).returncode == 0
     out = tmp_path / "killed.h5"
