@@ -27,7 +27,7 @@ from tqdm import tqdm
 from .crb import crb_from_fisher, expected_counts, poisson_fisher
 from .direct import check_roi_size
 from .errors import InputError
-from .params import PARAM_NAMES, param_indices
+from .params import PARAM_NAMES, param_indices, per_roi
 from .status import FitStatus
 
 __all__ = ["FitResult", "fit_rois", "fit_direct", "estimate_background", "SCAN_DEFOCUS_NM",
@@ -96,22 +96,6 @@ def estimate_background(rois: np.ndarray) -> np.ndarray:
     rim = np.concatenate([rois[:, 0, :], rois[:, -1, :], rois[:, 1:-1, 0], rois[:, 1:-1, -1]],
                          axis=1)
     return rim.mean(axis=1)
-
-
-def _as_per_roi(name, value, n):
-    try:
-        arr = np.asarray(value, float)
-    except (TypeError, ValueError):
-        raise InputError(f"{name} must be a number or an array of numbers, got "
-                         f"{value!r}") from None
-    if arr.ndim == 0:
-        arr = np.full(n, float(arr))
-    if arr.shape != (n,):
-        raise InputError(f"{name} must be a scalar or an array of length {n} (one per ROI), "
-                         f"got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise InputError(f"{name} must be finite")
-    return arr
 
 
 class _Problem:
@@ -219,15 +203,15 @@ def fit_direct(model, rois, theta, phi, params: str = "xyd", background=None, ph
         raise InputError(f"rois must have shape (n, roi, roi), got {rois.shape}")
     roi = check_roi_size(rois.shape[1], "ROI size")
     n = rois.shape[0]
-    theta = _as_per_roi("theta", theta, n)
-    phi = _as_per_roi("phi", phi, n)
+    theta = per_roi("theta", theta, n)
+    phi = per_roi("phi", phi, n)
     rng = np.random.default_rng(rng)
     bad = ~np.all(np.isfinite(rois), axis=(1, 2)) | np.any(rois < 0, axis=(1, 2))
     safe = np.where(bad[:, None, None], 0.0, rois)
     bg_all = (estimate_background(safe) if background is None
-              else _as_per_roi("background", background, n))
+              else per_roi("background", background, n))
     paper_mode = params == "xyd" and photons is None
-    n_given = None if photons is None else _as_per_roi("photons", photons, n)
+    n_given = None if photons is None else per_roi("photons", photons, n)
     if np.any(bg_all < 0):
         raise InputError("background must be >= 0 (mean photons per pixel)")
 
@@ -458,8 +442,8 @@ def fit_rois(table, rois, theta, phi, params: str = "xydNb", background=None, ph
     n = rois.shape[0]
     if n == 0:
         raise InputError("rois is empty")
-    theta = _as_per_roi("theta", theta, n)
-    phi = _as_per_roi("phi", phi, n)
+    theta = per_roi("theta", theta, n)
+    phi = per_roi("phi", phi, n)
     # Start values (rim background, sum, centroid) and the no-signal check happen in the
     # kernel, per ROI and in parallel; here only what needs the whole array: bad rows.
     if camera is None:
@@ -473,7 +457,7 @@ def fit_rois(table, rois, theta, phi, params: str = "xydNb", background=None, ph
         v = np.ascontiguousarray(v, dtype=float)
     p0 = np.zeros((n, 7))
     if background is not None:
-        bg = _as_per_roi("background", background, n)
+        bg = per_roi("background", background, n)
         if np.any(bg < 0):
             raise InputError("background must be >= 0 (mean photons per pixel)")
         p0[:, BACKGROUND] = bg
@@ -481,14 +465,14 @@ def fit_rois(table, rois, theta, phi, params: str = "xydNb", background=None, ph
     pix = table.optics.pixel_size_nm
     g = table.grid
     if d_start_nm is not None:
-        p0[:, D] = _as_per_roi("d_start_nm", d_start_nm, n)
+        p0[:, D] = per_roi("d_start_nm", d_start_nm, n)
         if np.any((p0[:, D] < g.usable_d_min_nm) | (p0[:, D] > g.usable_d_max_nm)):
             raise InputError(f"d_start_nm outside the table's usable range "
                              f"[{g.usable_d_min_nm:g}, {g.usable_d_max_nm:g}] nm")
     if photons is not None:
         if params != "xyd":
             raise InputError("photons can be fixed only with params='xyd'")
-        p0[:, PHOTONS] = _as_per_roi("photons", photons, n)
+        p0[:, PHOTONS] = per_roi("photons", photons, n)
         if np.any(p0[:, PHOTONS] <= 0):
             raise InputError("photons must be > 0")
     p0[:, THETA] = theta

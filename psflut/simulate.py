@@ -18,6 +18,7 @@ from .direct import DirectPSF, check_oversampling, check_roi_size
 from .errors import InputError
 from .optics import OpticalSystem
 from .orientation import basis_weights, dipole_vector
+from .params import per_roi
 
 __all__ = ["GroundTruth", "simulate_rois", "MAX_LATTICE_PITCH_NM", "MovieTruth",
            "simulate_movie", "render_movie"]
@@ -119,7 +120,7 @@ def simulate_rois(optics: OpticalSystem | None, n: int, theta: float, phi: float
     q = check_oversampling(oversampling)
     if not np.isfinite(d_nm):
         raise InputError(f"d_nm must be finite, got {d_nm!r}")
-    theta, phi = (_orientation(name, v, n) for name, v in (("theta", theta), ("phi", phi)))
+    theta, phi = (per_roi(name, v, n) for name, v in (("theta", theta), ("phi", phi)))
     if not (np.isfinite(photons) and photons > 0):
         raise InputError(f"photons must be > 0, got {photons!r}")
     if not (np.isfinite(b) and b >= 0):
@@ -146,18 +147,6 @@ def simulate_rois(optics: OpticalSystem | None, n: int, theta: float, phi: float
                         theta_fit=np.asarray(theta_fit, float),
                         phi_fit=np.asarray(phi_fit, float))
     return rois, truth
-
-
-def _orientation(name, value, n):
-    arr = np.asarray(value, float)
-    if arr.ndim == 0:
-        arr = np.full(n, float(arr))
-    if arr.shape != (n,):
-        raise InputError(f"{name} must be a number or an array of n = {n} values (rad), "
-                         f"got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise InputError(f"{name} must be finite")
-    return arr
 
 
 def lattice_psfs(model: DirectPSF, n: int, theta, phi, d_nm: float,
