@@ -208,11 +208,22 @@ def run_defocus_figure(fig: str, argv=None) -> list[dict]:
             row.update(error_stats(res, truth))
             row.update({f"crb_{k}": v for k, v in crb.items()})
             rows.append(row)
+    save_figure(args, fig, rows, lambda p: plot_defocus(rows, p, spec, args.axial_term), t0)
+    return rows
+
+
+def save_figure(args, fig: str, rows: list[dict], draw, t0: float) -> None:
+    """Write ``<fig>.csv``, draw ``<fig>.png`` with ``draw(path)`` and report the time.
+
+    Both files appear only complete (written beside and renamed), so ``run_all.py
+    --skip-existing`` never takes an interrupted figure for a finished one.
+    """
     csv_path, png_path = output(args, fig, "csv"), output(args, fig, "png")
     write_csv(rows, csv_path)
-    plot_defocus(rows, png_path, spec, args.axial_term)
+    tmp = png_path.with_name(png_path.stem + ".part.png")
+    draw(tmp)
+    tmp.replace(png_path)
     print(f"{fig}: wrote {csv_path} and {png_path} in {time.perf_counter() - t0:.0f} s")
-    return rows
 
 
 def write_csv(rows: list[dict], path: Path) -> None:

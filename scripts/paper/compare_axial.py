@@ -16,7 +16,7 @@ import math
 import time
 
 import numpy as np
-from _common import DEFOCUS_NM, THETAS, output, paper_optics, pyplot, write_csv
+from _common import DEFOCUS_NM, THETAS, paper_optics, pyplot, save_figure
 from tqdm import tqdm
 
 from psflut import DirectPSF
@@ -47,10 +47,7 @@ def main(argv=None):
             row[f"power_{name}"] = float(mu @ m.pupil_power() @ mu)
             row.update({f"crb_{k}_{name}": v for k, v in crb.items()})
         rows.append(row)
-    csv_path, png_path = output(args, "compare_axial", "csv"), output(args, "compare_axial", "png")
-    write_csv(rows, csv_path)
-    plot(models, rows, png_path)
-    print(f"compare_axial: wrote {csv_path} and {png_path} in {time.perf_counter() - t0:.0f} s")
+    save_figure(args, "compare_axial", rows, lambda p: plot(models, rows, p), t0)
     return rows
 
 

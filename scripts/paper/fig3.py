@@ -13,8 +13,8 @@ import math
 import time
 
 import numpy as np
-from _common import (axis, DEFOCUS_NM, draw_lines, error_stats, model_for, output, paper_optics,
-                     paper_table, parse, parser, pyplot, write_csv)
+from _common import (DEFOCUS_NM, axis, draw_lines, error_stats, model_for, paper_optics,
+                     paper_table, parse, parser, pyplot, save_figure)
 from tqdm import tqdm
 
 from psflut.crb import crb_table
@@ -55,10 +55,7 @@ def main(argv=None):
                             params=params, photons_in_roi=True)
             row.update({f"crb_{c}": float(np.sqrt(np.mean(crb[c] ** 2))) for c in "xyd"})
             rows.append(row)
-    csv_path, png_path = output(args, "fig3", "csv"), output(args, "fig3", "png")
-    write_csv(rows, csv_path)
-    plot(rows, png_path, args.axial_term)
-    print(f"fig3: wrote {csv_path} and {png_path} in {time.perf_counter() - t0:.0f} s")
+    save_figure(args, "fig3", rows, lambda p: plot(rows, p, args.axial_term), t0)
     return rows
 
 

@@ -10,8 +10,8 @@ import math
 import time
 
 import numpy as np
-from _common import (axis, error_stats, model_for, output, paper_optics, paper_table,
-                     parse, parser, pyplot, rms_crb, write_csv)
+from _common import (axis, error_stats, model_for, paper_optics, paper_table, parse,
+                     parser, pyplot, rms_crb, save_figure)
 from tqdm import tqdm
 
 from psflut.fit import fit_rois
@@ -41,10 +41,7 @@ def main(argv=None):
         row.update({f"crb_{k}": v for k, v in rms_crb(table, THETA, PHI, d, 5e5, b * b,
                                                       roi=roi).items()})
         rows.append(row)
-    csv_path, png_path = output(args, "fig6", "csv"), output(args, "fig6", "png")
-    write_csv(rows, csv_path)
-    plot(rows, png_path, args.axial_term)
-    print(f"fig6: wrote {csv_path} and {png_path} in {time.perf_counter() - t0:.0f} s")
+    save_figure(args, "fig6", rows, lambda p: plot(rows, p, args.axial_term), t0)
     return rows
 
 

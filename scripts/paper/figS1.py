@@ -11,8 +11,8 @@ sample per pixel: 1 node per pixel, 1 sub-sample) and n = 3 (3 nodes per pixel,
 import time
 
 import numpy as np
-from _common import (axis, THETAS, error_stats, model_for, output, paper_optics, paper_table,
-                     parse, parser, pyplot, write_csv)
+from _common import (THETAS, axis, error_stats, model_for, paper_optics, paper_table,
+                     parse, parser, pyplot, save_figure)
 from tqdm import tqdm
 
 from psflut.fit import fit_rois
@@ -43,10 +43,7 @@ def main(argv=None):
                    "fit_oversampling": n_fit}
             row.update(error_stats(res, truth))
             rows.append(row)
-    csv_path, png_path = output(args, "figS1", "csv"), output(args, "figS1", "png")
-    write_csv(rows, csv_path)
-    plot(rows, png_path, args.axial_term)
-    print(f"figS1: wrote {csv_path} and {png_path} in {time.perf_counter() - t0:.0f} s")
+    save_figure(args, "figS1", rows, lambda p: plot(rows, p, args.axial_term), t0)
     return rows
 
 
