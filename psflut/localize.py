@@ -292,6 +292,19 @@ def _open_table(path):
 
 
 @functools.lru_cache(maxsize=4)
+def _camera_maps(camera, shape, stamp):
+    """The camera's maps, read once per process while the map files are unchanged
+    (``stamp``: their paths and modification times); chunks use them read-only."""
+    return camera.maps(shape)
+
+
+def _map_stamp(camera):
+    from .camera import MAP_KEYS
+    paths = [getattr(camera, k) for k in MAP_KEYS if getattr(camera, k)]
+    return tuple((p, Path(p).stat().st_mtime_ns) for p in paths if Path(p).exists())
+
+
+@functools.lru_cache(maxsize=4)
 def _open_orientations(path, radius):
     return OrientationTable(path, radius)
 
@@ -339,7 +352,7 @@ def process_chunk(movie_path, table_path, camera: Camera, settings: LocalizeSett
     movie = open_movie(movie_path)
     table = _open_table(str(table_path))
     roi = settings.roi or table.config.roi_max_px
-    maps = camera.maps(movie.shape)
+    maps = _camera_maps(camera, movie.shape, _map_stamp(camera))
     frames = movie.read(start, stop)
     pieces, counts = [], {"candidates": 0, "dropped_border": 0, "dropped_close": 0,
                           "no_orientation": 0, "refitted": 0}
