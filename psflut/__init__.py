@@ -1,11 +1,10 @@
 """psflut: fixed-dipole single-molecule localization at the Cramér-Rao bound.
 
-The exact vectorial PSF of a fixed dipole behind a low-NA objective with astigmatism
-(physics.md), precomputed into tables, and fitted by maximum likelihood.
+The exact vectorial PSF of a fixed dipole behind a stratified sample with aberrations
+(docs/physics.md), precomputed into tables, and fitted by maximum likelihood.
 """
 
-__version__ = "0.1.0"
-
+from ._version import __version__
 from .direct import DirectPSF
 from .errors import ConfigError, InputError, TableError
 from .optics import OpticalSystem

@@ -75,13 +75,14 @@ def _cmd_study_table_resolution(args) -> int:
 
 def _cmd_localize(args) -> int:
     from .camera import Camera
-    from .localize import LocalizeSettings, dask_executor, localize, write_outputs
+    from .io import OUTPUT_FORMATS, write_formats
+    from .localize import LocalizeSettings, dask_executor, localize
 
     formats = tuple(f for f in args.format.split(",") if f)
-    bad = set(formats) - {"native", "picasso", "thunderstorm"}
+    bad = set(formats) - set(OUTPUT_FORMATS) - {"native"}
     if bad:
         raise InputError(f"--format: unknown {', '.join(sorted(bad))} "
-                         "(native, picasso, thunderstorm)")
+                         f"(native, {', '.join(OUTPUT_FORMATS)})")
     sources = [args.orientation is not None, args.theta is not None, args.fit_orientation,
                args.polarization is not None]
     if sum(sources) > 1:
@@ -114,7 +115,7 @@ def _cmd_localize(args) -> int:
           f"an orientation dropped{amb}); fits: {fits or 'none'}; median CRB x "
           f"{s['median_crb_x_nm']:.2f} nm; {s['localizations']} localizations in "
           f"{s['seconds']:.1f} s ({s['per_second']:.0f}/s)")
-    for p in write_outputs(args.output, formats):
+    for p in write_formats(args.output, formats):
         print(f"wrote {p}")
     if args.plot:
         from .io import read_localizations
@@ -186,7 +187,7 @@ def _cmd_fit(args) -> int:
 
     import numpy as np
 
-    from . import __version__
+    from ._version import __version__
     from .fit import fit_rois
     from .io import read_orientations, read_rois, write_fits
     from .table import PSFTable
@@ -234,7 +235,9 @@ def _cmd_export_spline(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from . import __version__
+    from ._version import __version__
+    from .io import OUTPUT_FORMATS
+    from .layouts import LAYOUTS
 
     p = _Parser(prog="psflut", description="Fixed-dipole SMLM at the Cramér-Rao bound: "
                 "exact vectorial PSF, simulation, CRB and maximum-likelihood fitting.")
@@ -279,7 +282,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("recipe", help="recipe TOML ([optics] and [table] sections)")
     b.add_argument("-o", "--output", help="output table (default: the recipe's name with "
                    ".h5, plus -LAYOUT when --layout differs from the recipe's)")
-    b.add_argument("--layout", choices=("dipole-basis", "orientation-grid"),
+    b.add_argument("--layout", choices=tuple(LAYOUTS),
                    help="override the recipe's layout")
     b.add_argument("--validate-n", type=int, default=500, metavar="N",
                    help="random configurations for the validation (default 500; 0 skips)")
@@ -357,7 +360,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="fit theta and phi too (dipole-basis tables)")
     lo.add_argument("-o", "--output", required=True, help="native localization HDF5")
     lo.add_argument("--format", default="native", help="comma-separated: native (always), "
-                    "picasso (OUT_locs.hdf5 + .yaml), thunderstorm (OUT.csv)")
+                    + ", ".join(f"{f.name} ({f.description})" for f in OUTPUT_FORMATS.values()))
     lo.add_argument("--chunk-frames", type=int, default=200, help="frames per work unit")
     lo.add_argument("--threshold", type=float, default=6.0,
                     help="detection threshold, in units of the filtered image's noise")

@@ -26,7 +26,7 @@ from .errors import InputError
 from .fit import fit_direct, fit_rois
 from .optics import OpticalSystem
 from .plots import THETAS, plot_example_psfs
-from .simulate import simulate_movie, simulate_rois
+from .simulate import scmos_camera, simulate_movie, simulate_rois
 from .status import FitStatus
 from .table import TOLERANCES, build_or_open
 
@@ -119,12 +119,10 @@ def _movie_report(table_path, out, rng, model, echo, n_frames=50, shape=(128, 12
 
     d = out / "movie"
     d.mkdir(exist_ok=True)
-    maps = {"offset": 100 + rng.normal(0, 3, shape),
-            "gain": 2.0 * (1 + 0.05 * rng.normal(size=shape)),
-            "variance": rng.gamma(2.0, 2.0, shape)}
+    camera = scmos_camera(shape, rng)
     movie, truth = simulate_movie(model.optics, n_frames, shape, per_frame=per_frame,
-                                  camera_maps=maps, angle_noise_deg=0.0, rng=rng, model=model)
-    files = write_movie_scene(d, movie, truth, maps, noisy_orientations=False)
+                                  camera=camera, angle_noise_deg=0.0, rng=rng, model=model)
+    files = write_movie_scene(d, movie, truth, camera, noisy_orientations=False)
     locs = d / "movie_locs.h5"
     locs.unlink(missing_ok=True)
     s = localize(files["movie"], table_path, locs, Camera.from_toml(files["camera"]),

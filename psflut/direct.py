@@ -1,6 +1,6 @@
 """The direct model: pixel-integrated fixed-dipole PSF with exact derivatives.
 
-Implements physics.md §5–§6. The image field is a matrix DFT of the pupil field,
+Implements docs/physics.md §5–§6. The image field is a matrix DFT of the pupil field,
 evaluated on any output grid (an equivalent of the chirp-z transform for the small,
 arbitrary-pitch grids used here); the emitter position enters as a phase ramp folded
 into the DFT matrices, defocus as a pupil phase. Derivatives in x, y and d multiply the
@@ -15,108 +15,25 @@ period of the DFT, by Parseval the pupil power μᵀPμ).
 from __future__ import annotations
 
 import math
-from numbers import Integral
 
 import numpy as np
 
+from ._checks import check_choice, check_roi_size, finite
+from ._roi import (DERIVATIVE_KEYS, broadcast_emitters, check_normalize, check_oversampling,
+                   finish_roi, subsample_offsets)
 from .errors import InputError
 from .optics import OpticalSystem
-from .orientation import BASIS_NAMES, BASIS_PAIRS, basis_weights, dipole_vector
+from .orientation import BASIS_PAIRS, basis_weights, dipole_vector
 from .pupil import AXIAL_TERMS, defocus_phase_per_nm, dipole_pupil_fields, pupil_grid
 
-__all__ = ["DirectPSF", "DERIVATIVE_KEYS", "NORMALIZATIONS", "check_roi_size",
-           "check_oversampling", "check_normalize", "broadcast_emitters", "finish_roi",
-           "subsample_offsets", "basis_to_psf", "BASIS_NAMES"]
-
-#: Normalisations of a ROI: the whole image plane (default) or the ROI (the paper's).
-NORMALIZATIONS = ("plane", "roi")
-#: Keys of the derivative dict, in this order: per nm for x, y, d, per rad for θ, φ.
-DERIVATIVE_KEYS = ("x", "y", "d", "theta", "phi")
+__all__ = ["DirectPSF", "basis_to_psf"]
 
 # Emitters evaluated per batched matrix product; bounds the scratch memory.
 _CHUNK = 16
 
 
-def check_roi_size(roi, name: str = "roi") -> int:
-    """Validate an odd positive ROI size in pixels and return it as int."""
-    if isinstance(roi, bool) or not isinstance(roi, Integral) or roi < 1 or roi % 2 == 0:
-        raise InputError(f"{name} must be an odd positive integer (pixels), got {roi!r}")
-    return int(roi)
-
-
-def check_oversampling(q) -> int:
-    """Validate a positive sub-sample count per pixel and axis and return it as int."""
-    if isinstance(q, bool) or not isinstance(q, Integral) or q < 1:
-        raise InputError(f"oversampling must be a positive integer, got {q!r}")
-    return int(q)
-
-
-def subsample_offsets(roi: int, oversampling: int, pixel_nm: float) -> np.ndarray:
-    """Sub-sample centres of a ROI along one axis, nm from the central pixel's centre.
-
-    Returns
-    -------
-    (roi * oversampling,) ndarray
-        Pixel i (0-based) owns entries ``i*q … i*q+q-1``.
-    """
-    m = roi * oversampling
-    return (np.arange(m) - (m - 1) / 2.0) * (pixel_nm / oversampling)
-
-
-def check_normalize(normalize: str) -> None:
-    """Validate the ``normalize`` argument shared by the PSF models."""
-    if normalize not in NORMALIZATIONS:
-        raise InputError(f"normalize must be 'plane' or 'roi', got {normalize!r}")
-
-
-def broadcast_emitters(theta, phi, x_nm, y_nm, d_nm):
-    """Broadcast per-emitter arguments to (n,) float arrays; scalars give n = 1."""
-    names = ("theta", "phi", "x_nm", "y_nm", "d_nm")
-    arrs = [_finite(n, v) for n, v in zip(names, (theta, phi, x_nm, y_nm, d_nm))]
-    try:
-        b = np.broadcast_arrays(*arrs)
-    except ValueError:
-        raise InputError("theta, phi, x_nm, y_nm, d_nm must be scalars or arrays of "
-                         "one common length") from None
-    if b[0].ndim > 1:
-        raise InputError("theta, phi, x_nm, y_nm, d_nm must be scalars or 1-D arrays")
-    return [np.atleast_1d(a).astype(float) for a in b]
-
-
-def finish_roi(img, grads, normalize, scalar):
-    """Apply the ROI normalisation (quotient rule for derivatives) and drop n for scalars.
-
-    Parameters
-    ----------
-    img : (n, roi, roi) ndarray
-    grads : dict of str to (n, roi, roi) ndarray
-    normalize : {"plane", "roi"}
-    scalar : bool
-
-    Returns
-    -------
-    img, grads
-    """
-    if normalize == "roi":
-        total = img.sum(axis=(1, 2))[:, None, None]
-        img = img / total
-        grads = {k: v / total - img * v.sum(axis=(1, 2))[:, None, None] / total
-                 for k, v in grads.items()}
-    if scalar:
-        img = img[0]
-        grads = {k: v[0] for k, v in grads.items()}
-    return img, grads
-
-
-def _finite(name, value):
-    arr = np.asarray(value, float)
-    if not np.all(np.isfinite(arr)):
-        raise InputError(f"{name} must be finite, got {value!r}")
-    return arr
-
-
 class DirectPSF:
-    """Exact vectorial PSF of a fixed dipole (physics.md §3–§6).
+    """Exact vectorial PSF of a fixed dipole (docs/physics.md §3–§6).
 
     Parameters
     ----------
@@ -137,9 +54,7 @@ class DirectPSF:
     """
 
     def __init__(self, optics: OpticalSystem | None = None, axial_term: str = "exact"):
-        if axial_term not in AXIAL_TERMS:
-            raise InputError(f"axial_term must be one of {', '.join(AXIAL_TERMS)}, "
-                             f"got {axial_term!r}")
+        check_choice(axial_term, "axial_term", AXIAL_TERMS)
         self.optics = OpticalSystem() if optics is None else optics
         self.axial_term = axial_term
         self.grid = pupil_grid(self.optics)
@@ -161,7 +76,7 @@ class DirectPSF:
 
     # -- public API -----------------------------------------------------------------
     def pupil_power(self) -> np.ndarray:
-        """The 3×3 pupil-power matrix P (physics.md §6), symmetric positive definite.
+        """The 3×3 pupil-power matrix P (docs/physics.md §6), symmetric positive definite.
 
         ``μᵀPμ`` is the power collected from dipole μ, in units of the mean pupil
         intensity; only ratios and the pairing with :meth:`basis_roi` carry meaning.
@@ -215,7 +130,7 @@ class DirectPSF:
         return (img, grads) if derivatives else img
 
     def basis_roi(self, x_nm=0.0, y_nm=0.0, d_nm=0.0, roi: int = 17, oversampling: int = 9):
-        """The six pixel-integrated basis images B_ab (physics.md §6).
+        """The six pixel-integrated basis images B_ab (docs/physics.md §6).
 
         ``PSF(μ) = Σ_k w_k(μ) B_k / (μᵀPμ)`` with the weights of
         :func:`psflut.orientation.basis_weights` and ``P = pupil_power()``.
@@ -254,8 +169,8 @@ class DirectPSF:
         -------
         (6, my, mx) ndarray
         """
-        xs, ys = _finite("xs_nm", xs_nm).ravel(), _finite("ys_nm", ys_nm).ravel()
-        x0, y0, d = (float(_finite(n, v)) for n, v in
+        xs, ys = finite("xs_nm", xs_nm).ravel(), finite("ys_nm", ys_nm).ravel()
+        x0, y0, d = (float(finite(n, v)) for n, v in
                      (("x_nm", x_nm), ("y_nm", y_nm), ("d_nm", d_nm)))
         pupils = self._fields * np.exp(1j * d * self._kdef)  # (3, 2, N, N)
         ay, axt = self._dft(ys, y0), self._dft(xs, x0).T
@@ -285,7 +200,7 @@ class DirectPSF:
         -------
         (my, mx) ndarray
         """
-        xs, ys = _finite("xs_nm", xs_nm).ravel(), _finite("ys_nm", ys_nm).ravel()
+        xs, ys = finite("xs_nm", xs_nm).ravel(), finite("ys_nm", ys_nm).ravel()
         vals = self._evaluate(*broadcast_emitters(theta, phi, x_nm, y_nm, d_nm), xs, ys, ())[0]
         if vals.shape[0] != 1:
             raise InputError("samples() takes a single emitter (scalar arguments)")

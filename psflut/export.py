@@ -22,8 +22,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import h5py
 import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
 
+from ._files import atomic_path
+from ._version import __version__
 from .errors import InputError
 
 __all__ = ["export_spline", "read_spline", "evaluate_spline", "BSPLINE_TO_POWER"]
@@ -40,8 +44,6 @@ def _power_coefficients(coef: np.ndarray) -> np.ndarray:
 
     Voxel (x, y, z) spans nodes [x + 1, x + 2) etc. of the input.
     """
-    from numpy.lib.stride_tricks import sliding_window_view
-
     win = sliding_window_view(coef, (4, 4, 4))  # (z, y, x, c, b, a)
     M = BSPLINE_TO_POWER
     p = np.einsum("zyxcba,ai,bj,ck->xyzkji", win, M, M, M, optimize=True)
@@ -62,11 +64,6 @@ def export_spline(table, theta: float, phi: float, path) -> Path:
     -------
     Path
     """
-    import h5py
-
-    from . import __version__
-    from .io import atomic_path
-
     for name, value in (("theta", theta), ("phi", phi)):
         if not np.isfinite(value):
             raise InputError(f"{name} must be finite, got {value!r}")
@@ -102,8 +99,6 @@ def export_spline(table, theta: float, phi: float, path) -> Path:
 
 def read_spline(path) -> tuple[np.ndarray, dict]:
     """Read a file written by :func:`export_spline`: (coeff, attributes)."""
-    import h5py
-
     path = Path(path)
     try:
         with h5py.File(path, "r") as f:

@@ -7,7 +7,7 @@ and status codes. :func:`fit_direct` fits with the direct model through
 slow by nature and exists as the reference every faster fitter is compared with, and as
 the speed baseline.
 
-Model (physics.md §5, §8): ``μ_k = N · PSF_k(x, y, d; θ, φ) + bg``. With
+Model (docs/physics.md §5, §8): ``μ_k = N · PSF_k(x, y, d; θ, φ) + bg``. With
 ``params="xyd"`` and no ``photons`` given, N is fixed to ``sum(ROI − bg)`` and the PSF is
 renormalised over the ROI, as in the paper ("paper mode"); with ``photons`` given, N is
 that number of collected photons and the PSF is normalised over the whole plane.
@@ -17,18 +17,21 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Mapping
 
 import numpy as np
 import scipy.optimize
 from scipy.special import gammaln
 from tqdm import tqdm
 
+from ._checks import check_int, check_roi_size, per_roi
+from ._kernels import mle
+from ._kernels.weights import canonical_orientation
+from .camera import CameraMaps
 from .crb import crb_from_fisher, expected_counts, poisson_fisher
-from .direct import check_roi_size
 from .errors import InputError
-from .params import PARAM_NAMES, param_indices, per_roi
+from .params import (BACKGROUND, PARAM_NAMES, PHI, PHOTONS, THETA, D, X, Y, param_indices)
 from .status import FitStatus
+from .table import PSFTable
 
 __all__ = ["FitResult", "fit_rois", "fit_direct", "estimate_background", "SCAN_DEFOCUS_NM",
            "SCAN_STEP_NM"]
@@ -81,7 +84,7 @@ class FitResult:
         return self.x_nm.size
 
     def __getattr__(self, name):
-        # crb_x, crb_d, ...: the CRB of a fitted parameter, as in the issue's API.
+        # res.crb_x, res.crb_d, ...: shorthand for res.crb["x"], res.crb["d"], ...
         if name.startswith("crb_") and name[4:] in self.__dict__.get("crb", {}):
             return self.crb[name[4:]]
         raise AttributeError(name)
@@ -313,41 +316,6 @@ SCAN_STEP_NM = 200.0
 SCAN_ROI_PX = 9
 #: Smallest photon number a fit may reach before it is flagged HIT_BOUND.
 _PHOTONS_FLOOR = 1.0
-#: Camera maps: names and units (Picasso's sCMOS conventions; gain in ADU per electron).
-CAMERA_KEYS = ("offset", "gain", "variance")
-
-
-def _camera_terms(camera, rois):
-    """Photon-converted ROIs and the var/gain² term, both (n, R, R)."""
-    if camera is None:
-        return rois, np.zeros_like(rois)
-    if not isinstance(camera, Mapping):
-        raise InputError(f"camera must be a mapping of {', '.join(CAMERA_KEYS)}, got "
-                         f"{type(camera).__name__}")
-    unknown = sorted(set(camera) - set(CAMERA_KEYS))
-    if unknown:
-        raise InputError(f"camera: unknown key(s) {', '.join(unknown)}; known: "
-                         f"{', '.join(CAMERA_KEYS)}")
-    maps = {}
-    for key, default in (("offset", 0.0), ("gain", 1.0), ("variance", 0.0)):
-        try:
-            arr = np.asarray(camera.get(key, default), float)
-        except (TypeError, ValueError):
-            raise InputError(f"camera {key} must be numeric") from None
-        try:
-            if arr.ndim not in (0, 2, 3):
-                raise ValueError
-            arr = np.broadcast_to(arr, rois.shape)
-        except ValueError:
-            raise InputError(f"camera {key} must be a scalar, (roi, roi) or (n, roi, roi) "
-                             f"array for ROIs {rois.shape}, got shape {arr.shape}") from None
-        if not np.all(np.isfinite(arr)):
-            raise InputError(f"camera {key} must be finite")
-        maps[key] = arr
-    if np.any(maps["gain"] <= 0) or np.any(maps["variance"] < 0):
-        raise InputError("camera gain must be > 0 (ADU per electron) and variance >= 0 (ADU²)")
-    photons = (rois - maps["offset"]) / maps["gain"]
-    return photons, maps["variance"] / maps["gain"] ** 2
 
 
 def fit_rois(table, rois, theta, phi, params: str = "xydNb", background=None, photons=None,
@@ -374,12 +342,13 @@ def fit_rois(table, rois, theta, phi, params: str = "xydNb", background=None, ph
         otherwise. Default: the mean of the ROI's one-pixel rim.
     photons : float or (n,) array_like, optional
         For ``xyd``: N fixed to these collected photons (whole-plane normalisation).
-    camera : mapping, optional
-        sCMOS calibration: ``offset`` (ADU), ``gain`` (ADU per electron; photons =
-        (ADU − offset)/gain) and ``variance`` (read-noise variance, ADU²), each a scalar,
-        a (roi, roi) or an (n, roi, roi) array. Read noise enters by the usual Poisson
-        approximation: var/gain² is added to data and model; data still negative after
-        that are set to 0 for the likelihood. EMCCD excess noise is not modelled.
+    camera : CameraMaps or mapping, optional
+        The camera (:class:`psflut.camera.CameraMaps`, or a mapping of its fields
+        ``offset_adu``, ``adu_per_photon``, ``variance_adu2``), each a scalar, a (roi,
+        roi) or an (n, roi, roi) array: photons = (ADU − offset) / (ADU per photon).
+        Read noise enters by the usual Poisson approximation: var / (ADU per photon)² is
+        added to data and model; data still negative after that are set to 0 for the
+        likelihood. EMCCD excess noise is not modelled.
     max_iter : int
         Levenberg-Marquardt iterations at most (status MAX_ITERATIONS beyond).
     d_start_nm : float or (n,) array_like, optional
@@ -410,11 +379,6 @@ def fit_rois(table, rois, theta, phi, params: str = "xydNb", background=None, ph
     >>> bool(abs(np.median(res.d_nm - truth.d_nm)) < 20)
     True
     """
-    from ._kernels import mle
-    from .params import BACKGROUND, D, PHOTONS, THETA, X, Y
-    from .params import PHI as PHI_IDX
-    from .table import PSFTable
-
     if not isinstance(table, PSFTable):
         raise InputError(f"table must be a PSFTable, got {type(table).__name__}")
     if not isinstance(params, str):
@@ -422,11 +386,11 @@ def fit_rois(table, rois, theta, phi, params: str = "xydNb", background=None, ph
     idx = param_indices(params)
     names = [PARAM_NAMES[i] for i in idx]
     orient_free = THETA in idx
-    if orient_free and table.layout != "dipole-basis":
-        raise InputError(f"params {params!r} fit the orientation and need a dipole-basis "
-                         f"table; {table.path or 'this table'} is {table.layout}")
-    if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) or max_iter < 1:
-        raise InputError(f"max_iter must be a positive integer, got {max_iter!r}")
+    if orient_free and not table.layout_rule.fits_orientation:
+        raise InputError(f"params {params!r} fit the orientation, which a {table.layout} "
+                         f"table cannot ({table.path or 'this table'}); use a dipole-basis "
+                         "table")
+    max_iter = check_int(max_iter, "max_iter", 1)
     rois = np.asarray(rois, float)
     if rois.ndim == 2:
         rois = rois[None]
@@ -451,37 +415,36 @@ def fit_rois(table, rois, theta, phi, params: str = "xydNb", background=None, ph
         v = np.zeros((1, roi, roi))
         bad = ~np.isfinite(data).all(axis=(1, 2)) | (data < 0).any(axis=(1, 2))
     else:
-        z, v = _camera_terms(camera, rois)
+        cam = CameraMaps.coerce(camera, rois.shape)
+        z = cam.photons(rois)
+        v = np.ascontiguousarray(cam.read_variance_photons2)
         bad = ~np.isfinite(z).all(axis=(1, 2))
         data = np.ascontiguousarray(np.maximum(np.where(bad[:, None, None], 0.0, z) + v, 0.0))
-        v = np.ascontiguousarray(v, dtype=float)
-    p0 = np.zeros((n, 7))
+    start = np.zeros((n, mle.N_PARAMS))
     if background is not None:
         bg = per_roi("background", background, n)
         if np.any(bg < 0):
             raise InputError("background must be >= 0 (mean photons per pixel)")
-        p0[:, BACKGROUND] = bg
+        start[:, BACKGROUND] = bg
     paper_mode = params == "xyd" and photons is None
-    pix = table.optics.pixel_size_nm
     g = table.grid
     if d_start_nm is not None:
-        p0[:, D] = per_roi("d_start_nm", d_start_nm, n)
-        if np.any((p0[:, D] < g.usable_d_min_nm) | (p0[:, D] > g.usable_d_max_nm)):
+        start[:, D] = per_roi("d_start_nm", d_start_nm, n)
+        if np.any((start[:, D] < g.usable_d_min_nm) | (start[:, D] > g.usable_d_max_nm)):
             raise InputError(f"d_start_nm outside the table's usable range "
                              f"[{g.usable_d_min_nm:g}, {g.usable_d_max_nm:g}] nm")
     if photons is not None:
         if params != "xyd":
             raise InputError("photons can be fixed only with params='xyd'")
-        p0[:, PHOTONS] = per_roi("photons", photons, n)
-        if np.any(p0[:, PHOTONS] <= 0):
+        start[:, PHOTONS] = per_roi("photons", photons, n)
+        if np.any(start[:, PHOTONS] <= 0):
             raise InputError("photons must be > 0")
-    p0[:, THETA] = theta
-    p0[:, PHI_IDX] = phi
-    lo = np.empty((n, 7))
-    hi = np.empty((n, 7))
-    lo[:] = (-lim, -lim, g.usable_d_min_nm, _PHOTONS_FLOOR, 0.0, -1e3, -1e3)
-    hi[:] = (lim, lim, g.usable_d_max_nm, np.inf, np.inf, 1e3, 1e3)
-    free = np.zeros(7, bool)
+    start[:, THETA] = theta
+    start[:, PHI] = phi
+    bounds = np.empty((n, 2, mle.N_PARAMS))
+    bounds[:, mle.LO] = (-lim, -lim, g.usable_d_min_nm, _PHOTONS_FLOOR, 0.0, -1e3, -1e3)
+    bounds[:, mle.HI] = (lim, lim, g.usable_d_max_nm, np.inf, np.inf, 1e3, 1e3)
+    free = np.zeros(mle.N_PARAMS, bool)
     free[list(idx)] = True
 
     coef, banks, wts = _fit_banks(table, theta, phi, orient_free)
@@ -495,46 +458,46 @@ def fit_rois(table, rois, theta, phi, params: str = "xydNb", background=None, ph
         scan = np.linspace(g.usable_d_min_nm, g.usable_d_max_nm, steps + 1)
     else:
         scan = np.empty(0)
-    geom = np.array([g.nodes_per_px, g.half_nodes, pix, g.d0_nm, g.dd_nm], float)
-    offs, loc = table.node_map(roi)
-    scan_offs, scan_loc = table.node_map(min(roi, SCAN_ROI_PX))
-    p_out = np.zeros((n, 7))
-    crb_out = np.zeros((n, 7))
-    info = np.zeros((n, 3))
-    mle.fit_batch(data, v, coef, banks, wts, table.P, orient_free, free, p0, lo, hi, geom,
-                  offs, loc, paper_mode, PHOTONS in idx, background is None,
-                  photons is not None, scan, scan_offs, scan_loc, int(max_iter), bad, p_out,
-                  crb_out, info)
-    bad = info[:, 2] == mle.BAD_INPUT
+    geom = np.empty(mle.N_GEOM)
+    geom[mle.G_S] = g.nodes_per_px
+    geom[mle.G_HALF] = g.half_nodes
+    geom[mle.G_PIXEL] = table.optics.pixel_size_nm
+    geom[mle.G_D0] = g.d0_nm
+    geom[mle.G_DD] = g.dd_nm
+    spline = mle.SplineTable(coef, table.P, geom)
+    opts = mle.FitOptions(free, orient_free, paper_mode, PHOTONS in idx, background is None,
+                          photons is not None, scan, max_iter)
+    out = mle.FitOutput(np.zeros((n, mle.N_PARAMS)), np.zeros((n, mle.N_PARAMS)),
+                        np.zeros((n, mle.N_INFO)))
+    mle.fit_batch(mle.FitBatch(data, v, banks, wts, start, bounds, bad), spline,
+                  table.node_map(roi), table.node_map(min(roi, SCAN_ROI_PX)), opts, out)
+    p_out, info = out.params, out.info
+    status = info[:, mle.INFO_STATUS].astype(np.int64)
+    bad = status == FitStatus.BAD_INPUT
     p_out[bad] = 0.0
     if orient_free:
         for i in np.flatnonzero(~bad):
-            t, ph, _ = _canonical(p_out[i, THETA], p_out[i, PHI_IDX])
-            p_out[i, THETA], p_out[i, PHI_IDX] = t, ph
-    status = info[:, 2].astype(np.int64)
+            p_out[i, THETA], p_out[i, PHI], _ = canonical_orientation(float(p_out[i, THETA]),
+                                                                     float(p_out[i, PHI]))
     return FitResult(params=params, x_nm=p_out[:, X], y_nm=p_out[:, Y], d_nm=p_out[:, D],
                      photons=p_out[:, PHOTONS], background=p_out[:, BACKGROUND],
-                     theta=p_out[:, THETA], phi=p_out[:, PHI_IDX],
-                     crb={k: crb_out[:, i] for k, i in zip(names, idx)},
-                     loglik=np.where(bad, 0.0, info[:, 0]),
-                     iterations=info[:, 1].astype(np.int64), status=status)
-
-
-def _canonical(theta, phi):
-    from ._kernels.weights import canonical_orientation
-    return canonical_orientation(float(theta), float(phi))
+                     theta=p_out[:, THETA], phi=p_out[:, PHI],
+                     crb={k: out.crb[:, i] for k, i in zip(names, idx)},
+                     loglik=np.where(bad, 0.0, info[:, mle.INFO_LOGLIK]),
+                     iterations=info[:, mle.INFO_ITERATIONS].astype(np.int64),
+                     status=status)
 
 
 def _fit_banks(table, theta, phi, orient_free):
     """Coefficients, per-ROI banks (n, k) and weights (n, 1, k) for the fit kernel.
 
     One orientation for all ROIs (the common case) precombines the table into a single
-    bank once, so every evaluation touches one bank instead of six or sixteen.
+    bank once, so every evaluation touches one bank instead of all the layout's.
     """
     n = theta.size
-    if orient_free:
-        banks = np.broadcast_to(np.arange(6, dtype=np.int64), (n, 6))
-        return table.coefficients, np.ascontiguousarray(banks), np.ones((n, 1, 6))
+    if orient_free:  # the kernel recomputes the weights at every step
+        banks, _ = table.bank_weights(theta, phi)
+        return table.coefficients, banks, np.ones((n, 1, banks.shape[1]))
     if np.all(theta == theta[0]) and np.all(phi == phi[0]):
         coef = table.combined(float(theta[0]), float(phi[0]))
         return coef, np.zeros((n, 1), np.int64), np.ones((n, 1, 1))

@@ -1,70 +1,45 @@
-"""File formats. ROI stacks (HDF5, format ``psflut-rois`` version 1).
+"""File formats: ROI stacks, fit results, localization files and their conversions.
 
-Layout: dataset ``rois`` (n, roi, roi) float64 photon counts; group ``truth`` with one
-(n,) dataset per :class:`psflut.simulate.GroundTruth` field; root attributes ``format``,
-``format_version``, ``psflut_version``, ``created``, ``optics`` (canonical JSON),
-``optics_sha256``, ``axial_term`` and ``simulation`` (JSON of the simulation settings).
+- ROI stacks (HDF5, ``psflut-rois`` v1, :func:`write_rois`): dataset ``rois`` (n, roi,
+  roi) float64 photon counts; group ``truth`` with one (n,) dataset per
+  :class:`psflut.simulate.GroundTruth` field; root attributes ``format``,
+  ``format_version``, ``psflut_version``, ``created``, ``optics`` (canonical JSON),
+  ``optics_sha256``, ``axial_term`` and ``simulation`` (JSON of the settings).
+- Fit results (``psflut-fits`` v1, :func:`write_fits`).
+- Localizations (``psflut-localizations`` v1, :func:`write_localizations`) and the
+  formats they convert to, :data:`OUTPUT_FORMATS` (Picasso, ThunderSTORM). To add an
+  output format, write a function ``(native_path, cols, meta) -> [paths]`` and add an
+  :class:`OutputFormat` to :data:`OUTPUT_FORMATS`; ``psflut localize --format`` offers it.
 """
 
 from __future__ import annotations
 
-import contextlib
+import dataclasses
 import datetime
 import json
-import os
-import tempfile
 from pathlib import Path
+from typing import Callable
 
 import h5py
 import numpy as np
 
+from ._files import atomic_path
+from ._version import __version__
+from .camera import CameraMaps
 from .errors import InputError
+from .status import FitStatus
 
-_UMASK = os.umask(0o022)  # read once at import (os.umask only reads by setting)
-os.umask(_UMASK)
-
-__all__ = ["ROIS_FORMAT", "ROIS_FORMAT_VERSION", "FITS_FORMAT", "write_rois", "read_rois",
-           "atomic_path", "write_fits", "read_orientations", "read_columns", "write_part",
+__all__ = ["ROIS_FORMAT", "ROIS_FORMAT_VERSION", "FITS_FORMAT", "LOCS_FORMAT", "write_rois",
+           "read_rois", "write_fits", "read_orientations", "read_columns", "write_part",
            "read_part", "write_localizations", "read_localizations", "write_picasso",
-           "write_thunderstorm", "write_movie_scene"]
+           "write_thunderstorm", "OutputFormat", "OUTPUT_FORMATS", "write_formats",
+           "write_movie_scene"]
 
 FITS_FORMAT = "psflut-fits"
 FITS_FORMAT_VERSION = 1
 
 ROIS_FORMAT = "psflut-rois"
 ROIS_FORMAT_VERSION = 1
-
-
-@contextlib.contextmanager
-def atomic_path(path):
-    """A unique temporary file beside ``path``, renamed onto it when the block succeeds.
-
-    The file is flushed to disk before the rename; on any failure (an exception, Ctrl-C)
-    it is removed, so readers only ever see the old file or the complete new one, and
-    concurrent writers never share a temporary file.
-
-    Yields
-    ------
-    Path
-        The temporary file (empty; open it for writing).
-    """
-    path = Path(path)
-    if not path.parent.is_dir():
-        raise InputError(f"{path}: folder {path.parent} does not exist")
-    fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
-    os.close(fd)
-    tmp = Path(name)
-    try:
-        yield tmp
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-        # mkstemp creates 0600; a finished file gets the usual umask-based mode, so
-        # tables and results can be shared (other users, cluster workers).
-        os.chmod(tmp, 0o666 & ~_UMASK)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)  # never leave a half-written file behind
-        raise
 
 
 def write_rois(path, rois, truth=None, optics=None, axial_term="exact", settings=None):
@@ -80,8 +55,6 @@ def write_rois(path, rois, truth=None, optics=None, axial_term="exact", settings
     settings : dict, optional
         JSON-serialisable description of how the ROIs were made.
     """
-    from . import __version__
-
     path = Path(path)
     with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
         f.attrs["format"] = ROIS_FORMAT
@@ -140,8 +113,6 @@ def write_fits(path, result, attrs: dict) -> None:
     attribute ``status_names`` maps them). Root attributes: ``format``,
     ``format_version``, ``params`` and the given ``attrs`` (provenance).
     """
-    from .status import FitStatus
-
     with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
         f.attrs["format"] = FITS_FORMAT
         f.attrs["format_version"] = FITS_FORMAT_VERSION
@@ -240,7 +211,6 @@ def write_localizations(path, cols: dict, units: dict, meta: dict, summary: dict
             f.attrs["format_version"] = 1
             f.attrs["provenance"] = json.dumps(meta, sort_keys=True, default=str)
             f.attrs["summary"] = json.dumps(summary, sort_keys=True)
-            from . import __version__
             f.attrs["psflut_version"] = __version__
             g = f.create_group("localizations")
             for k, v in cols.items():
@@ -314,11 +284,72 @@ def write_thunderstorm(path, cols: dict, pixel_nm: float) -> None:
                    fmt=["%d", "%d"] + ["%.6g"] * 7)
 
 
-def write_movie_scene(folder, movie, truth, camera_maps, noisy_orientations=True) -> dict:
+@dataclasses.dataclass(frozen=True)
+class OutputFormat:
+    """A localization file format that the native file converts to.
+
+    Attributes
+    ----------
+    name : str
+        The ``--format`` value.
+    description : str
+        One line for ``--help``: what files it writes.
+    write : callable
+        ``write(native_path, cols, meta) -> list of Path``: the files written beside the
+        native file, from its columns and provenance (:func:`read_localizations`).
+    """
+
+    name: str
+    description: str
+    write: Callable
+
+
+def _write_picasso_beside(native_path, cols, meta) -> list[Path]:
+    loc = _stem(native_path).with_name(_stem(native_path).name + "_locs.hdf5")
+    frames = int(meta.get("frames") or (cols["frame"].max() + 1 if cols["frame"].size else 0))
+    yaml = write_picasso(loc, cols, meta["frame_shape"], frames, float(meta["pixel_size_nm"]))
+    return [loc, yaml]
+
+
+def _write_thunderstorm_beside(native_path, cols, meta) -> list[Path]:
+    csv_path = _stem(native_path).with_suffix(".csv")
+    write_thunderstorm(csv_path, cols, float(meta["pixel_size_nm"]))
+    return [csv_path]
+
+
+def _stem(native_path) -> Path:
+    return Path(native_path).with_suffix("")
+
+
+#: Formats the native localization file converts to, by ``--format`` name.
+OUTPUT_FORMATS = {f.name: f for f in (
+    OutputFormat("picasso", "OUT_locs.hdf5 + OUT_locs.yaml (Picasso)",
+                 _write_picasso_beside),
+    OutputFormat("thunderstorm", "OUT.csv (ThunderSTORM)", _write_thunderstorm_beside))}
+
+
+def write_formats(native_path, formats) -> list[Path]:
+    """Convert the native file to each of ``formats`` (names of :data:`OUTPUT_FORMATS`;
+    ``native`` is the file itself) beside it; returns every path, the native file first."""
+    unknown = sorted(set(formats) - set(OUTPUT_FORMATS) - {"native"})
+    if unknown:
+        raise InputError(f"--format: unknown {', '.join(unknown)} (known: native, "
+                         f"{', '.join(OUTPUT_FORMATS)})")
+    cols, meta = read_localizations(native_path)
+    written = [Path(native_path)]
+    for name in OUTPUT_FORMATS:
+        if name in formats:
+            written += OUTPUT_FORMATS[name].write(native_path, cols, meta)
+    return written
+
+
+def write_movie_scene(folder, movie, truth, camera: CameraMaps,
+                      noisy_orientations=True) -> dict:
     """Write a simulated movie as a user would have it: ``movie.npy`` (float32 ADU), the
-    sCMOS maps (``offset.npy``, ``variance.npy``, ``gain.npy``), ``camera.toml`` naming
-    them, and ``orientations.csv`` (frame, x, y, theta, phi: the noisy orientations of
-    :class:`psflut.simulate.MovieTruth`, or the true ones).
+    sCMOS maps (``offset.npy``, ``variance.npy``, ``adu_per_electron.npy``; quantum
+    efficiency 1), ``camera.toml`` naming them, and ``orientations.csv`` (frame, x, y,
+    theta, phi: the noisy orientations of :class:`psflut.simulate.MovieTruth`, or the
+    true ones).
 
     Returns
     -------
@@ -328,10 +359,12 @@ def write_movie_scene(folder, movie, truth, camera_maps, noisy_orientations=True
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     np.save(folder / "movie.npy", np.asarray(movie, np.float32))
-    for k in ("offset", "variance", "gain"):
-        np.save(folder / f"{k}.npy", camera_maps[k])
+    for name, arr in (("offset", camera.offset_adu), ("variance", camera.variance_adu2),
+                      ("adu_per_electron", camera.adu_per_photon)):
+        np.save(folder / f"{name}.npy", arr)
     (folder / "camera.toml").write_text('[camera]\noffset = "offset.npy"\n'
-                                        'variance = "variance.npy"\ngain = "gain.npy"\n')
+                                        'variance = "variance.npy"\n'
+                                        'adu_per_electron = "adu_per_electron.npy"\n')
     theta = truth.theta_noisy if noisy_orientations else truth.theta
     phi = truth.phi_noisy if noisy_orientations else truth.phi
     rows = np.column_stack([truth.frame, truth.x_px, truth.y_px, theta, phi])

@@ -20,16 +20,24 @@ import json
 import math
 import shutil
 import time
-from concurrent.futures import Executor, ThreadPoolExecutor
+from concurrent.futures import Executor, ThreadPoolExecutor, as_completed
 from pathlib import Path
 
 import numpy as np
+from scipy import ndimage
+from tqdm import tqdm
 
-from .camera import Camera
+from ._files import atomic_path
+from .camera import Camera, CameraMaps
 from .errors import InputError
+from .fit import fit_rois
+from .io import read_columns, read_part, write_localizations, write_part
+from .movie import open_movie
+from .status import FitStatus
+from .table import PSFTable
 
 __all__ = ["LocalizeSettings", "detect", "extract_rois", "process_chunk", "localize",
-           "COLUMNS"]
+           "dask_executor", "match_localizations", "COLUMNS"]
 
 #: Native columns: name -> unit / meaning.
 COLUMNS = {
@@ -109,12 +117,6 @@ class LocalizeSettings:
 
 
 # -- detection ---------------------------------------------------------------------------
-def photons_and_noise(frames_adu, cam_maps):
-    """Photon-converted frames and each pixel's read-noise variance in photons²."""
-    photons = (frames_adu - cam_maps["offset"]) / cam_maps["gain"]
-    return photons, cam_maps["variance"] / cam_maps["gain"] ** 2
-
-
 def detect(photons, read_var, settings: LocalizeSettings, roi: int):
     """Candidates of one frame.
 
@@ -133,8 +135,6 @@ def detect(photons, read_var, settings: LocalizeSettings, roi: int):
         Kept candidates (pixel of the filtered maximum).
     dropped_border, dropped_close : int
     """
-    from scipy import ndimage
-
     r = settings.nms_radius_px
     if settings.detector == "gradient":
         score = net_gradient(photons, settings.box_px)
@@ -169,7 +169,6 @@ def net_gradient(img, box: int) -> np.ndarray:
     """Picasso's net gradient at every pixel: Σ over the ``box`` x ``box`` neighbourhood
     (centre excluded) of the image gradient projected onto the unit vector pointing from
     that pixel to the centre. Large and positive at the centre of a spot."""
-    from scipy import ndimage
     gy, gx = np.gradient(img)
     h = box // 2
     ky, kx = np.mgrid[-h:h + 1, -h:h + 1].astype(float)
@@ -198,7 +197,6 @@ def _recentre(img, rows, cols, r):
 
 @functools.lru_cache(maxsize=8)
 def _dog_energy(s1, s2):
-    from scipy import ndimage
     n = int(6 * s2) | 1
     delta = np.zeros((n, n))
     delta[n // 2, n // 2] = 1.0
@@ -208,7 +206,6 @@ def _dog_energy(s1, s2):
 
 def _background_map(photons, block=32):
     """Smooth background: the 30th percentile of blocks, bilinearly interpolated."""
-    from scipy import ndimage
     h, w = photons.shape
     nb_r, nb_c = max(1, h // block), max(1, w // block)
     edges_r = np.linspace(0, h, nb_r + 1).astype(int)
@@ -244,7 +241,6 @@ class OrientationTable:
     BY_ID = ("id", "x", "y", "theta", "phi")
 
     def __init__(self, path, radius_px: float = 3.0):
-        from .io import read_columns
         self.path = Path(path)
         try:
             cols = read_columns(self.path, self.REQUIRED)
@@ -287,7 +283,6 @@ class OrientationTable:
 # -- one chunk -----------------------------------------------------------------------------
 @functools.lru_cache(maxsize=4)
 def _open_table(path):
-    from .table import PSFTable
     return PSFTable.open(path)
 
 
@@ -299,9 +294,7 @@ def _camera_maps(camera, shape, stamp):
 
 
 def _map_stamp(camera):
-    from .camera import MAP_KEYS
-    paths = [getattr(camera, k) for k in MAP_KEYS if getattr(camera, k)]
-    return tuple((p, Path(p).stat().st_mtime_ns) for p in paths if Path(p).exists())
+    return tuple((str(p), p.stat().st_mtime_ns) for p in camera.map_paths() if p.exists())
 
 
 @functools.lru_cache(maxsize=4)
@@ -329,9 +322,9 @@ def polarization_orientations(i_a, i_b, i_max):
     return theta, np.stack([phi0, -phi0, np.pi - phi0, np.pi + phi0])
 
 
-def _channel_photons(frames, maps, rows, cols, roi):
+def _channel_photons(frame_adu, camera: CameraMaps, rows, cols, roi):
     """Background-corrected photons of each ROI (rim median as background)."""
-    photons = extract_rois((frames - maps["offset"]) / maps["gain"], rows, cols, roi)
+    photons = extract_rois(camera.photons(frame_adu), rows, cols, roi)
     rim = np.concatenate([photons[:, 0], photons[:, -1], photons[:, 1:-1, 0],
                           photons[:, 1:-1, -1]], axis=1)
     return photons.sum(axis=(1, 2)) - np.median(rim, axis=1) * roi * roi
@@ -345,10 +338,6 @@ def process_chunk(movie_path, table_path, camera: Camera, settings: LocalizeSett
     ``polarization``: two movie paths (excitation polarised along x, along y), frame for
     frame with the movie, instead of an orientation file or constants.
     """
-    from .fit import fit_rois
-    from .movie import open_movie
-    from .status import FitStatus
-
     movie = open_movie(movie_path)
     table = _open_table(str(table_path))
     roi = settings.roi or table.config.roi_max_px
@@ -363,10 +352,10 @@ def process_chunk(movie_path, table_path, camera: Camera, settings: LocalizeSett
         pol = [open_movie(p).read(start, stop) for p in polarization]
     median = None
     if settings.background == "median":
-        median = np.median((frames - maps["offset"]) / maps["gain"], axis=0)
+        median = np.median(maps.photons(frames), axis=0)
+    read_var = maps.read_variance_photons2
     for k in range(frames.shape[0]):
-        photons, read_var = photons_and_noise(frames[k], maps)
-        rows, cols, nb, nc = detect(photons, read_var, settings, roi)
+        rows, cols, nb, nc = detect(maps.photons(frames[k]), read_var, settings, roi)
         counts["candidates"] += rows.size + nb + nc
         counts["dropped_border"] += nb
         counts["dropped_close"] += nc
@@ -390,15 +379,14 @@ def process_chunk(movie_path, table_path, camera: Camera, settings: LocalizeSett
                   else np.full(rows.size, np.nan))
             pieces.append((start + k, rows, cols, theta, phi,
                            extract_rois(frames[k], rows, cols, roi),
-                           {m: extract_rois(v, rows, cols, roi) for m, v in maps.items()},
-                           np.maximum(bg, 0.0)))
+                           maps.cutouts(rows, cols, roi), np.maximum(bg, 0.0)))
     out = {c: np.zeros(0) for c in COLUMNS}
     if pieces:
         frame_idx = np.concatenate([np.full(p[1].size, p[0]) for p in pieces])
         rows = np.concatenate([p[1] for p in pieces])
         cols = np.concatenate([p[2] for p in pieces])
         rois = np.concatenate([p[5] for p in pieces])
-        cam = {m: np.concatenate([p[6][m] for p in pieces]) for m in maps}
+        cam = pieces[0][6].concatenate([p[6] for p in pieces[1:]])
         bg = np.concatenate([p[7] for p in pieces]) if median is not None else None
         phi = np.concatenate([p[4] for p in pieces])
         if pol is None:
@@ -439,7 +427,7 @@ def process_chunk(movie_path, table_path, camera: Camera, settings: LocalizeSett
             local = frame_idx[redo] - start
             new_rois = np.stack([extract_rois(frames[f], nr[i:i + 1], nc[i:i + 1], roi)[0]
                                  for i, f in enumerate(local)])
-            new_cam = {m: extract_rois(v, nr, nc, roi) for m, v in maps.items()}
+            new_cam = maps.cutouts(nr, nc, roi)
             again = fit_rois(table, new_rois, theta[redo], phi[redo], params=settings.params,
                              camera=new_cam, background=None if bg is None else bg[redo])
             better = again.loglik > res.loglik[redo]
@@ -515,13 +503,6 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
         ``frames``, ``candidates``, dropped counts, ``fits`` by status, ``median_crb_x_nm``,
         ``localizations``, ``seconds``, ``per_second``.
     """
-    from tqdm import tqdm
-
-    from .io import atomic_path, read_part, write_localizations, write_part
-    from .movie import open_movie
-    from .status import FitStatus
-    from .table import PSFTable
-
     camera = Camera() if camera is None else camera
     settings = LocalizeSettings() if settings is None else settings
     movie = open_movie(movie_path)            # one-line errors before any work
@@ -592,7 +573,6 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
                                    None if polarization is None
                                    else tuple(map(str, polarization))): i
                    for i, a, b in todo}
-        from concurrent.futures import as_completed
         for fut in tqdm(as_completed(futures), total=len(futures), desc="localize",
                         unit="chunk", disable=not progress):
             cols, counts = fut.result()
@@ -621,6 +601,7 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
     meta = {"table_sha256": table.sha256, "camera": camera.to_dict(),
             "camera_sha256": camera.sha256(), "settings": dataclasses.asdict(settings),
             "movie": str(movie_path), "frame_shape": list(movie.shape),
+            "frames": movie.n_frames,
             "pixel_size_nm": table.optics.pixel_size_nm, **(provenance or {})}
     write_localizations(output, all_cols, COLUMNS, meta, summary)
     shutil.rmtree(parts)
@@ -648,29 +629,6 @@ def dask_executor(workers: int | None = None, scheduler: str | None = None):
         if cluster is not None:
             cluster.close()
     return client.get_executor(), close
-
-
-def write_outputs(native_path, formats=("native",), echo=print) -> list[Path]:
-    """Convert the native file to Picasso and/or ThunderSTORM files beside it."""
-    from .io import read_localizations, write_picasso, write_thunderstorm
-
-    cols, meta = read_localizations(native_path)
-    native_path = Path(native_path)
-    stem = native_path.with_suffix("")
-    written = [native_path]
-    pix = float(meta["pixel_size_nm"])
-    if "picasso" in formats:
-        loc = stem.with_name(stem.name + "_locs.hdf5")
-        from .movie import open_movie
-        n_frames = open_movie(meta["movie"]).n_frames if Path(meta["movie"]).exists() \
-            else int(cols["frame"].max() + 1 if cols["frame"].size else 0)
-        yaml = write_picasso(loc, cols, meta["frame_shape"], n_frames, pix)
-        written += [loc, yaml]
-    if "thunderstorm" in formats:
-        csv_path = stem.with_suffix(".csv")
-        write_thunderstorm(csv_path, cols, pix)
-        written.append(csv_path)
-    return written
 
 
 def match_localizations(truth_frame, truth_x, truth_y, frame, x, y, radius: float):

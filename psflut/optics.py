@@ -1,6 +1,6 @@
 """The optical system: one frozen dataclass, the single source of defaults.
 
-Every number of physics.md §1 that affects image formation is a field of
+Every number of docs/physics.md §1 that affects image formation is a field of
 :class:`OpticalSystem`; nothing downstream hard-codes optics. Its canonical JSON
 (sorted keys, full float precision) is what table metadata hashes.
 """
@@ -11,15 +11,15 @@ import dataclasses
 import hashlib
 import json
 import math
-import tomllib
 from pathlib import Path
 from types import MappingProxyType
 from numbers import Integral, Real
 from typing import Any, Mapping
 
+from ._toml import read_toml, reject_unknown, section, toml_value
 from .errors import ConfigError
 
-__all__ = ["OpticalSystem", "RECIPE_SECTIONS", "read_toml", "recipe_section"]
+__all__ = ["OpticalSystem", "RECIPE_SECTIONS"]
 
 #: Top-level sections a recipe TOML may hold. ``optics`` is read here; ``table``
 #: belongs to the table builder and is ignored by :meth:`OpticalSystem.from_toml`.
@@ -33,7 +33,7 @@ def _default_zernike() -> Mapping[int, float]:
 
 @dataclasses.dataclass(frozen=True)
 class OpticalSystem:
-    """Objective, sample stack, camera pixel and aberrations (physics.md §1).
+    """Objective, sample stack, camera pixel and aberrations (docs/physics.md §1).
 
     Parameters
     ----------
@@ -92,7 +92,7 @@ class OpticalSystem:
             raise ConfigError(
                 f"optics: na ({self.na}) must be below n_immersion ({self.n_immersion})")
         if self.na >= self.n_sample:
-            # Supercritical (near-field) collection is not modelled by physics.md §3.
+            # Supercritical (near-field) collection is not modelled by docs/physics.md §3.
             raise ConfigError(
                 f"optics: na ({self.na}) must be below n_sample ({self.n_sample})")
         ps = self.pupil_samples
@@ -157,11 +157,7 @@ class OpticalSystem:
     @classmethod
     def from_dict(cls, data: Mapping[str, Any], source: str = "optics") -> "OpticalSystem":
         """Build from a mapping of field names; unknown keys are an error naming ``source``."""
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ConfigError(f"{source}: unknown optics key(s) {', '.join(unknown)}; "
-                              f"known: {', '.join(sorted(known))}")
+        reject_unknown(data, sorted(f.name for f in dataclasses.fields(cls)), source, "optics")
         kwargs = dict(data)
         if "zernike" in kwargs and not isinstance(kwargs["zernike"], Mapping):
             raise ConfigError(f"{source}: zernike must be a table of Noll index = radians")
@@ -181,7 +177,7 @@ class OpticalSystem:
         """
         data = read_toml(path)
         if "optics" in data:
-            data = recipe_section(data, "optics", path)
+            data = section(data, "optics", path, RECIPE_SECTIONS)
         return cls.from_dict(data, source=str(path))
 
     def to_toml_text(self) -> str:
@@ -200,43 +196,6 @@ class OpticalSystem:
     def to_toml(self, path: str | Path) -> None:
         """Write :meth:`to_toml_text` to ``path`` (overwrites)."""
         Path(path).write_text(self.to_toml_text())
-
-
-def read_toml(path: str | Path, text: str | None = None) -> dict[str, Any]:
-    """Parse a TOML file (or ``text``, reported as coming from ``path``)."""
-    path = Path(path)
-    try:
-        if text is not None:
-            return tomllib.loads(text)
-        with path.open("rb") as fh:
-            return tomllib.load(fh)
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such file") from None
-    except IsADirectoryError:
-        raise ConfigError(f"{path}: is a directory, not a TOML file") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
-
-
-def recipe_section(data: Mapping[str, Any], name: str, path) -> dict[str, Any]:
-    """One section of a parsed recipe; unknown top-level sections are an error."""
-    unknown = sorted(set(data) - set(RECIPE_SECTIONS))
-    if unknown:
-        raise ConfigError(f"{path}: unknown section(s) {', '.join(unknown)}; "
-                          f"known: {', '.join(RECIPE_SECTIONS)}")
-    section = data.get(name, {})
-    if not isinstance(section, dict):
-        raise ConfigError(f"{path}: [{name}] must be a table")
-    return section
-
-
-def toml_value(value: Any) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, Integral):
-        return str(int(value))
-    text = repr(float(value))
-    return text if ("." in text or "e" in text or "n" in text) else text + ".0"
 
 
 def _check_real(name: str, value: Any, positive: bool) -> None:

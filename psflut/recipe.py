@@ -16,13 +16,13 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from .errors import ConfigError
-from .optics import OpticalSystem, read_toml, recipe_section, toml_value
+from ._toml import read_toml, reject_unknown, section, toml_value
+from .optics import RECIPE_SECTIONS, OpticalSystem
+from .layouts import LAYOUTS
 from .pupil import AXIAL_TERMS
 
-__all__ = ["LAYOUTS", "TableConfig", "Recipe"]
+__all__ = ["TableConfig", "Recipe"]
 
-#: Table layouts (design.md "Tables").
-LAYOUTS = ("dipole-basis", "orientation-grid")
 
 _UNITS = {
     "layout": "dipole-basis (exact for every orientation) or orientation-grid",
@@ -128,11 +128,7 @@ class TableConfig:
     @classmethod
     def from_dict(cls, data: Mapping[str, Any], source: str = "table") -> "TableConfig":
         """Build from a mapping; unknown keys are an error naming ``source``."""
-        known = [f.name for f in dataclasses.fields(cls)]
-        unknown = sorted(set(data) - set(known))
-        if unknown:
-            raise ConfigError(f"{source}: unknown table key(s) {', '.join(unknown)}; "
-                              f"known: {', '.join(known)}")
+        reject_unknown(data, [f.name for f in dataclasses.fields(cls)], source, "table")
         try:
             return cls(**data)
         except ConfigError as exc:
@@ -182,8 +178,10 @@ class Recipe:
 
     @classmethod
     def _from_data(cls, data, path) -> "Recipe":
-        optics = OpticalSystem.from_dict(recipe_section(data, "optics", path), source=str(path))
-        table = TableConfig.from_dict(recipe_section(data, "table", path), source=str(path))
+        optics = OpticalSystem.from_dict(section(data, "optics", path, RECIPE_SECTIONS),
+                                         source=str(path))
+        table = TableConfig.from_dict(section(data, "table", path, RECIPE_SECTIONS),
+                                      source=str(path))
         return cls(optics, table)
 
     def to_toml_text(self) -> str:

@@ -14,14 +14,16 @@ import math
 
 import numpy as np
 
-from .direct import DirectPSF, check_oversampling, check_roi_size
+from ._checks import check_roi_size, per_roi
+from ._roi import check_oversampling
+from .camera import CameraMaps
+from .direct import DirectPSF
 from .errors import InputError
 from .optics import OpticalSystem
 from .orientation import basis_weights, dipole_vector
-from .params import per_roi
 
 __all__ = ["GroundTruth", "simulate_rois", "MAX_LATTICE_PITCH_NM", "MovieTruth",
-           "simulate_movie", "render_movie"]
+           "simulate_movie", "render_movie", "scmos_camera"]
 
 #: Largest pitch of the lattice on which true positions are drawn, nm.
 MAX_LATTICE_PITCH_NM = 1.0
@@ -221,7 +223,7 @@ class MovieTruth:
 def simulate_movie(optics: OpticalSystem | None, n_frames: int, shape=(256, 256),
                    per_frame: int = 20, photons=(5e4, 5e5), d_range_nm=(-400.0, 400.0),
                    background: float = 100.0, angle_noise_deg: float = 2.0,
-                   camera_maps: dict | None = None, patch: int = 25, min_separation_px=None,
+                   camera: CameraMaps | None = None, patch: int = 25, min_separation_px=None,
                    oversampling: int = 9, rng=None, model: DirectPSF | None = None):
     """A movie of isolated fixed dipoles, in camera ADU, with its ground truth.
 
@@ -230,9 +232,9 @@ def simulate_movie(optics: OpticalSystem | None, n_frames: int, shape=(256, 256)
     random orientations (uniform on the hemisphere), defocus uniform in ``d_range_nm``,
     photons log-uniform in ``photons``; each PSF is the direct model on a ``patch`` x
     ``patch`` pixel square (``oversampling`` sub-samples). Background: ``background``
-    photons per pixel; Poisson noise, then ADU = gain · photons + offset + Normal(0,
-    variance) with the (h, w) ``camera_maps`` (``offset`` ADU, ``gain`` ADU per photon,
-    ``variance`` ADU²; default: ADU = photons).
+    photons per pixel; Poisson noise, then ADU by the (h, w) ``camera``
+    (:meth:`psflut.camera.CameraMaps.adu`) plus Normal read noise of its variance
+    (default: an ideal camera, ADU = photons).
 
     Returns
     -------
@@ -244,8 +246,7 @@ def simulate_movie(optics: OpticalSystem | None, n_frames: int, shape=(256, 256)
     h, w = shape
     half = patch // 2
     sep = patch if min_separation_px is None else min_separation_px
-    maps = camera_maps or {"offset": np.zeros(shape), "gain": np.ones(shape),
-                           "variance": np.zeros(shape)}
+    camera = CameraMaps.uniform(shape) if camera is None else camera
     frames, xs, ys = [], [], []
     for f in range(n_frames):
         pts = []
@@ -266,7 +267,7 @@ def simulate_movie(optics: OpticalSystem | None, n_frames: int, shape=(256, 256)
     d = rng.uniform(*d_range_nm, k)
     n_ph = np.exp(rng.uniform(math.log(photons[0]), math.log(photons[1]), k))
     movie = render_movie(model, n_frames, shape, frame, x, y, theta, phi, d, n_ph,
-                         background, maps, rng, patch, oversampling)
+                         background, camera, rng, patch, oversampling)
     noise = math.radians(angle_noise_deg)
     truth = MovieTruth(frame=frame, x_px=x, y_px=y, d_nm=d, photons=n_ph, theta=theta,
                        phi=phi, theta_noisy=theta + rng.normal(0.0, noise, k),
@@ -275,11 +276,11 @@ def simulate_movie(optics: OpticalSystem | None, n_frames: int, shape=(256, 256)
 
 
 def render_movie(model: DirectPSF, n_frames: int, shape, frame, x_px, y_px, theta, phi,
-                 d_nm, photons, background: float, camera_maps: dict, rng, patch: int = 25,
+                 d_nm, photons, background: float, camera: CameraMaps, rng, patch: int = 25,
                  oversampling: int = 9) -> np.ndarray:
     """Noisy camera frames (ADU) of given emitters: each the direct model on a ``patch``
     square, plus ``background`` photons per pixel; Poisson, then gain, offset and
-    Normal read noise from ``camera_maps`` (see :func:`simulate_movie`).
+    Normal read noise from ``camera`` (see :func:`simulate_movie`).
 
     Parameters
     ----------
@@ -304,5 +305,20 @@ def render_movie(model: DirectPSF, n_frames: int, shape, frame, x_px, y_px, thet
             expected[frame[i], cy[i] - half:cy[i] + half + 1,
                      cx[i] - half:cx[i] + half + 1] += photons[i] * psf[j]
     counts = rng.poisson(expected).astype(float)
-    return counts * camera_maps["gain"] + camera_maps["offset"] + rng.normal(
-        0.0, 1.0, counts.shape) * np.sqrt(camera_maps["variance"])
+    return camera.adu(counts) + rng.normal(0.0, 1.0, counts.shape) * np.sqrt(
+        camera.variance_adu2)
+
+
+def scmos_camera(shape, rng=None, offset_adu: float = 100.0, offset_sd_adu: float = 3.0,
+                 adu_per_photon: float = 2.0, gain_spread: float = 0.05,
+                 variance_mean_adu2: float = 4.0) -> CameraMaps:
+    """Random per-pixel sCMOS maps of ``shape``, as a calibration would find them.
+
+    Offsets Normal(``offset_adu``, ``offset_sd_adu``), ADU per photon
+    ``adu_per_photon`` · (1 + Normal(0, ``gain_spread``)), read-noise variances Gamma
+    (shape 2) with mean ``variance_mean_adu2``.
+    """
+    rng = np.random.default_rng(rng)
+    return CameraMaps(offset_adu + rng.normal(0.0, offset_sd_adu, shape),
+                      adu_per_photon * (1.0 + gain_spread * rng.normal(size=shape)),
+                      rng.gamma(2.0, variance_mean_adu2 / 2.0, shape))

@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ._files import atomic_path
 from .crb import crb_direct, crb_table
 from .direct import DirectPSF
 from .errors import InputError
@@ -484,7 +485,6 @@ def table_resolution_study(recipe=None, axes=tuple(AXES), settings=None, quick=F
     """
     import csv
 
-    from .io import atomic_path
     from .plots import plot_table_resolution
 
     if isinstance(recipe, (str, os.PathLike)):

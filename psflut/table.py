@@ -2,18 +2,10 @@
 
 A table is a set of spline banks on one regular grid plus a weight rule that maps an
 orientation (θ, φ) to bank weights; every evaluation is ``PSF = Σ_b w_b(θ, φ) S_b(u, v, d)``
-(design.md "Tables"). Grid axes: ``u = x_pixel − x_emitter`` and ``v = y_pixel −
-y_emitter`` in pixels with ``s`` nodes per pixel, and defocus ``d`` in nm. Each node holds
-the pixel integral (``s·q`` sub-samples per axis) of the whole-plane-normalised PSF of
-physics.md §5.
-
-Layouts
--------
-``dipole-basis``
-    Six banks B_xx … B_yz and the pupil-power matrix P (physics.md §6): exact for every
-    orientation, with closed-form θ, φ derivatives.
-``orientation-grid``
-    One bank per (θ, φ) node, each a normalised PSF; Catmull-Rom weights across nodes.
+(the banks and the rule are the table's :mod:`layout <psflut.layouts>`). Grid axes:
+``u = x_pixel − x_emitter`` and ``v = y_pixel − y_emitter`` in pixels with ``s`` nodes per
+pixel, and defocus ``d`` in nm. Each node holds the pixel integral (``s·q`` sub-samples
+per axis) of the whole-plane-normalised PSF of docs/physics.md §5.
 
 Bounds policy
 -------------
@@ -31,19 +23,22 @@ import hashlib
 import math
 import os
 import time
-from numbers import Integral
 from pathlib import Path
 
+import h5py
 import numpy as np
+from tqdm import tqdm
 
+from ._checks import check_int, check_roi_size
+from ._files import atomic_path
 from ._kernels import spline as _spline
-from ._kernels import weights as _weights
-from .direct import (DERIVATIVE_KEYS, DirectPSF, broadcast_emitters, check_normalize,
-                     check_roi_size, finish_roi)
+from ._roi import DERIVATIVE_KEYS, broadcast_emitters, check_normalize, finish_roi
+from ._version import __version__
+from .crb import crb_from_fisher, poisson_fisher
+from .direct import DirectPSF
 from .errors import InputError, TableError
-from .io import atomic_path
+from .layouts import get_layout
 from .optics import OpticalSystem
-from .orientation import BASIS_NAMES
 from .recipe import Recipe, TableConfig
 
 __all__ = ["PSFTable", "TableGrid", "build_table", "build_or_open", "update_manifest",
@@ -115,14 +110,6 @@ class TableGrid:
         return self.usable_px - (roi - 1) / 2.0
 
 
-def orientation_nodes(cfg: TableConfig) -> tuple[np.ndarray, np.ndarray]:
-    """θ and φ nodes (rad) of the orientation grid: θ over [0, π/2], φ over [0, 2π)."""
-    n_theta = round(90.0 / cfg.theta_step_deg) + 1
-    n_phi = round(360.0 / cfg.phi_step_deg)
-    return (np.deg2rad(cfg.theta_step_deg) * np.arange(n_theta),
-            np.deg2rad(cfg.phi_step_deg) * np.arange(n_phi))
-
-
 #: Largest table build_table makes (bytes of float32 coefficients; the build needs about
 #: twice this in memory).
 MAX_TABLE_BYTES = 16e9
@@ -131,11 +118,7 @@ MAX_TABLE_BYTES = 16e9
 def table_nbytes(cfg: TableConfig) -> int:
     """Size of the float32 coefficients of a table built from ``cfg``, bytes."""
     grid = TableGrid.from_config(cfg)
-    if cfg.layout == "dipole-basis":
-        n_banks = 6
-    else:
-        n_banks = math.prod(a.size for a in orientation_nodes(cfg))
-    return 4 * n_banks * grid.nd * grid.nu ** 2
+    return 4 * get_layout(cfg.layout).n_banks(cfg) * grid.nd * grid.nu ** 2
 
 
 def _as_recipe(recipe) -> Recipe:
@@ -166,7 +149,7 @@ def basis_node_values(model: DirectPSF, cfg: TableConfig, d_nm: float,
     """Pixel-integrated basis images at every (v, u) node of one defocus plane.
 
     One matrix DFT on a grid of step ``pixel/(s·q)`` and a running box sum of ``s·q``
-    samples per axis (design.md "Fast generation").
+    samples per axis .
 
     Parameters
     ----------
@@ -230,8 +213,6 @@ def build_table(recipe=None, layout: str | None = None, progress: bool = True,
     >>> t.coefficients.shape
     (6, 11, 17, 17)
     """
-    from tqdm import tqdm
-
     rec = _as_recipe(recipe)
     if layout is not None:
         table_changes["layout"] = layout
@@ -255,20 +236,7 @@ def build_table(recipe=None, layout: str | None = None, progress: bool = True,
     basis = np.stack([_prefilter(v, pad) for v in values])  # (6, nd, nv, nu) float64
     del values
     P = model.pupil_power()
-    if cfg.layout == "dipole-basis":
-        coef = basis.astype(np.float32)
-        banks = np.array(BASIS_NAMES, dtype="S2")
-    else:
-        thetas, phis = orientation_nodes(cfg)
-        tt, pp = (a.ravel() for a in np.meshgrid(thetas, phis, indexing="ij"))
-        w = np.empty((tt.size, 3, 6))
-        _weights.basis_bank_weights_batch(tt, pp, P, w)
-        coef = np.empty((tt.size,) + basis.shape[1:], np.float32)
-        flat = basis.reshape(6, -1)
-        for i in tqdm(range(tt.size), desc="orientations", unit="bank",
-                      disable=not progress, leave=False):
-            coef[i] = (w[i, 0] @ flat).reshape(basis.shape[1:])
-        banks = np.stack([tt, pp], axis=1)
+    coef, banks = get_layout(cfg.layout).banks_from_basis(basis, P, cfg, progress)
     meta = {"created": _now(), "build_seconds": time.perf_counter() - t0}
     return PSFTable(rec, grid, coef, banks, P, meta)
 
@@ -281,7 +249,7 @@ def _sha256(coef: np.ndarray) -> str:
     return hashlib.sha256(np.ascontiguousarray(coef, dtype="<f4").data).hexdigest()
 
 
-#: Accuracy a table must reach against the direct model (issue 3, design.md):
+#: Accuracy a table must reach against the direct model:
 #: max |table − direct| per ROI relative to the ROI's peak; derivatives in x, y, d as the
 #: relative L2 norm over the ROI; CRB of x, y, d as |crb_table / crb_direct − 1|.
 TOLERANCES = {"value_max_rel": 1e-3, "deriv_x_max_rel": 1e-2, "deriv_y_max_rel": 1e-2,
@@ -336,7 +304,13 @@ class PSFTable:
     # -- description ------------------------------------------------------------------
     @property
     def layout(self) -> str:
+        """The layout's name (recipe value)."""
         return self.config.layout
+
+    @property
+    def layout_rule(self):
+        """The :class:`psflut.layouts.Layout` of this table."""
+        return get_layout(self.config.layout)
 
     @property
     def axial_term(self) -> str:
@@ -406,20 +380,7 @@ class PSFTable:
         phi = np.ascontiguousarray(phi, dtype=float)
         if not (np.all(np.isfinite(theta)) and np.all(np.isfinite(phi))):
             raise InputError("theta and phi must be finite")
-        n = theta.size
-        if self.layout == "dipole-basis":
-            w = np.empty((n, 3, 6))
-            _weights.basis_bank_weights_batch(theta, phi, self.P, w)
-            banks = np.broadcast_to(np.arange(6, dtype=np.int64), (n, 6))
-        else:
-            cfg = self.config
-            n_theta = round(90.0 / cfg.theta_step_deg) + 1
-            n_phi = round(360.0 / cfg.phi_step_deg)
-            w = np.empty((n, 3, 16))
-            banks = np.empty((n, 16), np.int64)
-            _weights.grid_bank_weights_batch(theta, phi, math.radians(cfg.theta_step_deg),
-                                             math.radians(cfg.phi_step_deg), n_theta, n_phi,
-                                             banks, w)
+        banks, w = self.layout_rule.bank_weights(theta, phi, self.P, self.config)
         if not orientation_derivatives:
             w = w[:, :1]
         return np.ascontiguousarray(banks), np.ascontiguousarray(w)
@@ -506,13 +467,13 @@ class PSFTable:
         g = self.grid
         s, p = g.nodes_per_px, self.optics.pixel_size_nm
         c = (roi - 1) / 2.0
-        tu = np.ascontiguousarray((-c - x / p) * s + g.half_nodes)
-        tv = np.ascontiguousarray((-c - y / p) * s + g.half_nodes)
-        td = np.ascontiguousarray((d - g.d0_nm) / g.dd_nm)
-        offs, loc = self.node_map(roi)
+        t = np.empty((theta.size, 3))
+        t[:, 0] = (-c - x / p) * s + g.half_nodes
+        t[:, 1] = (-c - y / p) * s + g.half_nodes
+        t[:, 2] = (d - g.d0_nm) / g.dd_nm
         out = np.empty((theta.size, 3 + w.shape[1], roi, roi))
         status = np.empty(theta.size, np.int8)
-        _spline.roi_eval_batch(self.coefficients, banks, w, tu, tv, td, offs, loc,
+        _spline.roi_eval_batch(self.coefficients, banks, w, t, self.node_map(roi),
                                derivatives, out, status)
         if np.any(status != _spline.OK):  # unreachable after check_query; never silent
             raise InputError("query outside the stored table grid")
@@ -545,10 +506,7 @@ class PSFTable:
             Figures (see :data:`TOLERANCES`), ``min_value_rel`` (most negative value over
             the peak), ``passed`` and the settings. Also stored in :attr:`validation`.
         """
-        from tqdm import tqdm
-
-        if isinstance(n, bool) or not isinstance(n, Integral) or n < 1:
-            raise InputError(f"n must be a positive integer, got {n!r}")
+        check_int(n, "n", 1)
         roi = self.config.roi_max_px if roi is None else check_roi_size(roi)
         lim = self.max_offset_nm(roi)
         if lim < 0:
@@ -562,11 +520,7 @@ class PSFTable:
         phi = rng.uniform(0.0, 2 * math.pi, n)
         x, y = rng.uniform(-lim, lim, (2, n))
         d = rng.uniform(g.usable_d_min_nm, g.usable_d_max_nm, n)
-        sets = {"": (theta, phi)}
-        if self.layout == "orientation-grid":
-            pick = rng.integers(0, self.n_banks, n)
-            sets = {"": (self.banks[pick, 0], self.banks[pick, 1]),
-                    "orientation_": (theta, phi)}
+        sets = self.layout_rule.validation_orientations(self, rng, n, theta, phi)
         model = DirectPSF(self.optics, self.axial_term)
         q = self.config.nodes_per_px * self.config.subsamples_per_node
         report = {}
@@ -583,11 +537,12 @@ class PSFTable:
                 for k in DERIVATIVE_KEYS:
                     ref_g[k][sl] = gr[k]
             img, gr = self.roi(th, ph, x, y, d, roi=roi, derivatives=True)
-            for key, value in _compare(img, gr, ref, ref_g, self.layout).items():
+            for key, value in _compare(img, gr, ref, ref_g,
+                                              self.layout_rule.fits_orientation).items():
                 report[prefix + key] = value
         checked = {k: report[k] for k in TOLERANCES}
         report.update(passed=all(v <= TOLERANCES[k] for k, v in checked.items()),
-                      n=n, seed=seed, roi=roi, psflut_version=_version(), date=_now())
+                      n=n, seed=seed, roi=roi, psflut_version=__version__, date=_now())
         self.validation = report
         return report
 
@@ -618,15 +573,13 @@ class PSFTable:
         -------
         Path
         """
-        import h5py
-
         path = Path(path)
         with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
             a = f.attrs
             a["format"] = TABLE_FORMAT
             a["format_version"] = TABLE_FORMAT_VERSION
             a["layout"] = self.layout
-            a["psflut_version"] = _version()
+            a["psflut_version"] = __version__
             a["created"] = self.meta.get("created", _now())
             a["build_seconds"] = float(self.meta.get("build_seconds", math.nan))
             a["recipe"] = self.recipe.to_toml_text()
@@ -638,11 +591,7 @@ class PSFTable:
             f.create_dataset("coefficients", data=self.coefficients,
                              chunks=(1, 1, nv, nu))
             f.create_group("grid").attrs.update(self.grid.attrs())
-            banks = f.create_dataset("banks", data=self.banks)
-            if self.layout == "dipole-basis":
-                f.create_dataset("P", data=self.P)
-            else:
-                banks.attrs["columns"] = "theta_rad,phi_rad"
+            self.layout_rule.write_extras(f, self)
             _write_validation(f, self.validation)
         self.path = path
         return path
@@ -654,8 +603,6 @@ class PSFTable:
         readers always see a complete table.
         """
         import shutil
-
-        import h5py
 
         path = Path(path or self.path)
         with atomic_path(path) as tmp:
@@ -685,8 +632,6 @@ class PSFTable:
         TableError
             Naming the file and what is wrong.
         """
-        import h5py
-
         path = Path(path)
         if not path.is_file():
             raise TableError(f"{path}: no such table file")
@@ -740,12 +685,8 @@ class PSFTable:
             if key not in stored or not np.isclose(stored[key], value, rtol=1e-12, atol=0):
                 problems.append(f"grid attribute {key} {stored.get(key)!r} != {value!r}")
         dset = f["coefficients"]
-        if recipe.table.layout == "dipole-basis":
-            n_banks = 6
-        else:
-            th, ph = orientation_nodes(recipe.table)
-            n_banks = th.size * ph.size
-        shape = (n_banks, grid.nd, grid.nu, grid.nu)
+        layout = get_layout(recipe.table.layout)
+        shape = (layout.n_banks(recipe.table), grid.nd, grid.nu, grid.nu)
         if dset.shape != shape or dset.dtype != np.float32:
             problems.append(f"coefficients {dset.shape} {dset.dtype}, expected {shape} float32")
         elif dset.compression is not None or dset.id.get_storage_size() != 4 * math.prod(shape):
@@ -762,20 +703,8 @@ class PSFTable:
                              "(rebuild the table)")
         if not np.all(np.isfinite(coef)):
             raise TableError(f"{path}: coefficients contain NaN or inf")
-        banks = f["banks"][...]
-        if recipe.table.layout == "dipole-basis":
-            P = f["P"][...]
-            expected = DirectPSF(recipe.optics, recipe.table.axial_term).pupil_power()
-            if P.shape != (3, 3) or not np.allclose(P, expected, rtol=1e-10, atol=0):
-                raise TableError(f"{path}: the stored pupil-power matrix P does not match "
-                                 "the recipe's optics (corrupted)")
-            if banks.shape != (6,) or tuple(b.decode() for b in banks) != BASIS_NAMES:
-                raise TableError(f"{path}: banks {banks!r}, expected {BASIS_NAMES}")
-        else:
-            P = np.full((3, 3), np.nan)
-            tt, pp = (v.ravel() for v in np.meshgrid(th, ph, indexing="ij"))
-            if banks.shape != (n_banks, 2) or not np.allclose(banks, np.stack([tt, pp], 1)):
-                raise TableError(f"{path}: orientation nodes differ from the recipe's grid")
+        expected_P = DirectPSF(recipe.optics, recipe.table.axial_term).pupil_power()
+        banks, P = layout.read_extras(f, recipe, path, expected_P)
         meta = {"created": str(a["created"]), "build_seconds": float(a["build_seconds"]),
                 "psflut_version": str(a["psflut_version"]), "checksum": checksum}
         validation = dict(f["validation"].attrs) if "validation" in f else {}
@@ -851,29 +780,22 @@ def update_manifest(table: PSFTable, recipe_label: str, manifest=None) -> Path:
         if manifest.exists():
             lines = [ln for ln in manifest.read_text().splitlines() if ln
                      and not ln.startswith("#") and ln.split("\t")[0] != table.path.name]
-        lines.append("\t".join([table.path.name, table.sha256, recipe_label, _version(),
+        lines.append("\t".join([table.path.name, table.sha256, recipe_label, __version__,
                                 table.meta.get("created", _now())]))
         with atomic_path(manifest) as tmp:
             tmp.write_text("\n".join([header, *sorted(lines)]) + "\n")
     return manifest
 
 
-def _version() -> str:
-    from . import __version__
-    return __version__
-
-
-def _compare(img, grads, ref, ref_grads, layout) -> dict:
+def _compare(img, grads, ref, ref_grads, orientation_derivatives: bool) -> dict:
     """Table-vs-direct figures for (n, R, R) images and their derivative dicts."""
-    from .crb import crb_from_fisher, poisson_fisher
-
     n = img.shape[0]
     peak = ref.max(axis=(1, 2))
     rel = (img - ref) / peak[:, None, None]
     out = {"value_max_rel": float(np.abs(rel).max()),
            "value_rms_rel": float(np.sqrt(np.mean(rel ** 2))),
            "min_value_rel": float((img.min(axis=(1, 2)) / peak).min())}
-    keys = ("x", "y", "d", "theta", "phi") if layout == "dipole-basis" else ("x", "y", "d")
+    keys = DERIVATIVE_KEYS if orientation_derivatives else ("x", "y", "d")
     for k in keys:
         num = np.linalg.norm((grads[k] - ref_grads[k]).reshape(n, -1), axis=1)
         den = np.linalg.norm(ref_grads[k].reshape(n, -1), axis=1)

@@ -30,7 +30,6 @@ import numpy as np  # noqa: E402
 from _bench import best_time  # noqa: E402
 
 from psflut import DirectPSF, OpticalSystem, __version__  # noqa: E402
-from psflut.direct import subsample_offsets  # noqa: E402
 from psflut.simulate import simulate_rois  # noqa: E402
 
 
@@ -44,7 +43,7 @@ def naive_roi(model, theta, phi, x, y, d, roi, q):
                    math.cos(theta)])
     pupil = np.einsum("a,acij->cij", mu, model._fields) * np.exp(1j * d * model._kdef)
     e = pupil[:, mask]  # (2, n_pupil)
-    c = subsample_offsets(roi, q, model.optics.pixel_size_nm)
+    c = (np.arange(roi * q) - (roi * q - 1) / 2.0) * (model.optics.pixel_size_nm / q)
     yy, xx = np.meshgrid(c - y, c - x, indexing="ij")
     phase = np.exp(-1j * (np.outer(xx.ravel(), kx) + np.outer(yy.ravel(), ky)))
     img = np.abs(phase @ e[0]) ** 2 + np.abs(phase @ e[1]) ** 2

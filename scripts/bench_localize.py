@@ -27,7 +27,7 @@ from psflut.camera import Camera
 from psflut.io import read_localizations, write_movie_scene
 from psflut.localize import (LocalizeSettings, dask_executor, localize,
                              match_localizations, process_chunk)
-from psflut.simulate import simulate_movie
+from psflut.simulate import scmos_camera, simulate_movie
 from psflut.table import build_or_open
 
 ap = argparse.ArgumentParser(description=__doc__,
@@ -71,12 +71,10 @@ def main():
     pix = table.optics.pixel_size_nm
     rng = np.random.default_rng(args.seed)
     shape = (256, 256)
-    maps = {"offset": 100 + rng.normal(0, 3, shape),
-            "gain": 2.0 * (1 + 0.05 * rng.normal(size=shape)),
-            "variance": rng.gamma(2.0, 2.0, shape)}
+    maps = scmos_camera(shape, rng)
     t0 = time.perf_counter()
     movie, truth = simulate_movie(table.optics, args.frames, shape, per_frame=args.per_frame,
-                                  camera_maps=maps, angle_noise_deg=args.angle_noise,
+                                  camera=maps, angle_noise_deg=args.angle_noise,
                                   rng=rng)
     t_sim = time.perf_counter() - t0
     out = {"frames": args.frames, "emitters": int(truth.frame.size),

@@ -71,13 +71,11 @@ def _xyd_only(table, theta, phi, x, y, d):
     from psflut._kernels import spline
     banks, w = table.bank_weights(theta, phi, orientation_derivatives=False)
     g, s, p = table.grid, table.grid.nodes_per_px, table.optics.pixel_size_nm
-    tu = (-8 - x / p) * s + g.half_nodes
-    tv = (-8 - y / p) * s + g.half_nodes
-    td = (d - g.d0_nm) / g.dd_nm
-    offs, loc = table.node_map(17)
+    t = np.stack([(-8 - x / p) * s + g.half_nodes, (-8 - y / p) * s + g.half_nodes,
+                  (d - g.d0_nm) / g.dd_nm], axis=1)
     out = np.empty((x.size, 4, 17, 17))
     st = np.empty(x.size, np.int8)
-    spline.roi_eval_batch(table.coefficients, banks, w, tu, tv, td, offs, loc, True, out, st)
+    spline.roi_eval_batch(table.coefficients, banks, w, t, table.node_map(17), True, out, st)
 
 
 def main():

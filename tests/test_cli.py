@@ -6,7 +6,6 @@ import h5py
 import numpy as np
 import pytest
 
-from psflut import InputError
 from psflut.cli import angle, main
 from psflut.io import read_rois
 
@@ -65,17 +64,6 @@ def test_angle_parser():
     assert angle("2pi/3") == pytest.approx(2 * math.pi / 3)
     assert angle("-pi") == pytest.approx(-math.pi)
     assert angle("0.5") == 0.5
-
-
-def test_read_rois_rejects_other_files(tmp_path):
-    p = tmp_path / "other.h5"
-    with h5py.File(p, "w") as f:
-        f["data"] = np.zeros(3)
-    with pytest.raises(InputError, match="not a psflut ROI file"):
-        read_rois(p)
-    (tmp_path / "text.h5").write_text("hello")
-    with pytest.raises(InputError, match="not an HDF5 file"):
-        read_rois(tmp_path / "text.h5")
 
 
 SMALL_RECIPE = """[optics]
@@ -169,26 +157,3 @@ def test_accuracy_script_runs(tmp_path, default_table_file):
     assert (tmp_path / "accuracy_fit.png").stat().st_size > 10_000
 
 
-def test_export_spline_round_trip(tmp_path, default_table_file):
-    """The exported per-voxel polynomials reproduce the table (exact conversion, float32)."""
-    from psflut import PSFTable
-    from psflut.export import evaluate_spline, read_spline
-    out = tmp_path / "calib.hdf5"
-    res = run("export-spline", str(default_table_file), "--theta", "pi/3", "--phi", "0.4",
-              "-o", str(out))
-    assert res.returncode == 0, res.stderr
-    coeff, attrs = read_spline(out)
-    t = PSFTable.open(default_table_file)
-    g = t.grid
-    n_xy = int(round(2 * g.usable_px * g.nodes_per_px))
-    n_z = int(round((g.usable_d_max_nm - g.usable_d_min_nm) / g.dd_nm))
-    assert coeff.shape == (64, n_xy, n_xy, n_z)
-    rng = np.random.default_rng(5)
-    for x, y, d in zip(*rng.uniform(-150, 150, (2, 5)), rng.uniform(-600, 600, 5)):
-        img = t.roi(math.pi / 3, 0.4, x, y, d)
-        grid = np.arange(17) - 8.0
-        val = evaluate_spline(coeff, attrs, grid[None, :] - x / 108.0, grid[:, None] - y / 108.0,
-                              d)
-        np.testing.assert_allclose(val, img, rtol=0, atol=1e-6 * img.max())
-    res = run("export-spline", str(default_table_file), "--theta", "1", "-o", str(out))
-    assert res.returncode == 2 and "--phi" in res.stderr

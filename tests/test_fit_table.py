@@ -12,6 +12,7 @@ from tolerances import BIAS_SIGMAS, Q3_DEFOCUS_BIAS_NM, SIGMA_OVER_CRB
 
 from psflut import build_table
 from psflut._kernels import mle
+from psflut.camera import CameraMaps
 from psflut.crb import crb_table
 from psflut.errors import InputError
 from psflut.fit import fit_direct, fit_rois
@@ -116,23 +117,23 @@ def test_camera_model(table, model):
     gain, offset, var = 2.0, 100.0, rng.uniform(1, 4, rois.shape[1:])
     adu = offset + gain * rois
     a = fit_rois(table, rois, 1.2, PHI)
-    b = fit_rois(table, adu, 1.2, PHI, camera={"offset": offset, "gain": gain,
-                                                "variance": var * 0})
+    b = fit_rois(table, adu, 1.2, PHI, camera={"offset_adu": offset, "adu_per_photon": gain,
+                                                "variance_adu2": var * 0})
     np.testing.assert_allclose(a.x_nm, b.x_nm, atol=1e-6)
-    c = fit_rois(table, adu, 1.2, PHI, camera={"offset": offset, "gain": gain, "variance": var})
+    c = fit_rois(table, adu, 1.2, PHI, camera=CameraMaps(offset, gain, var))
     assert np.median(np.abs(c.x_nm - a.x_nm)) < 0.1
     assert not np.array_equal(c.x_nm, a.x_nm)  # the read noise is used ...
     assert np.all(c.crb_x > a.crb_x)  # ... and costs precision
     with pytest.raises(InputError, match="unknown key"):
         fit_rois(table, adu, 1.2, PHI, camera={"offest": 1.0})
-    with pytest.raises(InputError, match="gain must be > 0"):
-        fit_rois(table, adu, 1.2, PHI, camera={"gain": 0.0})
+    with pytest.raises(InputError, match="adu_per_photon must be > 0"):
+        fit_rois(table, adu, 1.2, PHI, camera={"adu_per_photon": 0.0})
     with pytest.raises(InputError, match="mapping"):
         fit_rois(table, adu, 1.2, PHI, camera=["gain"])
     with pytest.raises(InputError, match="numeric"):
-        fit_rois(table, adu, 1.2, PHI, camera={"gain": "abc"})
-    with pytest.raises(InputError, match="camera offset"):
-        fit_rois(table, adu, 1.2, PHI, camera={"offset": np.ones(17)})
+        fit_rois(table, adu, 1.2, PHI, camera={"adu_per_photon": "abc"})
+    with pytest.raises(InputError, match="do not fit"):
+        fit_rois(table, adu, 1.2, PHI, camera={"offset_adu": np.ones(17)})
 
 
 def test_bad_rois_get_status_codes(table, model):

@@ -9,16 +9,14 @@ import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
 
-import h5py
 import numpy as np
 import pytest
 import tifffile
 
-from psflut import ConfigError, InputError
-from psflut.camera import Camera
+from psflut import InputError
+from psflut.camera import Camera, CameraMaps
 from psflut.cli import main
-from psflut.io import (read_localizations, write_movie_scene, write_picasso,
-                       write_thunderstorm)
+from psflut.io import read_localizations, write_movie_scene
 from psflut.localize import LocalizeSettings, localize, match_localizations
 from psflut.movie import open_movie
 from psflut.simulate import simulate_movie
@@ -31,12 +29,11 @@ def scene(tmp_path_factory, default_table_file):
     """A 40-frame sCMOS movie of 4 isolated dipoles per frame, its camera and truth."""
     d = tmp_path_factory.mktemp("scene")
     rng = np.random.default_rng(11)
-    maps = {"offset": 100 + rng.normal(0, 2, SHAPE),
-            "gain": 2.0 * (1 + 0.05 * rng.normal(size=SHAPE)),
-            "variance": rng.uniform(2, 8, SHAPE)}
-    movie, truth = simulate_movie(None, 40, SHAPE, per_frame=4, camera_maps=maps, rng=12,
+    camera = CameraMaps(100 + rng.normal(0, 2, SHAPE), 2.0 * (1 + 0.05 * rng.normal(size=SHAPE)),
+                        rng.uniform(2, 8, SHAPE))
+    movie, truth = simulate_movie(None, 40, SHAPE, per_frame=4, camera=camera, rng=12,
                                   angle_noise_deg=0.0)
-    write_movie_scene(d, movie, truth, maps)
+    write_movie_scene(d, movie, truth, camera)
     return d, truth, default_table_file
 
 
@@ -117,7 +114,7 @@ def test_polarization_channels_give_the_orientation(tmp_path, default_table_file
     from psflut import DirectPSF
     from psflut.simulate import render_movie
     model = DirectPSF()
-    unit = {"offset": np.zeros(SHAPE), "gain": np.ones(SHAPE), "variance": np.zeros(SHAPE)}
+    unit = CameraMaps.uniform(SHAPE)
     _, truth = simulate_movie(None, 30, SHAPE, per_frame=4, photons=(3e5, 3e5), rng=21,
                               oversampling=1)  # positions and orientations only
     st2 = np.sin(truth.theta) ** 2
@@ -168,7 +165,7 @@ def test_fitted_orientation_runs_from_an_uninformed_start(scene, tmp_path):
 def test_fixed_molecules_matched_by_id_in_every_frame(tmp_path, default_table_file):
     from psflut import DirectPSF
     from psflut.simulate import render_movie
-    unit = {"offset": np.zeros(SHAPE), "gain": np.ones(SHAPE), "variance": np.zeros(SHAPE)}
+    unit = CameraMaps.uniform(SHAPE)
     x, y = np.array([20.3, 70.1, 30.6, 65.2]), np.array([25.4, 30.2, 70.7, 68.9])
     theta, phi = np.array([1.4, 1.0, 0.6, 1.2]), np.array([0.3, 2.0, 4.0, 5.5])
     n_frames = 6
@@ -246,77 +243,6 @@ def test_kill_and_resume_loses_and_duplicates_nothing(scene, tmp_path):
     b, _ = read_localizations(out)
     _assert_same_localizations(a, b)  # none lost, none duplicated
     assert not parts.exists()
-
-
-def test_camera_conversions_and_errors(tmp_path):
-    cam = Camera(baseline=100.0, sensitivity=0.5, em_gain=10.0, quantum_efficiency=0.8)
-    m = cam.maps((2, 3))
-    # photons = (ADU − baseline) · sensitivity / (em_gain · QE)
-    adu = 100.0 + 1000.0
-    assert (adu - m["offset"][0, 0]) / m["gain"][0, 0] == pytest.approx(1000 * 0.5 / 8.0)
-    # a gain map is ADU per electron: the inverse of sensitivity
-    np.save(tmp_path / "g.npy", np.full((2, 3), 2.0))
-    (tmp_path / "c.toml").write_text('[camera]\ngain = "g.npy"\n')
-    mapped = Camera.from_toml(tmp_path / "c.toml").maps((2, 3))
-    assert np.allclose(mapped["gain"], Camera(sensitivity=0.5).maps((2, 3))["gain"])
-    with pytest.raises(InputError, match="shape"):
-        Camera.from_toml(tmp_path / "c.toml").maps((4, 4))
-    (tmp_path / "bad.toml").write_text("[camera]\nbaseline_adu = 3\n")
-    with pytest.raises(ConfigError, match="unknown camera key.*baseline_adu"):
-        Camera.from_toml(tmp_path / "bad.toml")
-    with pytest.raises(ConfigError, match="quantum_efficiency"):
-        Camera(quantum_efficiency=1.5)
-    with pytest.raises(ConfigError, match="sensitivity"):
-        Camera(sensitivity=0.0)
-
-
-def test_movie_formats_read_the_same_frames(tmp_path):
-    rng = np.random.default_rng(3)
-    data = rng.integers(0, 4000, (7, 20, 24)).astype(np.uint16)
-    tifffile.imwrite(tmp_path / "m.tif", data)
-    tifffile.imwrite(tmp_path / "c.tif", data, compression="zlib")  # not memory-mappable
-    np.save(tmp_path / "m.npy", data)
-    with h5py.File(tmp_path / "m.h5", "w") as f:
-        f["movie"] = data
-    for name in ("m.tif", "c.tif", "m.npy", "m.h5"):
-        mv = open_movie(tmp_path / name)
-        assert mv.n_frames == 7 and mv.shape == (20, 24), name
-        assert np.array_equal(mv.read(2, 5), data[2:5].astype(float)), name
-    with pytest.raises(InputError, match="not found"):
-        open_movie(tmp_path / "nope.tif")
-    (tmp_path / "x.txt").write_text("no")
-    with pytest.raises(InputError, match="unknown movie format"):
-        open_movie(tmp_path / "x.txt")
-    (tmp_path / "broken.tif").write_bytes(b"II*\x00garbage")
-    with pytest.raises(InputError, match="broken.tif"):
-        open_movie(tmp_path / "broken.tif")
-
-
-def test_output_pixel_conventions_round_trip(tmp_path):
-    cols = {"frame": np.array([0, 3]), "x_px": np.array([10.25, 0.0]),
-            "y_px": np.array([5.5, 7.0]), "photons": np.array([1e4, 2e4]),
-            "background": np.array([100.0, 90.0]), "crb_x_nm": np.array([2.0, 3.0]),
-            "crb_y_nm": np.array([4.0, 5.0]), "z_nm": np.array([-100.0, 50.0]),
-            "crb_z_nm": np.array([8.0, 9.0]), "loglik": np.array([-1.0, -2.0]),
-            "iterations": np.array([3, 4]), "theta": np.array([0.1, 0.2]),
-            "phi": np.array([0.3, 0.4])}
-    yaml = write_picasso(tmp_path / "a_locs.hdf5", cols, (64, 80), 10, 108.0)
-    with h5py.File(tmp_path / "a_locs.hdf5", "r") as f:
-        locs = f["locs"][()]
-    assert locs.dtype["frame"] == np.uint32 and list(locs["frame"]) == [0, 3]
-    # Picasso: camera pixels, pixel centre = integer (the native convention): unchanged
-    assert np.allclose(locs["x"], cols["x_px"]) and np.allclose(locs["y"], cols["y_px"])
-    assert np.allclose(locs["lpx"], cols["crb_x_nm"] / 108.0)
-    text = yaml.read_text()
-    assert "Width: 80" in text and "Height: 64" in text and "Frames: 10" in text
-    write_thunderstorm(tmp_path / "a.csv", cols, 108.0)
-    lines = (tmp_path / "a.csv").read_text().splitlines()
-    assert lines[0].startswith('"id","frame","x [nm]"')
-    ts = np.loadtxt(tmp_path / "a.csv", delimiter=",", skiprows=1)
-    # ThunderSTORM: 1-based frames, nm from the image corner (+0.5 px): back to pixels
-    assert list(ts[:, 1]) == [1, 4]
-    assert np.allclose(ts[:, 2] / 108.0 - 0.5, cols["x_px"])
-    assert np.allclose(ts[:, 3] / 108.0 - 0.5, cols["y_px"])
 
 
 def test_bad_inputs_fail_before_any_work(scene, tmp_path, capsys):

@@ -57,12 +57,11 @@ def test_kernel_matches_explicit_basis_twin(s):
     coef = rng.standard_normal((3, 8, s * roi + 8, s * roi + 8))
     banks = np.array([2, 0, 1])
     wts = rng.standard_normal((3, 3))
-    offs, loc = K.node_map(s, roi)
+    nodes = K.node_map(s, roi)
     tu, tv, td = 1.0 + rng.random(3) * np.array([3, 3, 4])
     out = np.empty((6, roi, roi))
-    pw, planes, lines, wgt = (np.empty(sh) for sh in K.scratch_shapes(offs.size, roi, 3, 3))
-    assert K.roi_eval(coef, banks, wts, tu, tv, td, offs, loc, True, pw, planes, lines,
-                      out, wgt) == K.OK
+    scratch = K.eval_scratch(nodes.offs.size, roi, 3, 3)
+    assert K.roi_eval(coef, banks, wts, (tu, tv, td), nodes, True, scratch, out) == K.OK
     ref = roi_twin(coef, banks, wts, tu, tv, td, s, roi)
     np.testing.assert_allclose(out, ref, rtol=0, atol=TWIN_SPLINE_REL * np.abs(ref).max())
 
@@ -84,12 +83,12 @@ def test_kernel_reproduces_cubic_polynomials():
     k = np.arange(n, dtype=float)
     coef = np.einsum("d,v,u->dvu", _cubic_coef(k[:12], ad), _cubic_coef(k, av),
                      _cubic_coef(k, au))[None]
-    offs, loc = K.node_map(s, roi)
+    nodes = K.node_map(s, roi)
     for tu, tv, td in rng.uniform(1.0, 5.0, (10, 3)):
         out = np.empty((4, roi, roi))
-        pw, planes, lines, wgt = (np.empty(sh) for sh in K.scratch_shapes(offs.size, roi, 1, 1))
-        K.roi_eval(coef, np.array([0]), np.ones((1, 1)), tu, tv, td, offs, loc, True,
-                   pw, planes, lines, out, wgt)
+        scratch = K.eval_scratch(nodes.offs.size, roi, 1, 1)
+        K.roi_eval(coef, np.array([0]), np.ones((1, 1)), (tu, tv, td), nodes, True, scratch,
+                   out)
         u = tu + s * np.arange(roi)
         v = tv + s * np.arange(roi)
         fu, fv, fd = _cubic(u, au), _cubic(v, av), _cubic(td, ad)
@@ -105,8 +104,8 @@ def test_kernel_stencil_limits_are_exact():
     """The last legal stencil evaluates; one node further is OUTSIDE, on every axis."""
     s, roi, nu, nd = 2, 3, 12, 6
     coef = np.ones((1, nd, nu, nu), np.float32)
-    offs, loc = K.node_map(s, roi)
-    pw, planes, lines, wgt = (np.empty(sh) for sh in K.scratch_shapes(offs.size, roi, 1, 1))
+    nodes = K.node_map(s, roi)
+    scratch = K.eval_scratch(nodes.offs.size, roi, 1, 1)
     hi_uv = nu - 1 - 2 - s * (roi - 1)  # base + offs[-1] = t - 1 + s(roi-1) + 3 <= nu - 1
     hi_d = nd - 3  # floor(td) + 2 <= nd - 1
     for tu, tv, td, ok in ((1.0, 1.0, 1.0, True), (hi_uv + 0.999, hi_uv + 0.999, hi_d + 0.999,
@@ -115,8 +114,8 @@ def test_kernel_stencil_limits_are_exact():
                            (1.0, 1.0, 0.999, False), (hi_uv + 1.0, 1.0, 1.0, False),
                            (1.0, hi_uv + 1.0, 1.0, False), (1.0, 1.0, hi_d + 1.0, False)):
         out = np.empty((4, roi, roi))
-        status = K.roi_eval(coef, np.array([0]), np.ones((1, 1)), tu, tv, td, offs, loc,
-                            True, pw, planes, lines, out, wgt)
+        status = K.roi_eval(coef, np.array([0]), np.ones((1, 1)), (tu, tv, td), nodes, True,
+                            scratch, out)
         assert (status == K.OK) == ok, (tu, tv, td)
         if ok:  # a constant spline: value 1, derivatives 0
             np.testing.assert_allclose(out[0], 1.0, rtol=1e-6)
@@ -124,12 +123,12 @@ def test_kernel_stencil_limits_are_exact():
 
 def test_kernel_flags_stencil_outside_grid():
     coef = np.ones((1, 6, 12, 12), np.float32)
-    offs, loc = K.node_map(2, 3)
+    nodes = K.node_map(2, 3)
     out = np.full((4, 3, 3), 7.0)
-    pw, planes, lines, wgt = (np.empty(sh) for sh in K.scratch_shapes(offs.size, 3, 1, 1))
+    scratch = K.eval_scratch(nodes.offs.size, 3, 1, 1)
     for tu, tv, td in ((0.5, 3.0, 2.0), (3.0, 9.5, 2.0), (3.0, 3.0, 4.5), (math.nan, 3, 2)):
-        status = K.roi_eval(coef, np.array([0]), np.ones((1, 1)), tu, tv, td, offs, loc, True,
-                            pw, planes, lines, out, wgt)
+        status = K.roi_eval(coef, np.array([0]), np.ones((1, 1)), (tu, tv, td), nodes, True,
+                            scratch, out)
         assert status == K.OUTSIDE and not out.any()
 
 
@@ -494,15 +493,15 @@ def test_bad_orientations_and_empty_queries(table, grid_table):
 def test_kernel_rejects_bank_indices_out_of_range():
     from psflut._kernels import weights as W
     coef = np.ones((2, 8, 12, 12), np.float32)
-    offs, loc = K.node_map(1, 3)
+    nodes = K.node_map(1, 3)
     out = np.full((4, 3, 3), 7.0)
-    pw, planes, lines, wgt = (np.empty(sh) for sh in K.scratch_shapes(offs.size, 3, 1, 16))
+    scratch = K.eval_scratch(nodes.offs.size, 3, 1, 16)
     banks = np.zeros(16, np.int64)
     w = np.zeros((3, 16))
     W.grid_bank_weights(math.nan, 0.0, 0.1, 0.2, 5, 10, banks, w)
     assert (banks == -1).all()
-    assert K.roi_eval(coef, banks, w[:1].copy(), 4.0, 4.0, 3.0, offs, loc, True, pw, planes,
-                      lines, out, wgt) == K.OUTSIDE and not out.any()
+    assert K.roi_eval(coef, banks, w[:1].copy(), (4.0, 4.0, 3.0), nodes, True, scratch,
+                      out) == K.OUTSIDE and not out.any()
 
 
 def test_queries_outside_the_usable_range_raise(table):

@@ -1,19 +1,34 @@
 """Poisson maximum-likelihood fit of one ROI with a spline table (Levenberg-Marquardt).
 
-Model ``μ_k = N · PSF_k(x, y, d; θ, φ) + bg + v_k`` (``v`` the camera term var/gain²,
-zero without a camera), Fisher-scoring Hessian with Marquardt damping, box bounds by
-projection. The parameter layout is that of ``psflut.params`` (a test checks that the
-constants below agree); a boolean mask selects the free parameters, so one kernel serves
-every parameter set.
+Model ``μ_k = N · PSF_k(x, y, d; θ, φ) + bg + v_k`` (``v`` the camera read-noise term
+var/(ADU per photon)², zero without a camera), Fisher-scoring Hessian with Marquardt
+damping, box bounds by projection. The parameter layout is that of ``psflut.params`` (a
+test checks that the constants below agree); a boolean mask selects the free
+parameters, so one kernel serves every parameter set.
+
+The batch kernel takes four named structures, built by ``psflut.fit``:
+
+- :data:`SplineTable`: the spline coefficients, the pupil-power matrix P and the
+  geometry vector (indices ``G_*``), with the node maps of the ROI and of the start
+  scan's sub-ROI beside it (numba's parallel loops do not take nested tuples; inside,
+  the kernels see all of it as one :data:`TableView`);
+- :data:`FitOptions`: the free-parameter mask and the switches of the parameter set;
+- :data:`FitBatch`: per-ROI data, camera term, banks and weights, start values and
+  bounds (``bounds[i, LO]``, ``bounds[i, HI]``), and the ROIs not to fit;
+- :data:`FitOutput`: estimates, CRBs and the info columns (``INFO_*``).
+
+Per thread, :func:`fit_scratch` allocates one :data:`FitScratch`; nothing is allocated
+per fit.
 """
 
 import math
+from collections import namedtuple
 
 import numpy as np
 from numba import njit, prange
 
 from ._flags import JIT, PARALLEL_JIT
-from .spline import CHUNK, OK, roi_eval
+from .spline import CHUNK, OK, eval_scratch, roi_eval
 from .weights import basis_bank_weights
 
 X, Y, D, PHOTONS, BACKGROUND, THETA, PHI = range(7)
@@ -22,9 +37,31 @@ N_PARAMS = 7
 #: Status codes, equal to ``psflut.status.FitStatus``.
 CONVERGED, MAX_ITERATIONS, HIT_BOUND, BAD_INPUT, FAILED = range(5)
 
-# geometry vector layout (float64): nodes per pixel, index of the u = 0 node, pixel size,
-# first defocus node, defocus step
+#: Geometry vector (float64): nodes per pixel, index of the u = 0 node, pixel size (nm),
+#: first defocus node (nm), defocus step (nm).
 G_S, G_HALF, G_PIXEL, G_D0, G_DD = range(5)
+N_GEOM = 5
+#: Rows of a ROI's bounds (2, 7): lower and upper bound of each parameter.
+LO, HI = 0, 1
+#: Info columns: log-likelihood (with ln z!), iterations, status.
+INFO_LOGLIK, INFO_ITERATIONS, INFO_STATUS = range(3)
+N_INFO = 3
+
+SplineTable = namedtuple("SplineTable", ["coef", "P", "geom"])
+TableView = namedtuple("TableView", ["coef", "P", "geom", "nodes", "scan_nodes"])
+FitOptions = namedtuple("FitOptions", ["free", "orient_free", "roi_norm", "n_in_scan",
+                                       "estimate_bg", "n_fixed", "scan_d", "max_iter"])
+FitBatch = namedtuple("FitBatch", ["z", "v", "banks", "wts", "start", "bounds", "bad"])
+FitOutput = namedtuple("FitOutput", ["params", "crb", "info"])
+#: One ROI of a batch (row views of :data:`FitBatch`).
+RoiData = namedtuple("RoiData", ["z", "v", "banks", "wts", "start", "bounds"])
+FitScratch = namedtuple("FitScratch", [
+    "z", "v",                                            # the ROI's own copy (below)
+    "ev", "kout", "psf", "dpsf", "wbuf", "mu",           # model evaluation
+    "g", "fisher", "a", "work", "step", "rhs", "held",   # optimiser (k <= 7)
+    "e", "col", "sd", "idx",                             # CRB, free-parameter indices
+    "jac", "wpx", "rpx",                                 # per-pixel Jacobian, weights
+    "lscan", "nscan", "info2", "p", "trial"])            # start scan, state
 
 #: Convergence: every free parameter's last step below these (nm, nm, nm, relative N,
 #: relative bg, rad, rad); far below any CRB, so stopping never costs precision.
@@ -35,28 +72,52 @@ LOGLIK_TOL = 2e-6
 
 
 @njit(**JIT)
-def _evaluate(p, coef, banks, wts, P, orient_free, geom, offs, loc, deriv, roi_norm, pw,
-              planes, lines, kout, psf, dpsf, wbuf, wgt):
-    """PSF (R, R) and, if ``deriv``, its parameter derivatives dpsf (7, R, R)."""
-    roi = loc.shape[0]
+def fit_scratch(roi, m, n_banks, n_comb, n_scan):
+    """Per-thread scratch of :func:`fit_one` (a ``roi`` px ROI whose node map has ``m``
+    nodes per axis, ``n_banks`` banks, ``n_comb`` weight combinations, ``n_scan`` scan
+    points): the one place its shapes are spelled."""
+    k = N_PARAMS
+    npx = roi * roi
+    return FitScratch(
+        np.empty((roi, roi)), np.empty((roi, roi)),
+        eval_scratch(m, roi, n_comb, n_banks), np.empty((3 + n_comb, roi, roi)),
+        np.empty((roi, roi)), np.zeros((k, roi, roi)), np.empty((3, 6)),
+        np.empty((roi, roi)),
+        np.empty(k), np.empty((k, k)), np.empty((k, k)), np.empty((k, k)), np.empty(k),
+        np.empty(k), np.zeros(k, np.bool_),
+        np.empty(k), np.empty(k), np.empty(k), np.empty(k, np.int64),
+        np.empty((k, npx)), np.empty(npx), np.empty(npx),
+        np.empty(n_scan), np.empty(n_scan), np.empty(N_INFO), np.empty(k), np.empty(k))
+
+
+@njit(**JIT)
+def _evaluate(p, tab, banks, wts, opts, nodes, deriv, s, psf):
+    """Model PSF at parameters ``p`` into ``psf`` (R, R; R from ``nodes``) and, if
+    ``deriv``, its parameter derivatives into ``s.dpsf`` (7, R, R). Returns the status
+    of :func:`spline.roi_eval`."""
+    roi = nodes.loc.shape[0]
+    geom = tab.geom
+    orient_free = opts.orient_free
+    kout = s.kout
+    dpsf = s.dpsf
     c = 0.5 * (roi - 1)
-    s = geom[G_S]
-    tu = (-c - p[X] / geom[G_PIXEL]) * s + geom[G_HALF]
-    tv = (-c - p[Y] / geom[G_PIXEL]) * s + geom[G_HALF]
+    sn = geom[G_S]
+    tu = (-c - p[X] / geom[G_PIXEL]) * sn + geom[G_HALF]
+    tv = (-c - p[Y] / geom[G_PIXEL]) * sn + geom[G_HALF]
     td = (p[D] - geom[G_D0]) / geom[G_DD]
     if orient_free:
-        basis_bank_weights(p[THETA], p[PHI], P, wbuf)
-        w = wbuf if deriv else wbuf[:1]
+        basis_bank_weights(p[THETA], p[PHI], tab.P, s.wbuf)
+        w = s.wbuf if deriv else s.wbuf[:1]
     else:
         w = wts
-    st = roi_eval(coef, banks, w, tu, tv, td, offs, loc, deriv, pw, planes, lines, kout, wgt)
+    st = roi_eval(tab.coef, banks, w, (tu, tv, td), nodes, deriv, s.ev, kout)
     if st != OK:
         return st
     for i in range(roi):  # kout may be larger than this ROI (the scan's sub-ROI)
         for j in range(roi):
             psf[i, j] = kout[0, i, j]
     if deriv:
-        fx = -s / geom[G_PIXEL]
+        fx = -sn / geom[G_PIXEL]
         for i in range(roi):
             for j in range(roi):
                 dpsf[X, i, j] = kout[1, i, j] * fx
@@ -65,7 +126,7 @@ def _evaluate(p, coef, banks, wts, P, orient_free, geom, offs, loc, deriv, roi_n
                 if orient_free:
                     dpsf[THETA, i, j] = kout[4, i, j]
                     dpsf[PHI, i, j] = kout[5, i, j]
-    if roi_norm:  # the paper's convention: PSF renormalised over the ROI (quotient rule)
+    if opts.roi_norm:  # the paper's convention: PSF renormalised over the ROI (quotient rule)
         total = psf.sum()
         psf /= total
         if deriv:
@@ -100,13 +161,17 @@ def _expected(p, psf, v, mu):
 
 
 @njit(**JIT)
-def _grad_fisher(z, mu, psf, dpsf, p, idx, g, fisher, jac, w, r):
-    """Score g (k,) and Fisher information (k, k) of the free parameters ``idx``.
+def _grad_fisher(z, p, idx, s):
+    """Score ``s.g[:k]`` and Fisher information ``s.fisher[:k, :k]`` of the k free
+    parameters ``idx``, from the model in ``s.mu``, ``s.psf``, ``s.dpsf``.
 
-    ``jac`` (7, R·R), ``w`` and ``r`` (R·R,) are scratch; the pixel loops are innermost
-    so that they vectorise.
+    The pixel loops are innermost so that they vectorise.
     """
     k = idx.shape[0]
+    mu, psf, dpsf = s.mu, s.psf, s.dpsf
+    g = s.g[:k]
+    fisher = s.fisher[:k, :k]
+    jac, w, r = s.jac, s.wpx, s.rpx
     n = z.size
     zf = z.reshape(n)
     mf = mu.reshape(n)
@@ -196,26 +261,44 @@ def _crb(fisher, out, work, e, col):
 
 
 @njit(**JIT)
-def _lm(p, trial, lcur, idx, max_iter, z, v, coef, banks, wts, P, orient_free, lo, hi, geom,
-        offs, loc, roi_norm, pw, planes, lines, kout, psf, dpsf, wbuf, wgt, mu, g, fisher,
-        a, work, step, rhs, held, jac2, wpx, rpx, info):
+def _refresh(p, roi, tab, opts, s):
+    """Model, derivatives and expected counts at ``p`` into the scratch; its status."""
+    st = _evaluate(p, tab, roi.banks, roi.wts, opts, tab.nodes, True, s, s.psf)
+    if st == OK:
+        _expected(p, s.psf, roi.v, s.mu)
+    return st
+
+
+@njit(**JIT)
+def _lm(p, lcur, idx, max_iter, roi, tab, opts, s):
     """Levenberg-Marquardt over the parameters ``idx``, updating ``p`` in place.
 
-    On entry psf, dpsf and mu hold the model at p and ``lcur`` its log-likelihood
-    (without ln z!). Writes the log-likelihood, iterations and status into ``info`` (3,)
-    and returns whether the buffers still hold the model at p.
+    On entry ``s.psf``, ``s.dpsf`` and ``s.mu`` hold the model at p and ``lcur`` its
+    log-likelihood (without ln z!). Writes the log-likelihood, iterations and status into
+    ``s.info2`` and returns whether the scratch still holds the model at p.
 
     λ follows the gain ratio of each accepted step (Marquardt-Nielsen); convergence is a
     Newton decrement ½ gᵀF⁻¹g below LOGLIK_TOL or every step below STEP_TOL.
     """
     k = idx.shape[0]
+    g = s.g[:k]
+    fisher = s.fisher[:k, :k]
+    a = s.a[:k, :k]
+    work = s.work[:k, :k]
+    step = s.step[:k]
+    rhs = s.rhs[:k]
+    held = s.held[:k]
+    trial = s.trial
+    lo = roi.bounds[LO]
+    hi = roi.bounds[HI]
+    z = roi.z
     lam = 1e-3
     status = MAX_ITERATIONS
     it = 0
     lnew = lcur
-    at_p = True  # psf, dpsf and mu hold the model at p
+    at_p = True  # the scratch holds the model at p
     while True:
-        _grad_fisher(z, mu, psf, dpsf, p, idx, g, fisher, jac2, wpx, rpx)
+        _grad_fisher(z, p, idx, s)
         # Active set: a parameter on its bound whose gradient points outwards stays put
         # (otherwise the projected step stalls, e.g. bg = 0 when there is no background).
         # A direction without information (φ at θ = 0, where dPSF/dφ = 0) is held too;
@@ -267,10 +350,8 @@ def _lm(p, trial, lcur, idx, max_iter, z, v, coef, banks, wts, P, orient_free, l
                 for c in range(k):
                     pred -= 0.5 * step[r] * fisher[r, c] * step[c]
             at_p = False
-            if _evaluate(trial, coef, banks, wts, P, orient_free, geom, offs, loc, True,
-                         roi_norm, pw, planes, lines, kout, psf, dpsf, wbuf, wgt) == OK:
-                _expected(trial, psf, v, mu)
-                lnew = _loglik(z, mu)
+            if _refresh(trial, roi, tab, opts, s) == OK:
+                lnew = _loglik(z, s.mu)
                 if lnew >= lcur - 1e-12 * abs(lcur):
                     accepted = True
                     # Marquardt-Nielsen: damp more when the quadratic model overshot
@@ -292,213 +373,176 @@ def _lm(p, trial, lcur, idx, max_iter, z, v, coef, banks, wts, P, orient_free, l
             p[idx[r]] = trial[idx[r]]
         at_p = True
         lcur = lnew
-    info[0] = lcur
-    info[1] = it
-    info[2] = status
+    s.info2[INFO_LOGLIK] = lcur
+    s.info2[INFO_ITERATIONS] = it
+    s.info2[INFO_STATUS] = status
     return at_p
 
 
 @njit(**JIT)
-def work_size(roi, n_scan):
-    """Length of the float64 scratch ``fw`` of :func:`fit_one`."""
-    k, npx = N_PARAMS, roi * roi
-    return 3 * k * k + 6 * k + (k + 2) * npx + 2 * n_scan + 3 + 2 * k + 24
-
-
-@njit(**JIT)
-def fit_one(z, v, coef, banks, wts, P, orient_free, free, p0, lo, hi, geom, offs, loc,
-            roi_norm, fit_n_in_scan, estimate_bg, n_fixed, scan_d, scan_offs, scan_loc,
-            max_iter, pw, planes, lines, kout, psf, dpsf, wbuf, mu, fw, iw, hw, p_out,
-            crb_out, info):
-    """Fit one ROI; results in ``p_out`` (7,), ``crb_out`` (7,) and ``info`` (3,).
-
-    Parameters
-    ----------
-    z : (R, R) float64
-        Data plus the camera term v, photons (all >= 0).
-    v : (R, R) float64
-        Camera term var/gain² (zeros without a camera).
-    coef, banks, wts : the spline table and fixed bank weights (see ``spline.roi_eval``)
-    P : (3, 3) float64, pupil-power matrix (used when the orientation is free)
-    orient_free : bool
-        θ (and φ, as ``free`` says) are fitted; bank weights follow each iteration.
-    free : (7,) bool
-    p0 : (7,) float64
-        Start values of d (replaced by the scan's best value when ``scan_d`` is not
-        empty), of bg (unless ``estimate_bg``), of N (if ``n_fixed``) and the
-        orientation; x, y start at the background-corrected centroid, N at the
-        background-corrected sum.
-    lo, hi : (7,) float64, box bounds
-    geom : (5,) float64, see G_* constants
-    offs, loc : node map of the ROI size
-    roi_norm : bool, the paper's ROI normalisation
-    fit_n_in_scan : bool
-        During the scan, set N for each defocus from the background-corrected sum.
-    estimate_bg : bool
-        Start bg at the mean of the ROI's one-pixel rim (minus v).
-    n_fixed : bool
-        N stays at p0's value (``photons=`` given); otherwise it starts at the sum.
-    scan_d : (m,) float64, defocus values of the start scan (nm); empty: no scan
-    scan_offs, scan_loc : node map of the (smaller, centred) ROI the scan evaluates
-    max_iter : int
-    fw, iw, hw : float64 (:func:`work_size`), int64 (7,) and bool (7,) scratch; nothing
-        is allocated per fit (the allocator's shared counters would serialise threads)
-    info : (3,) float64 output: log-likelihood (with ln z!), iterations, status
-    """
-    idx_all = iw
-    k = 0
-    for q in range(N_PARAMS):
-        if free[q]:
-            idx_all[k] = q
-            k += 1
-    idx = idx_all[:k]
-    npx = z.size
-    ns = scan_d.shape[0]
-    o = 0
-    g = fw[o:o + k]
-    o += k
-    fisher = fw[o:o + k * k].reshape((k, k))
-    o += k * k
-    a = fw[o:o + k * k].reshape((k, k))
-    o += k * k
-    work = fw[o:o + k * k].reshape((k, k))
-    o += k * k
-    step = fw[o:o + k]
-    o += k
-    rhs = fw[o:o + k]
-    o += k
-    e = fw[o:o + k]
-    o += k
-    col = fw[o:o + k]
-    o += k
-    sd = fw[o:o + k]
-    o += k
-    jac2 = fw[o:o + k * npx].reshape((k, npx))
-    o += k * npx
-    wpx = fw[o:o + npx]
-    o += npx
-    rpx = fw[o:o + npx]
-    o += npx
-    lscan = fw[o:o + ns]
-    o += ns
-    nscan = fw[o:o + ns]
-    o += ns
-    info2 = fw[o:o + 3]
-    o += 3
-    p = fw[o:o + N_PARAMS]
-    o += N_PARAMS
-    trial = fw[o:o + N_PARAMS]
-    o += N_PARAMS
-    wgt = fw[o:o + 24].reshape((6, 4))
-    held = hw[:k]
-    held[:] = False
-    p[:] = p0
-    roi = z.shape[0]
-    # Start values: rim background, background-corrected sum and centroid. No signal
-    # above the background: nothing to fit.
-    if estimate_bg:
+def _start_values(roi, opts, pixel_nm, p):
+    """Start values into ``p``: the rim background (unless given), the
+    background-corrected sum (N, unless fixed) and centroid (x, y). Returns the
+    background-corrected sum; not > 0 means no signal to fit."""
+    z, v = roi.z, roi.v
+    hi = roi.bounds[HI]
+    r = z.shape[0]
+    if opts.estimate_bg:
         acc = 0.0
-        for j in range(roi):
-            acc += z[0, j] - v[0, j] + z[roi - 1, j] - v[roi - 1, j]
-        for i in range(1, roi - 1):
-            acc += z[i, 0] - v[i, 0] + z[i, roi - 1] - v[i, roi - 1]
-        p[BACKGROUND] = max(acc / (4 * roi - 4), 0.0)
-    c = 0.5 * (roi - 1)
+        for j in range(r):
+            acc += z[0, j] - v[0, j] + z[r - 1, j] - v[r - 1, j]
+        for i in range(1, r - 1):
+            acc += z[i, 0] - v[i, 0] + z[i, r - 1] - v[i, r - 1]
+        p[BACKGROUND] = max(acc / (4 * r - 4), 0.0)
+    c = 0.5 * (r - 1)
     signal = 0.0
     sw = 0.0
     sx = 0.0
     sy = 0.0
-    for i in range(roi):
-        for j in range(roi):
+    for i in range(r):
+        for j in range(r):
             w = z[i, j] - v[i, j] - p[BACKGROUND]
             signal += w
             if w > 0.0:
                 sw += w
                 sx += w * (j - c)
                 sy += w * (i - c)
-    if not (signal > 0.0):
-        p_out[:] = 0.0
-        crb_out[:] = 0.0
-        info[0] = 0.0
-        info[1] = 0.0
-        info[2] = BAD_INPUT
-        return
-    if sw > 0.0:
-        p[X] = max(-0.9 * hi[X], min(0.9 * hi[X], sx / sw * geom[G_PIXEL]))
-        p[Y] = max(-0.9 * hi[Y], min(0.9 * hi[Y], sy / sw * geom[G_PIXEL]))
-    if not n_fixed:
-        p[PHOTONS] = max(signal, lo[PHOTONS])
-    trial[:] = p
+    if signal > 0.0:
+        if sw > 0.0:
+            p[X] = max(-0.9 * hi[X], min(0.9 * hi[X], sx / sw * pixel_nm))
+            p[Y] = max(-0.9 * hi[Y], min(0.9 * hi[Y], sy / sw * pixel_nm))
+        if not opts.n_fixed:
+            p[PHOTONS] = max(signal, roi.bounds[LO, PHOTONS])
+    return signal
 
-    # Defocus scan on the central sub-ROI (scan_loc's size): the best likelihood over
-    # scan_d, refined by a parabola. N follows the sub-ROI's background-corrected sum.
+
+@njit(**JIT)
+def _scan_defocus(p, roi, tab, opts, s):
+    """Defocus start: the best likelihood over ``opts.scan_d`` on the central sub-ROI
+    (``tab.scan_nodes``' size), refined by a parabola; N follows the sub-ROI's
+    background-corrected sum. Updates ``p[D]`` (and N when it is fitted)."""
+    scan_d = opts.scan_d
+    ns = scan_d.shape[0]
+    lo = roi.bounds[LO]
+    hi = roi.bounds[HI]
+    trial = s.trial
+    lscan = s.lscan
+    nscan = s.nscan
+    z, v = roi.z, roi.v
+    r = z.shape[0]
+    rs = tab.scan_nodes.loc.shape[0]
+    c0 = (r - rs) // 2
+    zs = z[c0:c0 + rs, c0:c0 + rs]
+    vs = v[c0:c0 + rs, c0:c0 + rs]
+    psf_s = s.psf[:rs, :rs]
+    mu_s = s.mu[:rs, :rs]
+    sub = 0.0
+    for i in range(rs):
+        for j in range(rs):
+            sub += zs[i, j] - vs[i, j] - p[BACKGROUND]
+    best = -1
+    lbest = -math.inf
+    lscan[:] = -math.inf
+    for si in range(ns):
+        trial[D] = scan_d[si]
+        if _evaluate(trial, tab, roi.banks, roi.wts, opts, tab.scan_nodes, False, s,
+                     psf_s) != OK:
+            continue
+        if opts.roi_norm:
+            trial[PHOTONS] = max(sub, 1.0)
+        elif opts.n_in_scan:
+            trial[PHOTONS] = max(sub, 1.0) / max(psf_s.sum(), 1e-12)
+        nscan[si] = trial[PHOTONS]
+        _expected(trial, psf_s, vs, mu_s)
+        lscan[si] = _loglik(zs, mu_s)
+        if lscan[si] > lbest:
+            lbest = lscan[si]
+            best = si
+    if best >= 0:
+        p[D] = scan_d[best]
+        if opts.n_in_scan:
+            p[PHOTONS] = nscan[best]
+        if (0 < best < ns - 1 and math.isfinite(lscan[best - 1])
+                and math.isfinite(lscan[best + 1])):
+            den = lscan[best - 1] - 2.0 * lscan[best] + lscan[best + 1]
+            if den < 0.0:
+                h = 0.5 * (scan_d[best + 1] - scan_d[best - 1])
+                shift = 0.5 * h * (lscan[best - 1] - lscan[best + 1]) / den
+                p[D] = scan_d[best] + max(-h, min(h, shift))
+    p[D] = max(lo[D], min(hi[D], p[D]))
+
+
+@njit(**JIT)
+def fit_one(roi, tab, opts, s, out):
+    """Fit one ROI; results into the row views ``out`` (params (7,), crb (7,), info (3,)).
+
+    Parameters
+    ----------
+    roi : RoiData
+        ``z`` (R, R) data plus the camera term v, photons (all >= 0); ``v`` (R, R) the
+        camera term (zeros without a camera); ``banks`` (k,), ``wts`` (1, k) the fixed
+        bank weights; ``start`` (7,): start values of d (replaced by the scan when
+        ``opts.scan_d`` is not empty), of bg (unless ``opts.estimate_bg``), of N (if
+        ``opts.n_fixed``) and the orientation (x, y start at the background-corrected
+        centroid, N at the background-corrected sum); ``bounds`` (2, 7).
+    tab : TableView
+    opts : FitOptions
+    s : FitScratch
+    out : FitOutput of row views
+    """
+    free = opts.free
+    idx_all = s.idx
+    k = 0
+    for q in range(N_PARAMS):
+        if free[q]:
+            idx_all[k] = q
+            k += 1
+    idx = idx_all[:k]
+    ns = opts.scan_d.shape[0]
+    lo = roi.bounds[LO]
+    hi = roi.bounds[HI]
+    p = s.p
+    trial = s.trial
+    z = roi.z
+    s.held[:] = False
+    p[:] = roi.start
+    signal = _start_values(roi, opts, tab.geom[G_PIXEL], p)
+    if not (signal > 0.0):  # no signal above the background: nothing to fit
+        out.params[:] = 0.0
+        out.crb[:] = 0.0
+        out.info[INFO_LOGLIK] = 0.0
+        out.info[INFO_ITERATIONS] = 0.0
+        out.info[INFO_STATUS] = BAD_INPUT
+        return
+    trial[:] = p
     if ns > 0:
-        rs = scan_loc.shape[0]
-        c0 = (roi - rs) // 2
-        zs = z[c0:c0 + rs, c0:c0 + rs]
-        vs = v[c0:c0 + rs, c0:c0 + rs]
-        psf_s = psf[:rs, :rs]
-        mu_s = mu[:rs, :rs]
-        sub = 0.0
-        for i in range(rs):
-            for j in range(rs):
-                sub += zs[i, j] - vs[i, j] - p[BACKGROUND]
-        best = -1
-        lbest = -math.inf
-        lscan[:] = -math.inf
-        for si in range(ns):
-            trial[D] = scan_d[si]
-            if _evaluate(trial, coef, banks, wts, P, orient_free, geom, scan_offs, scan_loc,
-                         False, roi_norm, pw, planes, lines, kout, psf_s, dpsf, wbuf,
-                         wgt) != OK:
-                continue
-            if roi_norm:
-                trial[PHOTONS] = max(sub, 1.0)
-            elif fit_n_in_scan:
-                trial[PHOTONS] = max(sub, 1.0) / max(psf_s.sum(), 1e-12)
-            nscan[si] = trial[PHOTONS]
-            _expected(trial, psf_s, vs, mu_s)
-            lscan[si] = _loglik(zs, mu_s)
-            if lscan[si] > lbest:
-                lbest = lscan[si]
-                best = si
-        if best >= 0:
-            p[D] = scan_d[best]
-            if fit_n_in_scan:
-                p[PHOTONS] = nscan[best]
-            if (0 < best < ns - 1 and math.isfinite(lscan[best - 1])
-                    and math.isfinite(lscan[best + 1])):
-                den = lscan[best - 1] - 2.0 * lscan[best] + lscan[best + 1]
-                if den < 0.0:
-                    h = 0.5 * (scan_d[best + 1] - scan_d[best - 1])
-                    shift = 0.5 * h * (lscan[best - 1] - lscan[best + 1]) / den
-                    p[D] = scan_d[best] + max(-h, min(h, shift))
-        p[D] = max(lo[D], min(hi[D], p[D]))
+        _scan_defocus(p, roi, tab, opts, s)
         trial[:] = p  # the scan changed N and d of the trial vector
 
     # A fit from the scan's start can fail on a stationary point without information
     # (d = 0 of a PSF symmetric in defocus: no astigmatism). It is retried once, half a
-    # scan step away; p_out keeps the start meanwhile.
+    # scan step away; out.params keeps the start meanwhile.
+    p_out = out.params
+    info = out.info
     p_out[:] = p
     it = 0
+    status = FAILED
     for attempt in range(2):
         if attempt == 1:
             p[:] = p_out
-            h = 0.5 * (scan_d[1] - scan_d[0])
+            h = 0.5 * (opts.scan_d[1] - opts.scan_d[0])
             p[D] = p[D] + h if p[D] + h <= hi[D] else p[D] - h
-        if _evaluate(p, coef, banks, wts, P, orient_free, geom, offs, loc, True, roi_norm,
-                     pw, planes, lines, kout, psf, dpsf, wbuf, wgt) != OK:
-            info[2] = HIT_BOUND
+        if _refresh(p, roi, tab, opts, s) != OK:
+            info[INFO_STATUS] = HIT_BOUND
             p_out[:] = p
             return
-        _expected(p, psf, v, mu)
-        lcur = _loglik(z, mu)
+        lcur = _loglik(z, s.mu)
         if not math.isfinite(lcur):
-            info[2] = FAILED
+            info[INFO_STATUS] = FAILED
             p_out[:] = p
             return
         done = 0
-        if orient_free:
+        if opts.orient_free:
             # Position, defocus, N and bg first, with the orientation held at its start:
             # from a rough start, a joint step in θ, φ can be wild (the PSF's orientation
             # and position derivatives are strongly correlated off the optimum).
@@ -506,41 +550,32 @@ def fit_one(z, v, coef, banks, wts, P, orient_free, free, p0, lo, hi, geom, offs
             for r in range(k):
                 if idx[r] < THETA:
                     kpos += 1
-            at_p = _lm(p, trial, lcur, idx[:kpos], max_iter, z, v, coef, banks, wts, P,
-                       orient_free, lo, hi, geom, offs, loc, roi_norm, pw, planes, lines,
-                       kout, psf, dpsf, wbuf, wgt, mu, g[:kpos], fisher[:kpos, :kpos],
-                       a[:kpos, :kpos], work[:kpos, :kpos], step[:kpos], rhs[:kpos],
-                       held[:kpos], jac2, wpx, rpx, info2)
-            done = int(info2[1])
+            at_p = _lm(p, lcur, idx[:kpos], opts.max_iter, roi, tab, opts, s)
+            done = int(s.info2[INFO_ITERATIONS])
             if not at_p:
-                _evaluate(p, coef, banks, wts, P, orient_free, geom, offs, loc, True,
-                          roi_norm, pw, planes, lines, kout, psf, dpsf, wbuf, wgt)
-                _expected(p, psf, v, mu)
-            lcur = _loglik(z, mu)
-        at_p = _lm(p, trial, lcur, idx, max(max_iter - done, 1), z, v, coef, banks, wts,
-                   P, orient_free, lo, hi, geom, offs, loc, roi_norm, pw, planes, lines, kout,
-                   psf, dpsf, wbuf, wgt, mu, g, fisher, a, work, step, rhs, held, jac2, wpx,
-                   rpx, info2)
-        status = int(info2[2])
-        it += done + int(info2[1])
-        # Model, Fisher and CRB at the final estimate (re-evaluated only if the buffers
-        # hold a rejected trial).
+                _refresh(p, roi, tab, opts, s)
+            lcur = _loglik(z, s.mu)
+        at_p = _lm(p, lcur, idx, max(opts.max_iter - done, 1), roi, tab, opts, s)
+        status = int(s.info2[INFO_STATUS])
+        it += done + int(s.info2[INFO_ITERATIONS])
+        # Model, Fisher and CRB at the final estimate (re-evaluated only if the scratch
+        # holds a rejected trial).
         if not at_p:
-            _evaluate(p, coef, banks, wts, P, orient_free, geom, offs, loc, True, roi_norm,
-                      pw, planes, lines, kout, psf, dpsf, wbuf, wgt)
-            _expected(p, psf, v, mu)
-        _grad_fisher(z, mu, psf, dpsf, p, idx, g, fisher, jac2, wpx, rpx)
-        crb_out[:] = 0.0
-        if _crb(fisher, sd, work, e, col):
+            _refresh(p, roi, tab, opts, s)
+        _grad_fisher(z, p, idx, s)
+        out.crb[:] = 0.0
+        if _crb(s.fisher[:k, :k], s.sd[:k], s.work[:k, :k], s.e[:k], s.col[:k]):
             for r in range(k):
-                crb_out[idx[r]] = sd[r]
+                out.crb[idx[r]] = s.sd[r]
         else:  # no CRB at the estimate: the fit is not usable, whatever the loop said
             status = FAILED
         if status != FAILED or ns < 2:
             break
     ll = 0.0
-    for i in range(roi):
-        for j in range(roi):
+    mu = s.mu
+    r = z.shape[0]
+    for i in range(r):
+        for j in range(r):
             ll += z[i, j] * math.log(mu[i, j]) - mu[i, j] - math.lgamma(z[i, j] + 1.0)
     if status != FAILED:
         for q in (X, Y, D):
@@ -550,57 +585,57 @@ def fit_one(z, v, coef, banks, wts, P, orient_free, free, p0, lo, hi, geom, offs
         if free[PHOTONS] and p[PHOTONS] <= lo[PHOTONS] * (1.0 + 1e-9):
             status = HIT_BOUND
     p_out[:] = p
-    info[0] = ll
-    info[1] = it
-    info[2] = status
+    info[INFO_LOGLIK] = ll
+    info[INFO_ITERATIONS] = it
+    info[INFO_STATUS] = status
+
+
+@njit(**JIT)
+def _fit_row(batch, i, tab, opts, s, row):
+    """ROI ``i`` of ``batch`` into the row views ``row`` (slice assignments live here, not
+    in the parallel loop's body, where numba 0.68 miscompiles them)."""
+    if batch.bad[i]:
+        row.params[:] = batch.start[i]
+        row.crb[:] = 0.0
+        row.info[INFO_LOGLIK] = 0.0
+        row.info[INFO_ITERATIONS] = 0.0
+        row.info[INFO_STATUS] = BAD_INPUT
+        return
+    # The ROI is copied into the thread's own (aligned) arrays: vectorised sums with
+    # reassociation depend on memory alignment, and a row of the batch has an alignment
+    # that depends on its position. With the copy, a ROI's result does not depend on its
+    # batch, its position in it or the thread.
+    s.z[:, :] = batch.z[i]
+    s.v[:, :] = batch.v[i if batch.v.shape[0] > 1 else 0]
+    fit_one(RoiData(s.z, s.v, batch.banks[i], batch.wts[i], batch.start[i], batch.bounds[i]),
+            tab, opts, s, row)
 
 
 @njit(**PARALLEL_JIT)
-def fit_batch(z, v, coef, banks, wts, P, orient_free, free, p0, lo, hi, geom, offs, loc,
-              roi_norm, fit_n_in_scan, estimate_bg, n_fixed, scan_d, scan_offs, scan_loc,
-              max_iter, bad, p_out, crb_out, info):
+def fit_batch(batch, spline, nodes, scan_nodes, opts, out):
     """:func:`fit_one` for (n,) ROIs in parallel; ROI ``i`` writes only row ``i``.
 
     Parameters
     ----------
-    z : (n, R, R) float64
-    v : (n, R, R) or (1, R, R) float64 (one map shared by all ROIs)
-    banks : (n, k) int64; wts : (n, 1, k) float64
-    p0, lo, hi : (n, 7) float64
-    bad : (n,) bool, ROIs not to fit (status BAD_INPUT)
-    p_out, crb_out : (n, 7) float64; info : (n, 3) float64
+    batch : FitBatch
+        ``z`` (n, R, R) float64; ``v`` (n, R, R) or (1, R, R) (one map shared by all
+        ROIs); ``banks`` (n, k) int64; ``wts`` (n, 1, k); ``start`` (n, 7);
+        ``bounds`` (n, 2, 7); ``bad`` (n,) bool, ROIs not to fit (status BAD_INPUT).
+    spline : SplineTable
+    nodes, scan_nodes : NodeMap of the ROI and of the scan's central sub-ROI
+    opts : FitOptions
+    out : FitOutput
+        ``params``, ``crb`` (n, 7) and ``info`` (n, N_INFO) float64.
     """
-    n = z.shape[0]
-    roi = z.shape[1]
-    m = offs.shape[0]
-    k = banks.shape[1]
-    n_comb = 3 if orient_free else wts.shape[1]
+    n = batch.z.shape[0]
+    roi = batch.z.shape[1]
+    k = batch.banks.shape[1]
+    n_comb = 3 if opts.orient_free else batch.wts.shape[1]
+    m = nodes.offs.shape[0]
     n_items = (n + CHUNK - 1) // CHUNK
     for item in prange(n_items):
-        pw = np.empty((1 + n_comb, k, 4))
-        planes = np.empty((1 + n_comb, m, m))
-        lines = np.empty((2 + n_comb, m, roi))
-        kout = np.empty((3 + n_comb, roi, roi))
-        psf = np.empty((roi, roi))
-        dpsf = np.zeros((N_PARAMS, roi, roi))
-        wbuf = np.empty((3, 6))
-        mu = np.empty((roi, roi))
-        fw = np.empty(work_size(roi, scan_d.shape[0]))
-        iw = np.empty(N_PARAMS, np.int64)
-        hw = np.zeros(N_PARAMS, np.bool_)
+        tab = TableView(spline.coef, spline.P, spline.geom, nodes, scan_nodes)
+        s = fit_scratch(roi, m, k, n_comb, opts.scan_d.shape[0])
         for i in range(item * CHUNK, min(n, (item + 1) * CHUNK)):
-            if bad[i]:
-                p_out[i] = p0[i]
-                crb_out[i] = 0.0
-                info[i, 0] = 0.0
-                info[i, 1] = 0.0
-                info[i, 2] = BAD_INPUT
-                continue
-            iv = 0
-            if v.shape[0] > 1:
-                iv = i
-            fit_one(z[i], v[iv], coef, banks[i], wts[i], P,
-                    orient_free, free, p0[i], lo[i], hi[i], geom, offs, loc, roi_norm,
-                    fit_n_in_scan, estimate_bg, n_fixed, scan_d, scan_offs, scan_loc,
-                    max_iter, pw, planes, lines, kout, psf, dpsf, wbuf, mu, fw, iw, hw,
-                    p_out[i], crb_out[i], info[i])
+            _fit_row(batch, i, tab, opts, s, FitOutput(out.params[i], out.crb[i],
+                                                       out.info[i]))

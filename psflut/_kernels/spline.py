@@ -7,18 +7,26 @@ set of four weights per axis: pixel ``j`` (column) uses the nodes
 continuous node index of pixel 0 and ``s`` the nodes per pixel. The kernels work in node
 index units; the wrappers convert derivatives to physical units.
 
-Order of work (design.md "What sets the cost"): one pass over the coefficient rows the ROI
+Order of work: one pass over the coefficient rows the ROI
 touches on its 4 defocus planes applies the bank weights and the defocus weights together
 (the table traffic bounds the speed, so each row is read once), then columns, then rows
 are contracted, producing the value and the three first derivatives together.
 """
 
 import math
+from collections import namedtuple
 
 import numpy as np
 from numba import njit, prange
 
 from ._flags import JIT, PARALLEL_JIT
+
+#: Nodes a ROI touches along one axis (see :func:`node_map`).
+NodeMap = namedtuple("NodeMap", ["offs", "loc"])
+#: Scratch of :func:`roi_eval` (shapes from :func:`eval_scratch`): ``pw`` the bank ×
+#: defocus weights per output plane, ``planes`` the accumulated coefficient planes,
+#: ``lines`` the planes contracted along u, ``wgt`` the axis weights and their derivatives.
+EvalScratch = namedtuple("EvalScratch", ["pw", "planes", "lines", "wgt"])
 
 #: ROIs per parallel work item; scratch is allocated once per item.
 CHUNK = 8
@@ -49,19 +57,21 @@ def node_map(s, roi):
 
     Returns
     -------
-    offs : (m,) int64 ndarray
-        Sorted distinct node offsets ``s*j + a`` (j < roi, a < 4).
-    loc : (roi, 4) int64 ndarray
-        ``offs[loc[j, a]] == s*j + a``.
+    NodeMap
+        ``offs`` (m,) int64: sorted distinct node offsets ``s*j + a`` (j < roi, a < 4);
+        ``loc`` (roi, 4) int64: ``offs[loc[j, a]] == s*j + a``.
     """
     raw = s * np.arange(roi)[:, None] + np.arange(4)[None, :]
     offs, inv = np.unique(raw, return_inverse=True)
-    return offs.astype(np.int64), inv.reshape(roi, 4).astype(np.int64)
+    return NodeMap(offs.astype(np.int64), inv.reshape(roi, 4).astype(np.int64))
 
 
-def scratch_shapes(m, roi, n_comb, k):
-    """Shapes of the scratch arrays ``pw, planes, lines, wgt`` of :func:`roi_eval` (k banks)."""
-    return (1 + n_comb, k, 4), (1 + n_comb, m, m), (2 + n_comb, m, roi), (6, 4)
+@njit(**JIT)
+def eval_scratch(m, roi, n_comb, k):
+    """Scratch of :func:`roi_eval` for ``m`` nodes per axis, a ``roi`` px ROI, ``n_comb``
+    weight combinations and ``k`` banks: the one place its shapes are spelled."""
+    return EvalScratch(np.empty((1 + n_comb, k, 4)), np.empty((1 + n_comb, m, m)),
+                       np.empty((2 + n_comb, m, roi)), np.empty((6, 4)))
 
 
 @njit(**JIT)
@@ -129,7 +139,7 @@ def _contract_rows(src, w, first, dst):
 
 
 @njit(**JIT)
-def roi_eval(coef, banks, wts, tu, tv, td, offs, loc, deriv, pw, planes, lines, out, wgt):
+def roi_eval(coef, banks, wts, t, nodes, deriv, scratch, out):
     """One ROI: value, derivatives in tu, tv, td, and extra weight combinations.
 
     Parameters
@@ -139,13 +149,12 @@ def roi_eval(coef, banks, wts, tu, tv, td, offs, loc, deriv, pw, planes, lines, 
     wts : (n_comb, k) float64
         Row 0: the bank weights of the PSF; rows 1…: further combinations (for example
         the θ and φ derivatives of the weights), evaluated as values only.
-    tu, tv, td : float
+    t : (tu, tv, td) floats
         Continuous node index of pixel 0 along u (columns), v (rows), and of the defocus.
-    offs, loc : from :func:`node_map`
+    nodes : NodeMap of the ROI size (:func:`node_map`)
     deriv : bool
         Compute the tu, tv, td derivatives of combination 0.
-    pw, planes, lines : float64 scratch, shapes from :func:`scratch_shapes`
-    wgt : (6, 4) float64 scratch for the axis weights (no allocation per call: the
+    scratch : EvalScratch from :func:`eval_scratch` (no allocation per call: the
         allocator's shared counters would serialise parallel callers)
     out : (3 + n_comb, roi, roi) float64
         ``out[0]`` value, ``out[1:4]`` d/dtu, d/dtv, d/dtd (if ``deriv``), ``out[4:]`` the
@@ -157,6 +166,13 @@ def roi_eval(coef, banks, wts, tu, tv, td, offs, loc, deriv, pw, planes, lines, 
         ``OK``, or ``OUTSIDE`` when the stencil leaves the stored grid or a bank index is
         out of range (``out`` is then zero and must not be used).
     """
+    tu, tv, td = t
+    offs = nodes.offs
+    loc = nodes.loc
+    pw = scratch.pw
+    planes = scratch.planes
+    lines = scratch.lines
+    wgt = scratch.wgt
     nd = coef.shape[1]
     nv = coef.shape[2]
     nu = coef.shape[3]
@@ -224,27 +240,22 @@ def roi_eval(coef, banks, wts, tu, tv, td, offs, loc, deriv, pw, planes, lines, 
 
 
 @njit(**PARALLEL_JIT)
-def roi_eval_batch(coef, banks, wts, tu, tv, td, offs, loc, deriv, out, status):
+def roi_eval_batch(coef, banks, wts, t, nodes, deriv, out, status):
     """:func:`roi_eval` for many ROIs in parallel; ROI ``i`` writes only ``out[i]``.
 
     Parameters
     ----------
     banks : (n, k) int64
     wts : (n, n_comb, k) float64
-    tu, tv, td : (n,) float64
+    t : (n, 3) float64, tu, tv, td of each ROI
     out : (n, 3 + n_comb, roi, roi) float64
     status : (n,) int8
     """
-    n = tu.shape[0]
-    m = offs.shape[0]
-    roi = loc.shape[0]
-    n_comb = wts.shape[1]
+    n = t.shape[0]
     n_items = (n + CHUNK - 1) // CHUNK
     for item in prange(n_items):
-        pw = np.empty((1 + n_comb, banks.shape[1], 4))
-        planes = np.empty((1 + n_comb, m, m))
-        lines = np.empty((2 + n_comb, m, roi))
-        wgt = np.empty((6, 4))
+        scratch = eval_scratch(nodes.offs.shape[0], nodes.loc.shape[0], wts.shape[1],
+                               banks.shape[1])
         for i in range(item * CHUNK, min(n, (item + 1) * CHUNK)):
-            status[i] = roi_eval(coef, banks[i], wts[i], tu[i], tv[i], td[i], offs, loc,
-                                 deriv, pw, planes, lines, out[i], wgt)
+            status[i] = roi_eval(coef, banks[i], wts[i], (t[i, 0], t[i, 1], t[i, 2]), nodes,
+                                 deriv, scratch, out[i])

@@ -1,0 +1,54 @@
+"""File formats: ROI files, Picasso and ThunderSTORM conversions and their pixel
+conventions, the output-format registry."""
+
+import h5py
+import numpy as np
+import pytest
+
+from psflut import InputError
+from psflut.io import (OUTPUT_FORMATS, read_rois, write_formats, write_picasso,
+                       write_thunderstorm)
+
+
+def test_output_pixel_conventions_round_trip(tmp_path):
+    cols = {"frame": np.array([0, 3]), "x_px": np.array([10.25, 0.0]),
+            "y_px": np.array([5.5, 7.0]), "photons": np.array([1e4, 2e4]),
+            "background": np.array([100.0, 90.0]), "crb_x_nm": np.array([2.0, 3.0]),
+            "crb_y_nm": np.array([4.0, 5.0]), "z_nm": np.array([-100.0, 50.0]),
+            "crb_z_nm": np.array([8.0, 9.0]), "loglik": np.array([-1.0, -2.0]),
+            "iterations": np.array([3, 4]), "theta": np.array([0.1, 0.2]),
+            "phi": np.array([0.3, 0.4])}
+    yaml = write_picasso(tmp_path / "a_locs.hdf5", cols, (64, 80), 10, 108.0)
+    with h5py.File(tmp_path / "a_locs.hdf5", "r") as f:
+        locs = f["locs"][()]
+    assert locs.dtype["frame"] == np.uint32 and list(locs["frame"]) == [0, 3]
+    # Picasso: camera pixels, pixel centre = integer (the native convention): unchanged
+    assert np.allclose(locs["x"], cols["x_px"]) and np.allclose(locs["y"], cols["y_px"])
+    assert np.allclose(locs["lpx"], cols["crb_x_nm"] / 108.0)
+    text = yaml.read_text()
+    assert "Width: 80" in text and "Height: 64" in text and "Frames: 10" in text
+    write_thunderstorm(tmp_path / "a.csv", cols, 108.0)
+    lines = (tmp_path / "a.csv").read_text().splitlines()
+    assert lines[0].startswith('"id","frame","x [nm]"')
+    ts = np.loadtxt(tmp_path / "a.csv", delimiter=",", skiprows=1)
+    # ThunderSTORM: 1-based frames, nm from the image corner (+0.5 px): back to pixels
+    assert list(ts[:, 1]) == [1, 4]
+    assert np.allclose(ts[:, 2] / 108.0 - 0.5, cols["x_px"])
+    assert np.allclose(ts[:, 3] / 108.0 - 0.5, cols["y_px"])
+
+
+def test_unknown_output_format_is_refused(tmp_path):
+    assert set(OUTPUT_FORMATS) == {"picasso", "thunderstorm"}
+    with pytest.raises(InputError, match="unknown csv"):
+        write_formats(tmp_path / "x.h5", ("native", "csv"))
+
+
+def test_read_rois_rejects_other_files(tmp_path):
+    p = tmp_path / "other.h5"
+    with h5py.File(p, "w") as f:
+        f["data"] = np.zeros(3)
+    with pytest.raises(InputError, match="not a psflut ROI file"):
+        read_rois(p)
+    (tmp_path / "text.h5").write_text("hello")
+    with pytest.raises(InputError, match="not an HDF5 file"):
+        read_rois(tmp_path / "text.h5")
