@@ -1,4 +1,4 @@
-"""Poisson Fisher information and Cramér-Rao bounds (physics.md §8).
+"""Poisson Fisher information and Cramér-Rao bounds (docs/physics.md §8).
 
 The expected count in pixel k is ``μ_k = N · PSF_k + bg``. With ``photons_in_roi=True``
 the PSF is renormalised over the ROI (the paper's convention: N counts the photons

@@ -19,13 +19,17 @@ from pathlib import Path
 
 import numba
 import numpy as np
+from tqdm import tqdm
 
+from .camera import Camera
 from .crb import crb_table
 from .direct import DirectPSF
 from .errors import InputError
 from .fit import fit_direct, fit_rois
+from .io import read_localizations, write_movie_scene
+from .localize import LocalizeSettings, localize, match_localizations
 from .optics import OpticalSystem
-from .plots import THETAS, plot_example_psfs
+from .plots import THETAS, plot_example_psfs, plot_localizations
 from .simulate import scmos_camera, simulate_movie, simulate_rois
 from .status import FitStatus
 from .table import TOLERANCES, build_or_open
@@ -40,8 +44,6 @@ PHI = math.pi / 4
 def run_demo(n_per_point: int = 1000, b: float = 100.0, out_dir="psflut-demo", seed: int = 0,
              table_path="tables/paper-na07-astig75.h5", echo=print) -> int:
     """Run the demo; returns the exit status (0 when every fit converged)."""
-    from tqdm import tqdm
-
     if n_per_point < 2:
         raise InputError(f"--n must be >= 2 (fits per point), got {n_per_point}")
     if not (math.isfinite(b) and b >= 0):
@@ -112,11 +114,6 @@ def run_demo(n_per_point: int = 1000, b: float = 100.0, out_dir="psflut-demo", s
 def _movie_report(table_path, out, rng, model, echo, n_frames=50, shape=(128, 128),
                   per_frame=8):
     """The movie pipeline on a small direct-model movie with an sCMOS camera."""
-    from .camera import Camera
-    from .io import read_localizations, write_movie_scene
-    from .localize import LocalizeSettings, localize, match_localizations
-    from .plots import plot_localizations
-
     d = out / "movie"
     d.mkdir(exist_ok=True)
     camera = scmos_camera(shape, rng)

@@ -19,8 +19,14 @@ import math
 import numpy as np
 
 from ._checks import check_choice, check_roi_size, finite
-from ._roi import (DERIVATIVE_KEYS, broadcast_emitters, check_normalize, check_oversampling,
-                   finish_roi, subsample_offsets)
+from ._roi import (
+    DERIVATIVE_KEYS,
+    broadcast_emitters,
+    check_normalize,
+    check_oversampling,
+    finish_roi,
+    subsample_offsets,
+)
 from .errors import InputError
 from .optics import OpticalSystem
 from .orientation import BASIS_PAIRS, basis_weights, dipole_vector

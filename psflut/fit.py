@@ -29,7 +29,7 @@ from ._kernels.weights import canonical_orientation
 from .camera import CameraMaps
 from .crb import crb_from_fisher, expected_counts, poisson_fisher
 from .errors import InputError
-from .params import (BACKGROUND, PARAM_NAMES, PHI, PHOTONS, THETA, D, X, Y, param_indices)
+from .params import BACKGROUND, PARAM_NAMES, PHI, PHOTONS, THETA, D, X, Y, param_indices
 from .status import FitStatus
 from .table import PSFTable
 

@@ -8,9 +8,12 @@ camera counts (ADU).
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
+import h5py
 import numpy as np
+import tifffile
 
 from .errors import InputError
 
@@ -82,8 +85,6 @@ def _array(p, kind, arr):
 
 
 def _tiff(p):
-    import tifffile
-
     with tifffile.TiffFile(p) as tf:
         series = tf.series[0]
         shape = series.shape
@@ -108,8 +109,6 @@ def _tiff(p):
 
 
 def _hdf5(p):
-    import h5py
-
     with h5py.File(p, "r") as f:
         if "movie" in f:
             name = "movie"
@@ -131,7 +130,6 @@ def _hdf5(p):
 
 def _ome_pixel_nm(xml):
     """PhysicalSizeX of the first OME Pixels element, nm (None if absent)."""
-    import re
     if not xml:
         return None
     m = re.search(r'<Pixels\b[^>]*\bPhysicalSizeX="([0-9.eE+-]+)"', xml)

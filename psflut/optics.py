@@ -11,9 +11,9 @@ import dataclasses
 import hashlib
 import json
 import math
+from numbers import Integral, Real
 from pathlib import Path
 from types import MappingProxyType
-from numbers import Integral, Real
 from typing import Any, Mapping
 
 from ._toml import read_toml, reject_unknown, section, toml_value

@@ -1,7 +1,7 @@
 """Dipole orientation: unit vector, its angular derivatives and the six basis weights.
 
-Conventions (physics.md §2): μ = (sin θ cos φ, sin θ sin φ, cos θ); θ from the optical
-axis, φ from +x towards +y, both in radians. The six basis images of physics.md §6 are
+Conventions (docs/physics.md §2): μ = (sin θ cos φ, sin θ sin φ, cos θ); θ from the optical
+axis, φ from +x towards +y, both in radians. The six basis images of docs/physics.md §6 are
 ordered :data:`BASIS_NAMES` and combined with :func:`basis_weights`.
 """
 

@@ -1,12 +1,24 @@
-"""Figures (matplotlib, Agg). Kept out of the numerical core."""
+"""Figures (matplotlib, Agg). Kept out of the numerical core.
+
+matplotlib is imported on the first plot (it costs about half a second), so the modules
+that offer a plot stay quick to import.
+"""
 
 from __future__ import annotations
 
 import math
 
 import numpy as np
+from scipy import ndimage
 
 __all__ = ["plot_example_psfs", "plot_table_resolution", "plot_localizations"]
+
+
+def _pyplot():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
 
 THETAS = (("π/2", math.pi / 2), ("π/3", math.pi / 3), ("π/6", math.pi / 6), ("0", 0.0))
 
@@ -22,9 +34,7 @@ def plot_example_psfs(path, models, defocus_nm=(-500.0, 0.0, 500.0), phi=math.pi
     models : dict of str to DirectPSF
         Column-group label -> model (e.g. without and with astigmatism).
     """
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
 
     cols = [(label, m, d) for label, m in models.items() for d in defocus_nm]
     fig, axes = plt.subplots(len(THETAS), len(cols), figsize=(1.6 * len(cols), 1.7 * len(THETAS)),
@@ -63,9 +73,7 @@ def plot_table_resolution(rows, path, axes_labels):
     axes_labels : dict
         Axis name -> x-axis label.
     """
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
 
     names = [a for a in axes_labels if any(r["axis"] == a for r in rows)]
     fig, ax = plt.subplots(4, len(names), figsize=(3.4 * len(names), 9.0), squeeze=False)
@@ -118,9 +126,7 @@ def plot_table_resolution(rows, path, axes_labels):
 def plot_localizations(cols, meta, path, render_nm: float = 10.0):
     """Rendered super-resolution image, CRB histogram and z histogram of a localization
     file (converged fits only). Returns ``path``."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
 
     ok = cols["status"] == 0
     pix = float(meta["pixel_size_nm"])
@@ -129,7 +135,6 @@ def plot_localizations(cols, meta, path, render_nm: float = 10.0):
     nx, ny = max(1, int(w * pix / render_nm)), max(1, int(h * pix / render_nm))
     img, _, _ = np.histogram2d(cols["y_nm"][ok], cols["x_nm"][ok], bins=(ny, nx),
                                range=((-0.5 * pix, (h - 0.5) * pix), (-0.5 * pix, (w - 0.5) * pix)))
-    from scipy import ndimage
     # each localization as a Gaussian of 2 render pixels, so sparse data stay visible
     img = ndimage.gaussian_filter(img, 2.0)
     ax[0].imshow(img, cmap="magma", vmax=max(img.max() * 0.5, 1e-12),

@@ -1,6 +1,6 @@
 """Pupil grid, Fresnel stack, fixed-dipole back-focal-plane fields and Zernike phase.
 
-Implements physics.md §3–§4. Everything here depends only on the optics (and on the
+Implements docs/physics.md §3–§4. Everything here depends only on the optics (and on the
 axial-term variant), so :class:`DirectPSF` computes it once and caches it.
 """
 
@@ -50,7 +50,7 @@ class PupilGrid:
 
 
 def pupil_grid(optics: OpticalSystem) -> PupilGrid:
-    """The pupil sampling of ``optics`` (physics.md §5: spacing 2·k0·NA/N)."""
+    """The pupil sampling of ``optics`` (docs/physics.md §5: spacing 2·k0·NA/N)."""
     n = optics.pupil_samples
     k_na = optics.k0_per_nm * optics.na
     dk = 2.0 * k_na / n
@@ -70,7 +70,7 @@ def _cos_from_sin(sin: np.ndarray) -> np.ndarray:
 
 
 def fresnel_stack(optics: OpticalSystem, sin3: np.ndarray):
-    """Transmission of the stack 1 → 2 → 3 for p and s polarisation (physics.md §3).
+    """Transmission of the stack 1 → 2 → 3 for p and s polarisation (docs/physics.md §3).
 
     Parameters
     ----------
@@ -113,7 +113,7 @@ def dipole_pupil_fields(optics: OpticalSystem, grid: PupilGrid,
     fields : (3, 2, n, n) complex ndarray
         ``fields[a, c]``: component c ∈ (E_x, E_y) of the dipole along axis
         a ∈ (x, y, z); zero outside the pupil. The field of any orientation μ is
-        ``Σ_a μ_a fields[a]`` (physics.md §6).
+        ``Σ_a μ_a fields[a]`` (docs/physics.md §6).
     """
     if axial_term not in AXIAL_TERMS:
         raise InputError(f"axial_term must be one of {', '.join(AXIAL_TERMS)}, "
@@ -125,7 +125,7 @@ def dipole_pupil_fields(optics: OpticalSystem, grid: PupilGrid,
            * np.exp(-1j * k0 * optics.n_immersion * optics.d_intermediate_nm * cos3))
     axial = optics.n_sample if axial_term == "hinterer2022" else 1.0
     c, s = np.cos(grid.azimuth), np.sin(grid.azimuth)
-    # E_p and E_s per unit dipole component, then rotated to Cartesian (physics.md §3).
+    # E_p and E_s per unit dipole component, then rotated to Cartesian (docs/physics.md §3).
     ep = amp * t_p
     es = amp * t_s
     e = np.empty((3, 2) + grid.rho.shape, complex)

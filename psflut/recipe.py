@@ -15,10 +15,10 @@ from numbers import Integral, Real
 from pathlib import Path
 from typing import Any, Mapping
 
-from .errors import ConfigError
 from ._toml import read_toml, reject_unknown, section, toml_value
-from .optics import RECIPE_SECTIONS, OpticalSystem
+from .errors import ConfigError
 from .layouts import LAYOUTS
+from .optics import RECIPE_SECTIONS, OpticalSystem
 from .pupil import AXIAL_TERMS
 
 __all__ = ["TableConfig", "Recipe"]

@@ -21,6 +21,7 @@ direct-model fits (:data:`INDISTINGUISHABLE`).
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 import math
 import os
@@ -29,12 +30,14 @@ import time
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from ._files import atomic_path
 from .crb import crb_direct, crb_table
 from .direct import DirectPSF
 from .errors import InputError
 from .fit import fit_direct, fit_rois
+from .plots import plot_table_resolution
 from .recipe import Recipe
 from .simulate import simulate_rois
 from .table import build_table, table_nbytes
@@ -137,8 +140,6 @@ class _References:
     """Everything computed once from the direct model, shared by all tables."""
 
     def __init__(self, base: Recipe, st: StudySettings, progress: bool):
-        from tqdm import tqdm
-
         rng = np.random.default_rng(st.seed)
         cfg = base.table
         self.roi = cfg.roi_max_px
@@ -483,10 +484,6 @@ def table_resolution_study(recipe=None, axes=tuple(AXES), settings=None, quick=F
     list of dict
         The rows of :func:`run_table_resolution`.
     """
-    import csv
-
-    from .plots import plot_table_resolution
-
     if isinstance(recipe, (str, os.PathLike)):
         recipe = Recipe.from_toml(recipe)
     if settings is None:

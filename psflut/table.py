@@ -19,9 +19,11 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
+import fcntl
 import hashlib
 import math
 import os
+import shutil
 import time
 from pathlib import Path
 
@@ -178,7 +180,7 @@ def basis_node_values(model: DirectPSF, cfg: TableConfig, d_nm: float,
 
 def _prefilter(values: np.ndarray, pad: int) -> np.ndarray:
     """B-spline coefficients of samples (n_d, n_v, n_u) padded by ``pad``, then cropped."""
-    from scipy.ndimage import spline_filter
+    from scipy.ndimage import spline_filter  # ~0.1 s to import; only builds need it
 
     coef = spline_filter(values, order=3, mode="mirror", output=np.float64)
     return coef[pad:-pad, pad:-pad, pad:-pad] if pad else coef
@@ -602,8 +604,6 @@ class PSFTable:
         The file is copied, updated and renamed into place, never modified in place, so
         readers always see a complete table.
         """
-        import shutil
-
         path = Path(path or self.path)
         with atomic_path(path) as tmp:
             shutil.copyfile(path, tmp)
@@ -769,8 +769,6 @@ def update_manifest(table: PSFTable, recipe_label: str, manifest=None) -> Path:
     """
     if table.path is None:
         raise InputError("save the table before adding it to a MANIFEST")
-    import fcntl
-
     manifest = Path(manifest) if manifest else table.path.parent / "MANIFEST"
     header = "# name\tsha256\trecipe\tpsflut_version\tcreated"
     # Concurrent builds serialise their read-modify-write on a lock file.

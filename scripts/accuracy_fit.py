@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Monte-Carlo accuracy of the table fitter against the CRB (issue 4); CSV + PNG.
+"""Monte-Carlo accuracy of the table fitter against the CRB; CSV + PNG.
 
 The paper's system (N = 5·10⁵, Z6 = 0.7 rad, φ = π/4, θ ∈ {π/2, π/3, π/6, 0}, d in
 −500…500 nm every 100 nm, 17 x 17 ROIs, true positions uniform in the central 2 x 2 px),
@@ -7,7 +7,10 @@ simulated with the direct model at q = 9 and fitted with ``fit_rois`` (``xydNb``
 ``xyd``). Cases: b = 0, b = 100, b = 316, N = 5·10⁴ (b = 100), and 2° orientation noise
 (b = 100). Writes ``accuracy_fit.csv`` (one row per case, parameter set, θ and d: bias,
 σ, CRB, σ/CRB, converged fraction) and ``accuracy_fit.png`` (σ solid, bias dotted, CRB
-dashed against defocus), and prints which rows miss the issue's criteria.
+dashed against defocus), and prints which rows miss the accuracy criteria: x, y bias
+within max(0.1 nm, 3 standard errors); σ/CRB within 0.92–1.10 at b = 0 and b = 100
+(at most 1.2 otherwise, unbounded with orientation noise); ≥ 99.5 % converged at b = 0
+and b = 100.
 """
 
 import argparse
@@ -106,7 +109,7 @@ def _report(rows, n):
             bad += 1
             print(f"  miss: {r['case']} {r['params']} θ={r['theta']} d={r['d_nm']:g}: "
                   f"converged {r['converged']:.3f}")
-    print(f"{len(rows)} rows, {bad} misses of the issue's criteria")
+    print(f"{len(rows)} rows, {bad} misses of the accuracy criteria")
 
 
 def _plot(rows, path, cases):

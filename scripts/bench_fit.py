@@ -105,8 +105,7 @@ def main():
     report["nominal_gflops_per_s"] = flops * main_rate / 1e9
     try:  # a speed reference only, never a dependency
         import picasso  # noqa: F401
-        report["picasso"] = ("importable, but its spline-MLE timing is not wired up yet; "
-                             "see the issue notes")
+        report["picasso"] = "importable, not timed by this script"
     except ImportError:
         report["picasso"] = "not importable here; no Picasso reference timing"
     mhz = _cpu_mhz()

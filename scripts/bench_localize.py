@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""End-to-end check and throughput of ``psflut localize`` (issue 6), JSON on stdout.
+"""End-to-end check and throughput of ``psflut localize``, JSON on stdout.
 
 Simulates a movie with the direct model (9 sub-samples): ``--frames`` frames of 256 x 256
 pixels, ~20 isolated fixed dipoles per frame at random positions and orientations

@@ -1,4 +1,4 @@
-"""The direct model against physics.md §2 and §7, and against the naive quadrature twin."""
+"""The direct model against docs/physics.md §2 and §7, and against the naive quadrature twin."""
 
 import math
 
@@ -25,7 +25,7 @@ def centroid_and_spread(img):
 @pytest.mark.parametrize("axial_term", ["exact", "hinterer2022"])
 def test_matches_naive_quadrature_twin(axial_term):
     # Small pupil and ROI keep the explicit triple loop fast; layer and dipole height on,
-    # so every factor of physics.md §3 is exercised.
+    # so every factor of docs/physics.md §3 is exercised.
     optics = OpticalSystem(pupil_samples=31, d_intermediate_nm=300.0, z_dipole_nm=50.0)
     args = (1.1, 0.6, 17.0, -29.0, -180.0)
     fast = DirectPSF(optics, axial_term).roi(*args, roi=5, oversampling=2)

@@ -17,7 +17,7 @@ def errors(res, truth):
 
 
 def test_paper_mode_fit_reaches_the_crb(model):
-    # The acceptance case: theta = pi/2, N = 5e5, b = 0, d = -300 nm, 200 fits.
+    # The acceptance case: theta = pi/2, N = 5e5, b = 0, d = -300 nm, 200 fits.
     n, theta, phi, d = 200, math.pi / 2, math.pi / 4, -300.0
     rois, truth = simulate_rois(None, n, theta, phi, d, 5e5, 0.0, rng=7, model=model)
     res = fit_direct(model, rois, theta, phi, params="xyd", background=0.0)

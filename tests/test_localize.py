@@ -80,7 +80,7 @@ def test_end_to_end_recall_jaccard_and_rmse_at_the_crb(scene, tmp_path):
                    * 108) / math.sqrt(2)
     rmse = math.sqrt(np.mean(err ** 2))
     rms_crb = math.sqrt(np.mean((cols["crb_x_nm"][c] ** 2 + cols["crb_y_nm"][c] ** 2) / 2))
-    # the 15 % target, plus ~2 standard errors of an RMS over 2 x 160 errors (8 %)
+    # the 15 % target, plus ~2 standard errors of an RMS over 2 x 160 errors (8 %)
     assert 0.8 < rmse / rms_crb < 1.25, (rmse, rms_crb)
     assert np.all(cols["status"] == 0)
     for v in cols.values():

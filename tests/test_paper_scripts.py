@@ -1,5 +1,5 @@
 """Every paper-figure script runs end to end (tiny --n, every 5th x-axis point) and writes
-its CSV and PNG; the CRBs it reports match physics.md's reference figures."""
+its CSV and PNG; the CRBs it reports match docs/physics.md's reference figures."""
 
 import csv
 import math
@@ -50,7 +50,7 @@ def test_every_figure_writes_csv_and_png(figures):
 
 
 def test_reported_crbs_match_the_reference_figures(figures):
-    # physics.md §8: at θ = π/2, d in [−500, 500] the CRB of x is 0.3–0.6 nm at b = 0,
+    # docs/physics.md §8: at θ = π/2, d in [−500, 500] the CRB of x is 0.3–0.6 nm at b = 0,
     # 0.65–1.3 nm at b = 100 (N inside the ROI, xyd); the 3 x 3-position RMS stays close.
     for name, (lo, hi) in (("fig4", (0.27, 0.66)), ("fig5", (0.6, 1.4))):
         crb = [float(r["crb_x"]) for r in _rows(figures, name) if r["theta"] == "π/2"]

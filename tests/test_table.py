@@ -193,8 +193,8 @@ def test_crb_table_matches_crb_direct(table, model):
                 assert ct[k] == pytest.approx(cd[k], rel=TABLE_CRB_REL)
 
 
-def test_default_table_meets_the_issue_targets(default_table_file):
-    """The default recipe: 500 random configurations, 17 x 17, every target of issue 3."""
+def test_default_table_meets_the_validation_targets(default_table_file):
+    """The default recipe: 500 random configurations, 17 x 17, every validation target."""
     t = PSFTable.open(default_table_file)
     assert t.recipe == Recipe() and t.nbytes <= 100e6
     rep = t.validation

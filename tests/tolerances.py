@@ -2,7 +2,7 @@
 
 #: Matrix DFT vs explicit quadrature: same sums in another order; float64 round-off.
 TWIN_REL = 1e-10
-#: Basis reconstruction is algebraically exact (physics.md §7.6).
+#: Basis reconstruction is algebraically exact (docs/physics.md §7.6).
 BASIS_REL = 1e-10
 #: Homogeneous-medium power ratio (§7.1). The discrete circular pupil's edge error falls
 #: as N^-2: measured 2.3e-3 at 129 samples, 5.4e-4 at 257, so the check runs at 257.
@@ -15,7 +15,7 @@ DERIV_REL = 1e-4
 AIRY_ABS = 0.015
 #: Integer-pixel translation (§7.4) is exact up to round-off in the DFT phases.
 SHIFT_REL = 1e-10
-#: Monte-Carlo: bias within 3 standard errors, sigma/CRB within the issue's window.
+#: Monte-Carlo: bias within 3 standard errors, sigma/CRB within the acceptance window.
 BIAS_SIGMAS = 3.0
 SIGMA_OVER_CRB = (0.85, 1.2)
 #: Fitting with q = 3 against data simulated at q = 9 shifts d by ~0.2 nm (measured:
@@ -33,7 +33,7 @@ CUBIC_REL = 1e-10
 TABLE_FLOAT32_REL = 1e-6
 #: Integer-pixel shifts reuse the same nodes; only the float64 fraction differs.
 SHIFT_TABLE_REL = 1e-9
-#: Table vs direct on test-size tables (s = 4, Δd = 25 nm): the issue's 1e-3 of the peak
+#: Table vs direct on test-size tables (s = 4, Δd = 25 nm): the validation target, 1e-3 of the peak
 #: (measured 7e-6 at s = 4), 1e-2 for derivatives and 1 % for CRBs.
 TABLE_VALUE_REL = 1e-3
 TABLE_DERIV_REL = 1e-2

@@ -1,6 +1,6 @@
 """Orientation -> bank weights for the two table layouts, with θ and φ derivatives.
 
-Dipole basis (physics.md §6): ``PSF = Σ_b w_b(μ) B_b / (μᵀPμ)`` with
+Dipole basis (docs/physics.md §6): ``PSF = Σ_b w_b(μ) B_b / (μᵀPμ)`` with
 ``w = (μx², μy², μz², 2μxμy, 2μxμz, 2μyμz)``; exact and closed-form.
 
 Orientation grid: Catmull-Rom (cubic, interpolating) weights over the 4 × 4 nearest

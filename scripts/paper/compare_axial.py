@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""The exact axial dipole term against the published code's (physics.md §3).
+"""The exact axial dipole term against the published code's (docs/physics.md §3).
 
 The published MATLAB code weights the axial dipole component by an extra factor n1 (the
 sample's refractive index, 1.33). This script shows what that changes, with the direct

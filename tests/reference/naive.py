@@ -1,6 +1,6 @@
 """Slow, obviously-correct twins of fast code (style.md habit 4).
 
-Everything here is written straight from physics.md, pixel by pixel and pupil point by
+Everything here is written straight from docs/physics.md, pixel by pixel and pupil point by
 pupil point, sharing no code with psflut's model beyond the optics dataclass.
 """
 
@@ -15,7 +15,7 @@ def _zernike6(rho, az):
 
 
 def pupil_field(optics, mu, rho, az, axial_term="exact"):
-    """(E_x, E_y) at one pupil point for dipole vector mu, without defocus (physics.md §3)."""
+    """(E_x, E_y) at one pupil point for dipole vector mu, without defocus (docs/physics.md §3)."""
     n1, n2, n3 = optics.n_sample, optics.n_intermediate, optics.n_immersion
     k0 = 2 * math.pi / optics.wavelength_nm
     s3 = rho * optics.na / n3
