@@ -95,22 +95,29 @@ def _evaluate(p, tab, banks, wts, opts, nodes, deriv, s, psf):
     """Model PSF at parameters ``p`` into ``psf`` (R, R; R from ``nodes``) and, if
     ``deriv``, its parameter derivatives into ``s.dpsf`` (7, R, R). Returns the status
     of :func:`spline.roi_eval`."""
+    return _model(p, tab.coef, tab.P, tab.geom, banks, wts, (opts.orient_free, opts.roi_norm),
+                  nodes, deriv, s.ev, (s.kout, psf, s.dpsf, s.wbuf))
+
+
+@njit(**JIT)
+def _model(p, coef, P, geom, banks, wts, flags, nodes, deriv, ev, bufs):
+    """:func:`_evaluate` on plain arrays (the hot path: calls that pass whole structures
+    cost their every array). ``flags`` = (orientation free, ROI normalisation); ``bufs``
+    = (kout, psf, dpsf, wbuf)."""
+    orient_free, roi_norm = flags
+    kout, psf, dpsf, wbuf = bufs
     roi = nodes.loc.shape[0]
-    geom = tab.geom
-    orient_free = opts.orient_free
-    kout = s.kout
-    dpsf = s.dpsf
     c = 0.5 * (roi - 1)
     sn = geom[G_S]
     tu = (-c - p[X] / geom[G_PIXEL]) * sn + geom[G_HALF]
     tv = (-c - p[Y] / geom[G_PIXEL]) * sn + geom[G_HALF]
     td = (p[D] - geom[G_D0]) / geom[G_DD]
     if orient_free:
-        basis_bank_weights(p[THETA], p[PHI], tab.P, s.wbuf)
-        w = s.wbuf if deriv else s.wbuf[:1]
+        basis_bank_weights(p[THETA], p[PHI], P, wbuf)
+        w = wbuf if deriv else wbuf[:1]
     else:
         w = wts
-    st = roi_eval(tab.coef, banks, w, (tu, tv, td), nodes, deriv, s.ev, kout)
+    st = roi_eval(coef, banks, w, (tu, tv, td), nodes, deriv, ev, kout)
     if st != OK:
         return st
     for i in range(roi):  # kout may be larger than this ROI (the scan's sub-ROI)
@@ -126,7 +133,7 @@ def _evaluate(p, tab, banks, wts, opts, nodes, deriv, s, psf):
                 if orient_free:
                     dpsf[THETA, i, j] = kout[4, i, j]
                     dpsf[PHI, i, j] = kout[5, i, j]
-    if opts.roi_norm:  # the paper's convention: PSF renormalised over the ROI (quotient rule)
+    if roi_norm:  # the paper's convention: PSF renormalised over the ROI (quotient rule)
         total = psf.sum()
         psf /= total
         if deriv:
@@ -161,17 +168,11 @@ def _expected(p, psf, v, mu):
 
 
 @njit(**JIT)
-def _grad_fisher(z, p, idx, s):
-    """Score ``s.g[:k]`` and Fisher information ``s.fisher[:k, :k]`` of the k free
-    parameters ``idx``, from the model in ``s.mu``, ``s.psf``, ``s.dpsf``.
-
-    The pixel loops are innermost so that they vectorise.
-    """
+def _score_fisher(z, mu, psf, dpsf, p, idx, g, fisher, jac, w, r):
+    """Score g (k,) and Fisher information (k, k) of the free parameters ``idx``; ``jac``
+    (7, R·R), ``w`` and ``r`` (R·R,) are scratch. The pixel loops are innermost so that
+    they vectorise."""
     k = idx.shape[0]
-    mu, psf, dpsf = s.mu, s.psf, s.dpsf
-    g = s.g[:k]
-    fisher = s.fisher[:k, :k]
-    jac, w, r = s.jac, s.wpx, s.rpx
     n = z.size
     zf = z.reshape(n)
     mf = mu.reshape(n)
@@ -292,13 +293,14 @@ def _lm(p, lcur, idx, max_iter, roi, tab, opts, s):
     lo = roi.bounds[LO]
     hi = roi.bounds[HI]
     z = roi.z
+    mu, psf, dpsf, jac, wpx, rpx = s.mu, s.psf, s.dpsf, s.jac, s.wpx, s.rpx
     lam = 1e-3
     status = MAX_ITERATIONS
     it = 0
     lnew = lcur
     at_p = True  # the scratch holds the model at p
     while True:
-        _grad_fisher(z, p, idx, s)
+        _score_fisher(z, mu, psf, dpsf, p, idx, g, fisher, jac, wpx, rpx)
         # Active set: a parameter on its bound whose gradient points outwards stays put
         # (otherwise the projected step stalls, e.g. bg = 0 when there is no background).
         # A direction without information (φ at θ = 0, where dPSF/dφ = 0) is held too;
@@ -351,7 +353,7 @@ def _lm(p, lcur, idx, max_iter, roi, tab, opts, s):
                     pred -= 0.5 * step[r] * fisher[r, c] * step[c]
             at_p = False
             if _refresh(trial, roi, tab, opts, s) == OK:
-                lnew = _loglik(z, s.mu)
+                lnew = _loglik(z, mu)
                 if lnew >= lcur - 1e-12 * abs(lcur):
                     accepted = True
                     # Marquardt-Nielsen: damp more when the quadratic model overshot
@@ -562,7 +564,8 @@ def fit_one(roi, tab, opts, s, out):
         # holds a rejected trial).
         if not at_p:
             _refresh(p, roi, tab, opts, s)
-        _grad_fisher(z, p, idx, s)
+        _score_fisher(z, s.mu, s.psf, s.dpsf, p, idx, s.g[:k], s.fisher[:k, :k], s.jac,
+                      s.wpx, s.rpx)
         out.crb[:] = 0.0
         if _crb(s.fisher[:k, :k], s.sd[:k], s.work[:k, :k], s.e[:k], s.col[:k]):
             for r in range(k):
