@@ -407,7 +407,8 @@ def report_markdown(rows: list[dict], rec: dict, settings: StudySettings, plot_n
                                      recommendation_text(rec).splitlines()], "",
            "A smaller table that also meets the criteria gains file size and memory only: "
            "fit speed is set by s and the ROI size. The built-in default keeps a margin "
-           "below the coarsest step that meets them (README, \"Table resolution\").", "",
+           "below the coarsest step that meets them (docs/tables.md, \"Choosing a "
+           "resolution\").", "",
            f"![accuracy and cost against each resolution axis]({plot_name})", "",
            "## Method", "",
            "One recipe axis is varied at a time around the base recipe. References from the "
