@@ -6,10 +6,13 @@ zero follows numpy (an inf or NaN, which the callers see), not Python (an except
 raised from inside a parallel kernel).
 """
 
+from ._cache import CACHE
+
 FASTMATH = {"nsz", "arcp", "contract", "afn", "reassoc"}
 
-#: Options for serial kernels and helpers callable from other kernels (``njit``).
-JIT = dict(nogil=True, cache=True, fastmath=FASTMATH, error_model="numpy")
+#: Options for serial kernels and helpers callable from other kernels (``njit``). The
+#: on-disk cache is keyed on every kernel source (see :mod:`._cache`).
+JIT = dict(nogil=True, cache=CACHE, fastmath=FASTMATH, error_model="numpy")
 
 #: Options for the batch kernels that run ``prange`` over emitters.
 PARALLEL_JIT = dict(JIT, parallel=True)
