@@ -9,7 +9,9 @@ import argparse
 import math
 import re
 import sys
+from pathlib import Path
 
+from ._files import check_outputs
 from .errors import InputError
 
 __all__ = ["main"]
@@ -46,13 +48,15 @@ def _cmd_simulate(args) -> int:
     from .io import write_rois
     from .simulate import simulate_rois
 
+    check_outputs({"ROI file": args.output}, {"optics file": args.optics}, args.overwrite)
     optics = _optics(args.optics)
     rois, truth = simulate_rois(
         optics, args.n, args.theta, args.phi, args.defocus_nm, args.photons, args.b,
         roi=args.roi, oversampling=args.oversampling, rng=args.seed,
         reduced_excitation=args.reduced_excitation, angle_noise_deg=tuple(args.angle_noise_deg),
         axial_term=args.axial_term, photons_in_roi=args.photons_in_roi)
-    settings = {k: v for k, v in vars(args).items() if k not in ("func", "output", "optics")}
+    settings = {k: v for k, v in vars(args).items()
+                if k not in ("func", "output", "optics", "overwrite")}
     write_rois(args.output, rois, truth, optics, args.axial_term, settings)
     print(f"wrote {args.n} ROIs of {args.roi}x{args.roi} px to {args.output}")
     return 0
@@ -68,6 +72,11 @@ def _cmd_study_table_resolution(args) -> int:
     from .study import AXES, table_resolution_study
 
     axes = tuple(a for a in args.axes.split(",") if a) if args.axes else tuple(AXES)
+    out = Path(args.out_dir)
+    check_outputs({"study CSV": out / "table_resolution.csv",
+                   "study plot": out / "table_resolution.png",
+                   "study report": Path(args.report) if args.report
+                   else out / "table-resolution.md"}, {"recipe": args.recipe}, args.overwrite)
     table_resolution_study(args.recipe, axes=axes, quick=args.quick, out_dir=args.out_dir,
                            report=args.report, command=" ".join(["psflut", *sys.argv[1:]]))
     return 0
@@ -75,24 +84,22 @@ def _cmd_study_table_resolution(args) -> int:
 
 def _cmd_localize(args) -> int:
     from .camera import Camera
-    from .io import OUTPUT_FORMATS, write_formats
-    from .localize import LocalizeSettings, dask_executor, localize
+    from .localize import LocalizeSettings, dask_executor, localize, poor_fit_hint
 
     formats = tuple(f for f in args.format.split(",") if f)
-    bad = set(formats) - set(OUTPUT_FORMATS) - {"native"}
-    if bad:
-        raise InputError(f"--format: unknown {', '.join(sorted(bad))} "
-                         f"(native, {', '.join(OUTPUT_FORMATS)})")
     sources = [args.orientation is not None, args.theta is not None, args.fit_orientation,
                args.polarization is not None]
     if sum(sources) > 1:
         raise InputError("give one orientation source: --theta/--phi, --orientation, "
                          "--polarization or --fit-orientation")
-    camera = Camera.from_toml(args.camera) if args.camera else Camera()
+    if args.workers is not None and args.workers < 1:
+        raise InputError(f"--workers must be >= 1, got {args.workers}")
+    camera = Camera.from_toml(args.camera) if args.camera else None
     settings = LocalizeSettings(chunk_frames=args.chunk_frames, threshold=args.threshold,
                                 theta=args.theta, phi=args.phi, background=args.background,
-                                detector="gradient" if args.min_net_gradient else "dog",
-                                min_net_gradient=args.min_net_gradient or 5000.0,
+                                detector="dog" if args.min_net_gradient is None else "gradient",
+                                min_net_gradient=(5000.0 if args.min_net_gradient is None
+                                                  else args.min_net_gradient),
                                 box_px=args.box,
                                 polarization_max_photons=args.polarization_max_photons,
                                 params="xydNb+thetaphi" if args.fit_orientation else "xydNb")
@@ -102,37 +109,37 @@ def _cmd_localize(args) -> int:
         s = localize(args.movie, args.table, args.output, camera, settings,
                      orientation_path=args.orientation, executor=executor,
                      resume=args.resume, radius_px=args.match_radius,
-                     polarization=args.polarization,
-                     provenance={"command": " ".join(["psflut", *sys.argv[1:]])})
+                     polarization=args.polarization, formats=formats, plot=args.plot,
+                     overwrite=args.overwrite,
+                     provenance={"command": " ".join(["psflut", *sys.argv[1:]])},
+                     echo=lambda *a: print(*a, file=sys.stderr))
     finally:
         if close:
             close()
     fits = ", ".join(f"{k} {v}" for k, v in s["fits"].items() if v)
+    fits += f"; {s['poor_fits']} with p < 1e-3"
     amb = s.get("orientation_ambiguous", 0)
-    amb = f", {amb} with an ambiguous polarisation orientation" if amb else ""
+    amb = f", {amb} with an ambiguous orientation" if amb else ""
+    missing = (f"; {s['missing_pixels']} NaN/inf pixels, {s['rois_with_missing_pixels']} "
+               "ROIs with them (BAD_INPUT)" if s.get("missing_pixels") else "")
     print(f"{s['frames']} frames, {s['candidates']} candidates ({s['dropped_border']} at the "
           f"border, {s['dropped_close']} too close to another, {s['no_orientation']} without "
-          f"an orientation dropped{amb}); fits: {fits or 'none'}; median CRB x "
+          f"an orientation dropped{amb}); fits: {fits or 'none'}{missing}; median CRB x "
           f"{s['median_crb_x_nm']:.2f} nm; {s['localizations']} localizations in "
           f"{s['seconds']:.1f} s ({s['per_second']:.0f}/s)")
-    for p in write_formats(args.output, formats):
+    hint = poor_fit_hint(s)
+    if hint:
+        print(f"warning: {hint}", file=sys.stderr)
+    for p in s["written"]:
         print(f"wrote {p}")
-    if args.plot:
-        from .io import read_localizations
-        from .plots import plot_localizations
-        cols, meta = read_localizations(args.output)
-        from pathlib import Path
-        png = plot_localizations(cols, meta, Path(args.output).with_suffix(".png"))
-        print(f"wrote {png}")
     return 0
 
 
 def _cmd_build_tables(args) -> int:
     import time
-    from pathlib import Path
 
     from .recipe import Recipe
-    from .table import TableGrid, build_table, table_nbytes, update_manifest
+    from .table import PSFTable, TableGrid, build_table, table_nbytes, update_manifest
 
     if args.validate_n < 0:
         raise InputError(f"--validate-n must be >= 0, got {args.validate_n}")
@@ -145,6 +152,17 @@ def _cmd_build_tables(args) -> int:
     out = Path(args.output) if args.output else src.with_name(src.stem + suffix + ".h5")
     if not out.parent.is_dir():
         raise InputError(f"{out}: folder {out.parent} does not exist")
+    check_outputs({"table": out}, {"recipe": src}, overwrite=True)
+    if out.exists() and not args.overwrite:
+        # rebuilding a table of the same recipe replaces it with the same; anything else
+        # there (another recipe's table, another file) is kept unless --overwrite
+        try:
+            same = PSFTable.open(out).recipe == recipe
+        except InputError:
+            same = False
+        if not same:
+            raise InputError(f"{out}: exists and is not a table of this recipe; use "
+                             "--overwrite to replace it, or -o for another name")
     grid = TableGrid.from_config(recipe.table)
     size = table_nbytes(recipe.table)
     n_banks = size // (4 * grid.nd * grid.nu ** 2)
@@ -190,10 +208,18 @@ def _cmd_fit(args) -> int:
     from ._version import __version__
     from .fit import fit_rois
     from .io import read_orientations, read_rois, write_fits
+    from .status import FitStatus
     from .table import PSFTable
 
-    rois, truth, _ = read_rois(args.rois)
+    check_outputs({"fit file": args.output}, {"ROI file": args.rois, "table": args.table,
+                                              "orientation file": args.orientation},
+                  args.overwrite)
+    rois, truth, attrs = read_rois(args.rois)
     table = PSFTable.open(args.table)
+    made_for = attrs.get("optics_sha256")
+    if made_for and made_for != table.optics.sha256():
+        print(f"warning: {args.rois} was simulated with other optics than {args.table} was "
+              "built for; the fits will be poor (see their p-values)", file=sys.stderr)
     n = rois.shape[0]
     if args.orientation:
         if args.theta is not None or args.phi is not None:
@@ -216,6 +242,8 @@ def _cmd_fit(args) -> int:
                                   "table_sha256": table.sha256, "rois": str(args.rois),
                                   "orientation": source, "command": " ".join(sys.argv)})
     counts = ", ".join(f"{k} {v}" for k, v in res.status_counts().items() if v)
+    fitted = res.status != FitStatus.BAD_INPUT
+    counts += f"; {int(np.sum(fitted & (res.p_value < 1e-3)))} with p < 1e-3"
     ok = res.status == 0
     med = np.median(res.crb["x"][ok]) if ok.any() else float("nan")
     print(f"fitted {n} ROIs in {dt:.2f} s ({n / dt:,.0f} fits/s): {counts}; median CRB x "
@@ -227,6 +255,7 @@ def _cmd_export_spline(args) -> int:
     from .export import export_spline
     from .table import PSFTable
 
+    check_outputs({"spline calibration": args.output}, {"table": args.table}, args.overwrite)
     table = PSFTable.open(args.table)
     path = export_spline(table, args.theta, args.phi, args.output)
     print(f"wrote {path}: one orientation (theta {args.theta:g}, phi {args.phi:g} rad) of "
@@ -248,6 +277,8 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Simulate noisy ROIs of one dipole configuration with the "
                        "direct model; positions uniform in the central 2x2 pixels.")
     s.add_argument("-o", "--output", required=True, help="output HDF5 file")
+    s.add_argument("--overwrite", action="store_true",
+                   help="replace an existing output (never an input)")
     s.add_argument("--optics", metavar="TOML", help="recipe or optics TOML "
                    "(default: the built-in paper system)")
     s.add_argument("--n", type=int, default=1000, help="number of ROIs (default 1000)")
@@ -287,6 +318,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--validate-n", type=int, default=500, metavar="N",
                    help="random configurations for the validation (default 500; 0 skips)")
     b.add_argument("--seed", type=int, default=0, help="validation seed (default 0)")
+    b.add_argument("--overwrite", action="store_true", help="replace an existing file that "
+                   "is not a table of this recipe")
     b.set_defaults(func=_cmd_build_tables)
 
     v = sub.add_parser("validate", help="compare a table with the direct model",
@@ -317,6 +350,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "(default: from each ROI's rim)")
     f.add_argument("--max-iter", type=int, default=50, help="iterations at most (default 50)")
     f.add_argument("-o", "--output", required=True, help="output HDF5 file")
+    f.add_argument("--overwrite", action="store_true",
+                   help="replace an existing output (never an input)")
     f.set_defaults(func=_cmd_fit)
 
     e = sub.add_parser("export-spline", help="write one orientation as a cubic-spline "
@@ -328,6 +363,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--theta", type=angle, required=True, help="inclination, rad")
     e.add_argument("--phi", type=angle, required=True, help="azimuth, rad")
     e.add_argument("-o", "--output", required=True, help="output HDF5 file")
+    e.add_argument("--overwrite", action="store_true",
+                   help="replace an existing output (never an input)")
     e.set_defaults(func=_cmd_export_spline)
 
     lo = sub.add_parser("localize", help="localize a camera movie (TIFF, .npy, HDF5)",
@@ -371,6 +408,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="each ROI's background start: its rim (default) or the chunk's "
                     "temporal median")
     lo.add_argument("--resume", action="store_true", help="continue an interrupted run")
+    lo.add_argument("--overwrite", action="store_true", help="replace existing outputs "
+                    "(never an input)")
     lo.add_argument("--workers", type=int, help="run on a local Dask cluster of N workers")
     lo.add_argument("--scheduler", metavar="ADDRESS", help="run on an existing Dask cluster")
     lo.add_argument("--plot", action="store_true", help="PNG: rendered image, CRB and z "
@@ -400,6 +439,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--out-dir", default="table-resolution",
                     help="folder for the CSV and PNG (default ./table-resolution)")
     tr.add_argument("--report", help="Markdown report (default OUT_DIR/table-resolution.md)")
+    tr.add_argument("--overwrite", action="store_true", help="replace earlier study files")
     tr.set_defaults(func=_cmd_study_table_resolution)
 
     d = sub.add_parser("demo", help="the main job on the built-in default optics",

@@ -23,6 +23,7 @@ import scipy.optimize
 from scipy.special import gammaln
 from tqdm import tqdm
 
+from . import gof
 from ._checks import check_int, check_roi_size, per_roi
 from ._kernels import mle
 from ._kernels.weights import canonical_orientation
@@ -33,8 +34,8 @@ from .params import BACKGROUND, PARAM_NAMES, PHI, PHOTONS, THETA, D, X, Y, param
 from .status import FitStatus
 from .table import PSFTable
 
-__all__ = ["FitResult", "fit_rois", "fit_direct", "estimate_background", "SCAN_DEFOCUS_NM",
-           "SCAN_STEP_NM"]
+__all__ = ["FitResult", "fit_rois", "fit_direct", "fit_orientation", "best_of",
+           "estimate_background", "SCAN_DEFOCUS_NM", "SCAN_STEP_NM", "ORIENTATION_STARTS"]
 
 #: Defocus values of the start scan, nm.
 SCAN_DEFOCUS_NM = np.arange(-600.0, 601.0, 50.0)
@@ -65,6 +66,11 @@ class FitResult:
     iterations : ndarray of int
     status : ndarray of int
         :class:`psflut.status.FitStatus` codes; parameters of BAD_INPUT rows are 0.
+    deviance : ndarray
+        Poisson deviance against the saturated model at the estimate (:mod:`psflut.gof`).
+    p_value : ndarray
+        Goodness of fit: the probability, under the fitted model, of a deviance at least
+        as large (:func:`psflut.gof.p_value`); 0 where nothing was fitted (BAD_INPUT).
     """
 
     params: str
@@ -79,6 +85,8 @@ class FitResult:
     loglik: np.ndarray
     iterations: np.ndarray
     status: np.ndarray
+    deviance: np.ndarray
+    p_value: np.ndarray
 
     def __len__(self) -> int:
         return self.x_nm.size
@@ -92,6 +100,90 @@ class FitResult:
     def status_counts(self) -> dict[str, int]:
         """Status name -> number of fits."""
         return {s.name: int(np.sum(self.status == s)) for s in FitStatus}
+
+    def rows(self, idx) -> "FitResult":
+        """The fits at indices (or a boolean mask) ``idx``, in that order."""
+        return FitResult(**{k: ({c: a[idx] for c, a in v.items()} if isinstance(v, dict)
+                                else v[idx] if isinstance(v, np.ndarray) else v)
+                            for k, v in self.__dict__.items()})
+
+
+def best_of(results) -> tuple[FitResult, np.ndarray, np.ndarray]:
+    """Per ROI, the fit with the highest likelihood among fits of the same ROIs (other
+    starts, other candidate orientations).
+
+    Parameters
+    ----------
+    results : sequence of FitResult, each (n,)
+
+    Returns
+    -------
+    best : FitResult
+    choice : (n,) int ndarray
+        Which result each row came from.
+    margin : (n,) ndarray
+        Log-likelihood of the best over the second best (inf with one result, or when
+        the others did not fit); below ~1 the data cannot tell them apart.
+    """
+    ll = np.stack([r.loglik for r in results])
+    ll[np.stack([r.status for r in results]) >= FitStatus.BAD_INPUT] = -np.inf
+    choice = ll.argmax(axis=0)
+    n = choice.size
+    srt = np.sort(ll, axis=0)
+    margin = srt[-1] - srt[-2] if len(results) > 1 else np.full(n, np.inf)
+    margin = np.where(np.isfinite(srt[-1]), margin, np.inf)
+    best = {}
+    for k, v in results[0].__dict__.items():
+        if isinstance(v, np.ndarray):
+            best[k] = np.stack([getattr(r, k) for r in results])[choice, np.arange(n)]
+        elif isinstance(v, dict):
+            best[k] = {c: np.stack([r.crb[c] for r in results])[choice, np.arange(n)]
+                       for c in v}
+        else:
+            best[k] = v
+    return FitResult(**best), choice, margin
+
+
+#: Starts of an orientation fit without a given orientation: θ = π/4 and four azimuths.
+#: One start leaves ~0.5 % of fits in a wrong orientation, 20 nm or more off in x, y
+#: (N = 5·10⁴…5·10⁵, 100 background photons per pixel); four remove them.
+ORIENTATION_STARTS = tuple((math.pi / 4, math.pi / 4 + k * math.pi / 2) for k in range(4))
+
+
+def fit_orientation(table, rois, starts=ORIENTATION_STARTS, params="xydNb+thetaphi",
+                    **kwargs) -> tuple[FitResult, np.ndarray]:
+    """Fit with the orientation free from several starts; the best likelihood wins.
+
+    Parameters
+    ----------
+    table, rois, params, **kwargs
+        As :func:`fit_rois` (``params`` must fit the orientation).
+    starts : sequence of (θ, φ), rad
+
+    Returns
+    -------
+    result : FitResult
+    ambiguous : (n,) bool ndarray
+        Another start reached a likelihood within 1 of the best in an orientation more
+        than 10° away: the data do not pin the orientation down.
+    """
+    if "theta" not in params:
+        raise InputError(f"fit_orientation needs a parameter set that fits θ, got {params!r}")
+    fits = [fit_rois(table, rois, t, p, params=params, **kwargs) for t, p in starts]
+    best, choice, _ = best_of(fits)
+    axis = [_axis(f.theta, f.phi) for f in fits]
+    chosen = np.stack(axis)[choice, np.arange(choice.size)]
+    ambiguous = np.zeros(choice.size, bool)
+    for f, a in zip(fits, axis):
+        close = (f.loglik > best.loglik - 1.0) & (f.status < FitStatus.BAD_INPUT)
+        far = np.abs(np.sum(a * chosen, axis=1)) < math.cos(math.radians(10.0))
+        ambiguous |= close & far
+    return best, ambiguous
+
+
+def _axis(theta, phi):
+    return np.stack([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi),
+                     np.cos(theta)], axis=1)
 
 
 def estimate_background(rois: np.ndarray) -> np.ndarray:
@@ -221,6 +313,8 @@ def fit_direct(model, rois, theta, phi, params: str = "xyd", background=None, ph
     out = {k: np.zeros(n) for k in PARAM_NAMES}
     crb = {k: np.zeros(n) for k in names}
     loglik = np.zeros(n)
+    dev = np.zeros(n)
+    dev_moments = np.zeros((n, 2))
     iterations = np.zeros(n, np.int64)
     status = np.full(n, int(FitStatus.BAD_INPUT), np.int64)
     yy, xx = np.mgrid[:roi, :roi] - (roi - 1) / 2.0
@@ -268,6 +362,9 @@ def fit_direct(model, rois, theta, phi, params: str = "xyd", background=None, ph
         mu, jac = prob.evaluate(res.x)
         ok = np.all(mu > 0)
         loglik[i] = (np.sum(z * np.log(mu) - mu - gammaln(z + 1)) if ok else -np.inf)
+        if ok:
+            dev[i] = gof.deviance(z, mu)
+            dev_moments[i] = [np.sum(m) for m in gof.deviance_moments(mu)]
         iterations[i] = res.nit
         try:
             sd = crb_from_fisher(prob.fisher(res.x)[None])[0] * np.asarray(prob.scales)
@@ -290,10 +387,13 @@ def fit_direct(model, rois, theta, phi, params: str = "xyd", background=None, ph
             # at machine precision: converged for our purposes if the gradient is small.
             g = prob.nll(res.x)[1]
             status[i] = FitStatus.CONVERGED if np.max(np.abs(g)) < 1e-2 else FitStatus.FAILED
+    fitted = status != FitStatus.BAD_INPUT
+    p = np.where(fitted, gof.p_value(dev, dev_moments[:, 0], dev_moments[:, 1],
+                                     len(idx) + paper_mode), 0.0)
     return FitResult(params=params, x_nm=out["x"], y_nm=out["y"], d_nm=out["d"],
                      photons=out["photons"], background=out["background"],
                      theta=out["theta"], phi=out["phi"], crb=crb, loglik=loglik,
-                     iterations=iterations, status=status)
+                     iterations=iterations, status=status, deviance=dev, p_value=p)
 
 
 def _least_squares(prob: _Problem, u0: np.ndarray) -> np.ndarray:
@@ -466,7 +566,8 @@ def fit_rois(table, rois, theta, phi, params: str = "xydNb", background=None, ph
     geom[mle.G_DD] = g.dd_nm
     spline = mle.SplineTable(coef, table.P, geom)
     opts = mle.FitOptions(free, orient_free, paper_mode, PHOTONS in idx, background is None,
-                          photons is not None, scan, max_iter)
+                          photons is not None, scan, max_iter, gof.moments_table(),
+                          gof.kernel_grid())
     out = mle.FitOutput(np.zeros((n, mle.N_PARAMS)), np.zeros((n, mle.N_PARAMS)),
                         np.zeros((n, mle.N_INFO)))
     mle.fit_batch(mle.FitBatch(data, v, banks, wts, start, bounds, bad), spline,
@@ -485,7 +586,10 @@ def fit_rois(table, rois, theta, phi, params: str = "xydNb", background=None, ph
                      crb={k: out.crb[:, i] for k, i in zip(names, idx)},
                      loglik=np.where(bad, 0.0, info[:, mle.INFO_LOGLIK]),
                      iterations=info[:, mle.INFO_ITERATIONS].astype(np.int64),
-                     status=status)
+                     status=status, deviance=np.where(bad, 0.0, info[:, mle.INFO_DEVIANCE]),
+                     p_value=np.where(bad, 0.0, gof.p_value(
+                         info[:, mle.INFO_DEVIANCE], info[:, mle.INFO_DEV_MEAN],
+                         info[:, mle.INFO_DEV_VAR], len(idx) + paper_mode)))
 
 
 def _fit_banks(table, theta, phi, orient_free):

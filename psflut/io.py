@@ -8,8 +8,9 @@
 - Fit results (``psflut-fits`` v1, :func:`write_fits`).
 - Localizations (``psflut-localizations`` v1, :func:`write_localizations`) and the
   formats they convert to, :data:`OUTPUT_FORMATS` (Picasso, ThunderSTORM). To add an
-  output format, write a function ``(native_path, cols, meta) -> [paths]`` and add an
-  :class:`OutputFormat` to :data:`OUTPUT_FORMATS`; ``psflut localize --format`` offers it.
+  output format, write its ``paths(native_path)`` and ``write(native_path, cols, meta)``
+  and add an :class:`OutputFormat` to :data:`OUTPUT_FORMATS`; ``psflut localize
+  --format`` offers it.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import json
+import warnings
 from pathlib import Path
 from typing import Callable
 
@@ -31,8 +33,9 @@ from .status import FitStatus
 
 __all__ = ["ROIS_FORMAT", "ROIS_FORMAT_VERSION", "FITS_FORMAT", "LOCS_FORMAT", "write_rois",
            "read_rois", "write_fits", "read_orientations", "read_columns", "write_part",
-           "read_part", "write_localizations", "read_localizations", "write_picasso",
-           "write_thunderstorm", "OutputFormat", "OUTPUT_FORMATS", "write_formats",
+           "read_part", "check_part", "write_localizations", "read_localizations", "write_picasso",
+           "write_thunderstorm", "OutputFormat", "OUTPUT_FORMATS", "check_formats",
+           "format_paths", "write_formats",
            "write_movie_scene"]
 
 FITS_FORMAT = "psflut-fits"
@@ -121,17 +124,24 @@ def write_fits(path, result, attrs: dict) -> None:
         for key, value in attrs.items():
             f.attrs[key] = value
         for name in ("x_nm", "y_nm", "d_nm", "photons", "background", "theta", "phi",
-                     "loglik", "iterations", "status"):
+                     "loglik", "iterations", "status", "deviance", "p_value"):
             f.create_dataset(name, data=getattr(result, name))
         for key, value in result.crb.items():
             f.create_dataset(f"crb_{key}", data=value)
 
 
-def read_columns(path, required, max_rows=None) -> dict:
+#: Rows at most in a column file (HDF5 datasets are checked before they are read).
+MAX_COLUMN_ROWS = 50_000_000
+#: Largest CSV column file read, bytes.
+MAX_CSV_BYTES = 4 << 30
+
+
+def read_columns(path, required, max_rows=None, optional=()) -> dict:
     """Named numeric columns from a CSV with a header or an HDF5 file of 1-D datasets.
 
-    Every column in ``required`` must be present, equally long and finite; one line
-    naming the file and the missing column otherwise.
+    Every column in ``required`` must be present, equally long, finite and at least one
+    row long; ``optional`` columns are read when present. One line naming the file and
+    the problem otherwise; sizes are checked before anything large is read.
     """
     path = Path(path)
     if not path.is_file():
@@ -140,28 +150,43 @@ def read_columns(path, required, max_rows=None) -> dict:
     if path.suffix.lower() in (".h5", ".hdf5"):
         try:
             with h5py.File(path, "r") as f:
-                for k in required:
-                    if k not in f or not isinstance(f[k], h5py.Dataset) or f[k].ndim != 1:
+                for k in (*required, *optional):
+                    ds = f.get(k)
+                    if not isinstance(ds, h5py.Dataset) or ds.ndim != 1:
+                        if k in optional:
+                            continue
                         raise InputError(f"{path}: needs 1-D datasets {', '.join(required)} "
                                          f"(missing {k!r})")
-                    cols[k] = np.asarray(f[k][:max_rows], float)
-        except OSError as exc:
+                    if ds.size > MAX_COLUMN_ROWS or ds.dtype.kind not in "iuf":
+                        raise InputError(f"{path}: dataset {k!r} must be at most "
+                                         f"{MAX_COLUMN_ROWS} numbers, got {ds.shape} "
+                                         f"{ds.dtype}")
+                    cols[k] = np.asarray(ds[:max_rows], float)
+        except (OSError, RuntimeError) as exc:
             raise InputError(f"{path}: not a readable HDF5 file ({exc})") from None
     else:
+        if path.stat().st_size > MAX_CSV_BYTES:
+            raise InputError(f"{path}: larger than {MAX_CSV_BYTES >> 30} GB; use HDF5")
         try:
-            table = np.genfromtxt(path, delimiter=",", names=True, dtype=float,
-                                  max_rows=max_rows, deletechars="")
-        except (ValueError, TypeError) as exc:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # an empty file: reported below
+                table = np.genfromtxt(path, delimiter=",", names=True, dtype=float,
+                                      max_rows=max_rows, deletechars="")
+        except (ValueError, TypeError, UnicodeDecodeError) as exc:
             raise InputError(f"{path}: not a CSV with a header ({exc})") from None
         names = table.dtype.names or ()
-        for k in required:
+        for k in (*required, *optional):
             if k not in names:
+                if k in optional:
+                    continue
                 raise InputError(f"{path}: needs CSV columns {', '.join(required)} "
                                  f"(missing {k!r}; header has {', '.join(names) or 'none'})")
             cols[k] = np.atleast_1d(table[k]).astype(float)
     lengths = {v.size for v in cols.values()}
     if len(lengths) > 1:
-        raise InputError(f"{path}: columns {', '.join(required)} differ in length")
+        raise InputError(f"{path}: columns {', '.join(cols)} differ in length")
+    if lengths == {0}:
+        raise InputError(f"{path}: no rows")
     for k, v in cols.items():
         if not np.all(np.isfinite(v)):
             raise InputError(f"{path}: column {k!r} has missing, NaN or inf values")
@@ -187,20 +212,49 @@ def read_orientations(path, n: int):
 LOCS_FORMAT = "psflut-localizations"
 
 
-def write_part(path, cols: dict, counts: dict) -> None:
-    """One finished chunk: its columns and counts, written atomically."""
+def write_part(path, cols: dict, counts: dict, ident: dict) -> None:
+    """One finished chunk: its columns, counts and identity (run, chunk, frame range),
+    written atomically."""
     with atomic_path(path) as tmp:
         with h5py.File(tmp, "w") as f:
             for k, v in cols.items():
                 f.create_dataset(k, data=v)
             for k, v in counts.items():
                 f.attrs[k] = int(v)
+            f.attrs[_PART_IDENT] = json.dumps(ident, sort_keys=True)
+
+
+_PART_IDENT = "part"
 
 
 def read_part(path, names) -> tuple[dict, dict]:
+    """Columns ``names`` and counts of a part written by :func:`write_part`."""
     with h5py.File(path, "r") as f:
         return ({k: f[k][()] for k in names},
-                {k: int(v) for k, v in f.attrs.items()})
+                {k: int(v) for k, v in f.attrs.items() if k != _PART_IDENT})
+
+
+def check_part(path, names, run: str, chunk: int, start: int, stop: int) -> str | None:
+    """Why the part at ``path`` cannot be used for chunk ``chunk`` (frames ``start`` …
+    ``stop − 1``) of run ``run``, or None: unreadable, foreign, incomplete."""
+    try:
+        with h5py.File(path, "r") as f:
+            ident = json.loads(f.attrs[_PART_IDENT])
+            if ident != {"run": run, "chunk": chunk, "start": start, "stop": stop}:
+                return "written by another run or for other frames"
+            lengths = set()
+            for k in names:
+                if k not in f or f[k].ndim != 1:
+                    return f"column {k!r} missing"
+                lengths.add(f[k].shape[0])
+            if len(lengths) > 1:
+                return "columns of different lengths"
+            for k in names:
+                if not np.all(np.isfinite(f[k][()])):
+                    return f"column {k!r} has NaN or inf"
+    except (OSError, RuntimeError, KeyError, ValueError, TypeError) as exc:
+        return f"unreadable ({type(exc).__name__})"
+    return None
 
 
 def write_localizations(path, cols: dict, units: dict, meta: dict, summary: dict) -> None:
@@ -235,7 +289,7 @@ def read_localizations(path) -> tuple[dict, dict]:
 PICASSO_FIELDS = (("frame", "u4"), ("x", "f4"), ("y", "f4"), ("photons", "f4"),
                   ("sx", "f4"), ("sy", "f4"), ("bg", "f4"), ("lpx", "f4"), ("lpy", "f4"),
                   ("z", "f4"), ("lpz", "f4"), ("log_likelihood", "f4"),
-                  ("iterations", "i4"), ("theta", "f4"), ("phi", "f4"))
+                  ("iterations", "i4"), ("theta", "f4"), ("phi", "f4"), ("p_value", "f4"))
 
 
 def write_picasso(path, cols: dict, frame_shape, n_frames: int, pixel_nm: float) -> Path:
@@ -252,7 +306,7 @@ def write_picasso(path, cols: dict, frame_shape, n_frames: int, pixel_nm: float)
            "bg": cols["background"], "lpx": cols["crb_x_nm"] / pixel_nm,
            "lpy": cols["crb_y_nm"] / pixel_nm, "z": cols["z_nm"], "lpz": cols["crb_z_nm"],
            "log_likelihood": cols["loglik"], "iterations": cols["iterations"],
-           "theta": cols["theta"], "phi": cols["phi"]}
+           "theta": cols["theta"], "phi": cols["phi"], "p_value": cols["p_value"]}
     for k, _ in PICASSO_FIELDS:
         locs[k] = src[k]
     path = Path(path)
@@ -269,7 +323,8 @@ def write_picasso(path, cols: dict, frame_shape, n_frames: int, pixel_nm: float)
 
 
 THUNDERSTORM_HEADER = ('"id","frame","x [nm]","y [nm]","z [nm]","intensity [photon]",'
-                       '"offset [photon]","uncertainty_xy [nm]","uncertainty_z [nm]"')
+                       '"offset [photon]","uncertainty_xy [nm]","uncertainty_z [nm]",'
+                       '"p_value"')
 
 
 def write_thunderstorm(path, cols: dict, pixel_nm: float) -> None:
@@ -278,10 +333,11 @@ def write_thunderstorm(path, cols: dict, pixel_nm: float) -> None:
     data = np.column_stack([np.arange(1, n + 1), cols["frame"] + 1,
                             (cols["x_px"] + 0.5) * pixel_nm, (cols["y_px"] + 0.5) * pixel_nm,
                             cols["z_nm"], cols["photons"], cols["background"],
-                            0.5 * (cols["crb_x_nm"] + cols["crb_y_nm"]), cols["crb_z_nm"]])
+                            0.5 * (cols["crb_x_nm"] + cols["crb_y_nm"]), cols["crb_z_nm"],
+                            cols["p_value"]])
     with atomic_path(path) as tmp:
         np.savetxt(tmp, data, delimiter=",", header=THUNDERSTORM_HEADER, comments="",
-                   fmt=["%d", "%d"] + ["%.6g"] * 7)
+                   fmt=["%d", "%d"] + ["%.6g"] * 8)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -294,25 +350,39 @@ class OutputFormat:
         The ``--format`` value.
     description : str
         One line for ``--help``: what files it writes.
+    paths : callable
+        ``paths(native_path) -> list of Path``: the files it will write beside the native
+        file (known before the run, so that no output overwrites an input or another).
     write : callable
-        ``write(native_path, cols, meta) -> list of Path``: the files written beside the
-        native file, from its columns and provenance (:func:`read_localizations`).
+        ``write(native_path, cols, meta) -> list of Path``: writes them from the native
+        file's columns and provenance (:func:`read_localizations`).
     """
 
     name: str
     description: str
+    paths: Callable
     write: Callable
 
 
+def _picasso_paths(native_path) -> list[Path]:
+    locs = _stem(native_path).with_name(_stem(native_path).name + "_locs.hdf5")
+    return [locs, locs.with_suffix(".yaml")]
+
+
 def _write_picasso_beside(native_path, cols, meta) -> list[Path]:
-    loc = _stem(native_path).with_name(_stem(native_path).name + "_locs.hdf5")
+    locs, _ = _picasso_paths(native_path)
     frames = int(meta.get("frames") or (cols["frame"].max() + 1 if cols["frame"].size else 0))
-    yaml = write_picasso(loc, cols, meta["frame_shape"], frames, float(meta["pixel_size_nm"]))
-    return [loc, yaml]
+    yaml = write_picasso(locs, cols, meta["frame_shape"], frames,
+                         float(meta["pixel_size_nm"]))
+    return [locs, yaml]
+
+
+def _thunderstorm_paths(native_path) -> list[Path]:
+    return [_stem(native_path).with_suffix(".csv")]
 
 
 def _write_thunderstorm_beside(native_path, cols, meta) -> list[Path]:
-    csv_path = _stem(native_path).with_suffix(".csv")
+    (csv_path,) = _thunderstorm_paths(native_path)
     write_thunderstorm(csv_path, cols, float(meta["pixel_size_nm"]))
     return [csv_path]
 
@@ -323,18 +393,35 @@ def _stem(native_path) -> Path:
 
 #: Formats the native localization file converts to, by ``--format`` name.
 OUTPUT_FORMATS = {f.name: f for f in (
-    OutputFormat("picasso", "OUT_locs.hdf5 + OUT_locs.yaml (Picasso)",
+    OutputFormat("picasso", "OUT_locs.hdf5 + OUT_locs.yaml (Picasso)", _picasso_paths,
                  _write_picasso_beside),
-    OutputFormat("thunderstorm", "OUT.csv (ThunderSTORM)", _write_thunderstorm_beside))}
+    OutputFormat("thunderstorm", "OUT.csv (ThunderSTORM)", _thunderstorm_paths,
+                 _write_thunderstorm_beside))}
+
+
+def check_formats(formats) -> tuple[str, ...]:
+    """``formats`` validated against :data:`OUTPUT_FORMATS` (``native`` is always written)."""
+    unknown = sorted(set(formats) - set(OUTPUT_FORMATS) - {"native"})
+    if unknown:
+        raise InputError(f"--format: unknown {', '.join(unknown)} (known: native, "
+                         f"{', '.join(OUTPUT_FORMATS)})")
+    return tuple(formats)
+
+
+def format_paths(native_path, formats) -> dict:
+    """Every file the formats will write beside the native file: description -> path."""
+    out = {}
+    for name in OUTPUT_FORMATS:
+        if name in formats:
+            for p in OUTPUT_FORMATS[name].paths(native_path):
+                out[f"{name} file {p.name}"] = p
+    return out
 
 
 def write_formats(native_path, formats) -> list[Path]:
     """Convert the native file to each of ``formats`` (names of :data:`OUTPUT_FORMATS`;
     ``native`` is the file itself) beside it; returns every path, the native file first."""
-    unknown = sorted(set(formats) - set(OUTPUT_FORMATS) - {"native"})
-    if unknown:
-        raise InputError(f"--format: unknown {', '.join(unknown)} (known: native, "
-                         f"{', '.join(OUTPUT_FORMATS)})")
+    check_formats(formats)
     cols, meta = read_localizations(native_path)
     written = [Path(native_path)]
     for name in OUTPUT_FORMATS:

@@ -16,23 +16,30 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 import json
 import math
 import shutil
 import time
+import warnings
 from concurrent.futures import Executor, ThreadPoolExecutor, as_completed
 from pathlib import Path
 
 import numpy as np
 from scipy import ndimage
+from scipy.spatial import cKDTree
 from tqdm import tqdm
 
-from ._files import atomic_path
+from ._checks import check_choice, check_int, check_number, check_roi_size
+from ._files import atomic_path, check_outputs, fingerprint
 from .camera import Camera, CameraMaps
 from .errors import InputError
-from .fit import fit_rois
-from .io import read_columns, read_part, write_localizations, write_part
+from .fit import best_of, fit_orientation, fit_rois
+from .io import (check_formats, check_part, format_paths, read_columns, read_part,
+                 write_formats, write_localizations, write_part)
 from .movie import open_movie
+from .params import PARAM_SETS
+from .plots import plot_localizations
 from .status import FitStatus
 from .table import PSFTable
 
@@ -46,6 +53,7 @@ COLUMNS = {
     "z_nm": "fitted defocus, nm", "photons": "photons", "background": "photons per pixel",
     "crb_x_nm": "nm", "crb_y_nm": "nm", "crb_z_nm": "nm", "crb_photons": "photons",
     "crb_background": "photons per pixel", "loglik": "log-likelihood",
+    "p_value": "goodness of fit: probability of a worse fit under the model",
     "iterations": "", "status": "psflut.status.FitStatus", "theta": "rad (used)",
     "phi": "rad (used)", "molecule_id": "id from the orientation file, or -1",
 }
@@ -104,16 +112,56 @@ class LocalizeSettings:
     min_net_gradient: float = 5000.0
 
     def __post_init__(self):
-        if self.detector not in ("dog", "gradient"):
-            raise InputError(f"detector must be 'dog' or 'gradient', got {self.detector!r}")
-        if not (isinstance(self.box_px, int) and self.box_px >= 3 and self.box_px % 2):
-            raise InputError(f"box_px must be an odd integer >= 3, got {self.box_px!r}")
-        if self.background not in ("rim", "median"):
-            raise InputError(f"background must be 'rim' or 'median', got {self.background!r}")
-        if not (isinstance(self.chunk_frames, int) and self.chunk_frames >= 1):
-            raise InputError(f"chunk_frames must be a positive integer, got {self.chunk_frames!r}")
-        if not (math.isfinite(self.threshold) and self.threshold > 0):
-            raise InputError(f"threshold must be > 0 (noise units), got {self.threshold!r}")
+        check_choice(self.detector, "detector", ("dog", "gradient"))
+        check_choice(self.background, "background", ("rim", "median"))
+        check_choice(self.params, "params", PARAM_SETS)
+        if check_int(self.box_px, "box_px (--box)", 3) % 2 == 0:
+            raise InputError(f"box_px (--box) must be odd, got {self.box_px}")
+        check_int(self.chunk_frames, "chunk_frames (--chunk-frames)", 1, 1_000_000)
+        check_int(self.nms_radius_px, "nms_radius_px", 1, 100)
+        check_number(self.threshold, "threshold (--threshold, noise units)", 0.0,
+                     low_open=True)
+        check_number(self.min_net_gradient, "min_net_gradient (--min-net-gradient, photons)",
+                     0.0, low_open=True)
+        if self.polarization_max_photons is not None:
+            check_number(self.polarization_max_photons,
+                         "polarization_max_photons (--polarization-max-photons)", 0.0,
+                         low_open=True)
+        if self.min_separation_px is not None:
+            check_number(self.min_separation_px, "min_separation_px", 0.0, low_open=True)
+        if self.roi is not None:
+            check_roi_size(self.roi, "roi")
+        for name in ("theta", "phi"):
+            if getattr(self, name) is not None:
+                check_number(getattr(self, name), f"{name} (--{name}, rad)")
+        if len(self.sigma_px) != 2:
+            raise InputError(f"sigma_px must be two widths, got {self.sigma_px!r}")
+        for v in self.sigma_px:
+            check_number(v, "sigma_px", 0.0, low_open=True)
+
+
+#: Variance (photons²) added to every pixel's noise in the detection threshold.
+NOISE_FLOOR_PHOTONS = 1.0
+
+#: Without a camera file, a movie whose darkest pixels (5th percentile of the first
+#: frame) read above this many ADU gets a warning: it looks like raw camera counts.
+DARK_LEVEL_WARN_ADU = 50.0
+
+#: Fits below this p-value are counted as poor (the data are unlikely under the model).
+POOR_FIT_P = 1e-3
+#: When more than this fraction of fits is poor, the summary says what usually causes it.
+POOR_FIT_WARN_FRACTION = 0.2
+
+
+def poor_fit_hint(summary) -> str | None:
+    """One line on the usual causes when many fits are poor, else None."""
+    fitted = sum(v for k, v in summary["fits"].items() if k != "BAD_INPUT")
+    if not fitted or summary["poor_fits"] <= POOR_FIT_WARN_FRACTION * fitted:
+        return None
+    return (f"{summary['poor_fits']} of {fitted} fits have p < {POOR_FIT_P:g}: the model does "
+            "not describe the data; usually the table is for another microscope (pixel "
+            "size, NA, wavelength, aberrations), the movie is in ADU without --camera, or "
+            "the orientations are wrong")
 
 
 # -- detection ---------------------------------------------------------------------------
@@ -146,7 +194,10 @@ def detect(photons, read_var, settings: LocalizeSettings, roi: int):
         # Local background: a smooth low-percentile map (robust to the emitters), then
         # the noise of the filtered image from the DoG kernel's energy.
         bg = _background_map(photons)
-        limit = settings.threshold * np.sqrt(np.maximum(bg, 0.0) + read_var) * math.sqrt(
+        # At least one photon of variance per pixel: a frame below the camera's offset (a
+        # dark or a wrongly converted frame) must not make every pixel a candidate.
+        limit = settings.threshold * np.sqrt(np.maximum(bg, 0.0) + read_var
+                                             + NOISE_FLOOR_PHOTONS) * math.sqrt(
             _dog_energy(s1, s2))
         size = 2 * r + 1
     peak = ndimage.maximum_filter(score, size=size, mode="nearest")
@@ -157,10 +208,10 @@ def detect(photons, read_var, settings: LocalizeSettings, roi: int):
     inside = (rows >= half) & (rows < h - half) & (cols >= half) & (cols < w - half)
     sep = settings.min_separation_px or (roi + 1) / 2
     close = np.zeros(rows.size, bool)
-    if rows.size > 1:
-        d2 = (rows[:, None] - rows[None]) ** 2 + (cols[:, None] - cols[None]) ** 2
-        np.fill_diagonal(d2, np.iinfo(d2.dtype).max)
-        close = d2.min(axis=1) < sep * sep
+    if rows.size > 1:  # pairs closer than sep, found in O(n log n)
+        pairs = cKDTree(np.stack([rows, cols], axis=1)).query_pairs(
+            np.nextafter(sep, 0.0), output_type="ndarray")
+        close[pairs.ravel()] = True
     keep = inside & ~close
     return rows[keep], cols[keep], int(np.sum(~inside)), int(np.sum(inside & close))
 
@@ -237,36 +288,38 @@ class OrientationTable:
     reported with each localization. Other columns (uncertainties, ...) are ignored.
     """
 
-    REQUIRED = ("frame", "x", "y", "theta", "phi")
-    BY_ID = ("id", "x", "y", "theta", "phi")
+    COLUMNS = ("x", "y", "theta", "phi")
 
     def __init__(self, path, radius_px: float = 3.0):
         self.path = Path(path)
-        try:
-            cols = read_columns(self.path, self.REQUIRED)
-        except InputError as exc:
-            if "missing 'frame'" not in str(exc):
-                raise
-            try:
-                cols = read_columns(self.path, self.BY_ID)
-            except InputError:
-                raise exc from None
-            cols["frame"] = np.full(cols["id"].size, -1.0)  # every frame
+        cols = read_columns(self.path, self.COLUMNS, optional=("frame", "id"))
+        #: One molecule per id, in every frame (no ``frame`` column).
+        self.by_id = "frame" not in cols
+        if self.by_id:
+            if "id" not in cols:
+                raise InputError(f"{self.path}: needs a 'frame' column (0-based) or an 'id' "
+                                 "column (fixed molecules, matched in every frame)")
+            cols["frame"] = np.zeros(cols["id"].size)
+        f = cols["frame"]
+        if np.any(f < 0) or np.any(f != np.round(f)):
+            bad = f[(f < 0) | (f != np.round(f))][0]
+            raise InputError(f"{self.path}: frame must be a whole number >= 0 (0-based), "
+                             f"got {bad:g}")
         self.radius = float(radius_px)
-        cols.setdefault("id", np.full(cols["frame"].size, -1.0))
+        cols.setdefault("id", np.full(f.size, -1.0))
         order = np.argsort(cols["frame"], kind="stable")
         self.cols = {k: np.asarray(v, float)[order] for k, v in cols.items()}
         frames = self.cols["frame"].astype(np.int64)
         uniq, first = np.unique(frames, return_index=True)
         last = np.r_[first[1:], frames.size]
-        self.starts = {int(f): (int(a), int(b)) for f, a, b in zip(uniq, first, last)}
+        self.starts = {int(fr): (int(a), int(b)) for fr, a, b in zip(uniq, first, last)}
 
     def match(self, frame, x, y):
         """(theta, phi, found, id) for candidates of one frame at pixel positions x, y."""
         n = len(x)
         theta, phi, found = np.zeros(n), np.zeros(n), np.zeros(n, bool)
         ids = np.full(n, -1, np.int64)
-        key = -1 if -1 in self.starts else frame
+        key = 0 if self.by_id else frame
         if key not in self.starts or n == 0:
             return theta, phi, found, ids
         a, b = self.starts[key]
@@ -316,7 +369,7 @@ def polarization_orientations(i_a, i_b, i_max):
     theta : (n,) ndarray
     phis : (4, n) ndarray
     """
-    i_a, i_b = np.maximum(i_a, 0.0), np.maximum(i_b, 0.0)
+    i_a, i_b = (np.maximum(np.nan_to_num(i, nan=0.0), 0.0) for i in (i_a, i_b))
     phi0 = np.arctan2(np.sqrt(i_b), np.sqrt(i_a))
     theta = np.arcsin(np.sqrt(np.clip((i_a + i_b) / i_max, 0.0, 1.0)))
     return theta, np.stack([phi0, -phi0, np.pi - phi0, np.pi + phi0])
@@ -344,7 +397,8 @@ def process_chunk(movie_path, table_path, camera: Camera, settings: LocalizeSett
     maps = _camera_maps(camera, movie.shape, _map_stamp(camera))
     frames = movie.read(start, stop)
     pieces, counts = [], {"candidates": 0, "dropped_border": 0, "dropped_close": 0,
-                          "no_orientation": 0, "refitted": 0}
+                          "no_orientation": 0, "refitted": 0, "missing_pixels": 0,
+                          "rois_with_missing_pixels": 0}
     orient = _open_orientations(str(orientation_path), radius_px) if orientation_path else None
     mol_ids = []
     pol = None
@@ -352,10 +406,18 @@ def process_chunk(movie_path, table_path, camera: Camera, settings: LocalizeSett
         pol = [open_movie(p).read(start, stop) for p in polarization]
     median = None
     if settings.background == "median":
-        median = np.median(maps.photons(frames), axis=0)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # a pixel missing in every frame
+            median = np.nan_to_num(np.nanmedian(maps.photons(frames), axis=0))
     read_var = maps.read_variance_photons2
     for k in range(frames.shape[0]):
-        rows, cols, nb, nc = detect(maps.photons(frames[k]), read_var, settings, roi)
+        photons = maps.photons(frames[k])
+        missing = ~np.isfinite(photons)
+        if missing.any():  # missing data: local to the ROIs that contain them (BAD_INPUT)
+            counts["missing_pixels"] += int(missing.sum())
+            fill = np.median(photons[~missing]) if not missing.all() else 0.0
+            photons = np.where(missing, fill, photons)
+        rows, cols, nb, nc = detect(photons, read_var, settings, roi)
         counts["candidates"] += rows.size + nb + nc
         counts["dropped_border"] += nb
         counts["dropped_close"] += nc
@@ -377,8 +439,11 @@ def process_chunk(movie_path, table_path, camera: Camera, settings: LocalizeSett
             mol_ids.append(mol)
             bg = (extract_rois(median, rows, cols, roi).mean(axis=(1, 2)) if median is not None
                   else np.full(rows.size, np.nan))
-            pieces.append((start + k, rows, cols, theta, phi,
-                           extract_rois(frames[k], rows, cols, roi),
+            cut = extract_rois(frames[k], rows, cols, roi)
+            if missing.any():
+                counts["rois_with_missing_pixels"] += int(np.sum(
+                    ~np.isfinite(cut).all(axis=(1, 2))))
+            pieces.append((start + k, rows, cols, theta, phi, cut,
                            maps.cutouts(rows, cols, roi), np.maximum(bg, 0.0)))
     out = {c: np.zeros(0) for c in COLUMNS}
     if pieces:
@@ -389,27 +454,25 @@ def process_chunk(movie_path, table_path, camera: Camera, settings: LocalizeSett
         cam = pieces[0][6].concatenate([p[6] for p in pieces[1:]])
         bg = np.concatenate([p[7] for p in pieces]) if median is not None else None
         phi = np.concatenate([p[4] for p in pieces])
-        if pol is None:
+        orient_free = "theta" in settings.params
+        if pol is not None:
+            bright = np.concatenate([p[3] for p in pieces], axis=1)  # (2, n)
+            theta, phis = polarization_orientations(bright[0], bright[1],
+                                                    settings.polarization_max_photons)
+            res, choice, margin = best_of([fit_rois(table, rois, theta, ph,
+                                                    params=settings.params, camera=cam,
+                                                    background=bg) for ph in phis])
+            counts["orientation_ambiguous"] = int(np.sum(margin < 1.0))
+            phi = phis[choice, np.arange(choice.size)]
+        elif orient_free and settings.theta is None:
+            res, ambiguous = fit_orientation(table, rois, params=settings.params, camera=cam,
+                                             background=bg)
+            counts["orientation_ambiguous"] = int(ambiguous.sum())
+            theta, phi = res.theta, res.phi
+        else:
             theta = np.concatenate([p[3] for p in pieces])
             res = fit_rois(table, rois, theta, phi, params=settings.params, camera=cam,
                            background=bg)
-        else:
-            bright = np.concatenate([p[3] for p in pieces], axis=1)  # (2, n)
-            i_max = settings.polarization_max_photons or float(
-                np.percentile(bright.sum(axis=0), 99))
-            theta, phis = polarization_orientations(bright[0], bright[1], i_max)
-            fits = [fit_rois(table, rois, theta, ph, params=settings.params, camera=cam,
-                             background=bg) for ph in phis]
-            ll = np.stack([f.loglik for f in fits])
-            ll[np.stack([f.status for f in fits]) >= FitStatus.BAD_INPUT] = -np.inf
-            best = ll.argmax(axis=0)
-            second = np.sort(ll, axis=0)[-2]
-            counts["orientation_ambiguous"] = int(np.sum(ll.max(axis=0) - second < 1.0))
-            res = fits[0]
-            for c in range(1, 4):
-                sel = best == c
-                res = _replace_rows(res, np.flatnonzero(sel), fits[c], sel)
-            phi = phis[best, np.arange(best.size)]
         pix = table.optics.pixel_size_nm
         # A ROI whose fit reached the table's lateral offset bound was centred off the
         # emitter (the maximum of a donut-like PSF sits on its ring): re-centre it on the
@@ -428,8 +491,10 @@ def process_chunk(movie_path, table_path, camera: Camera, settings: LocalizeSett
             new_rois = np.stack([extract_rois(frames[f], nr[i:i + 1], nc[i:i + 1], roi)[0]
                                  for i, f in enumerate(local)])
             new_cam = maps.cutouts(nr, nc, roi)
-            again = fit_rois(table, new_rois, theta[redo], phi[redo], params=settings.params,
-                             camera=new_cam, background=None if bg is None else bg[redo])
+            start_theta, start_phi = (res.theta, res.phi) if orient_free else (theta, phi)
+            again = fit_rois(table, new_rois, start_theta[redo], start_phi[redo],
+                             params=settings.params, camera=new_cam,
+                             background=None if bg is None else bg[redo])
             better = again.loglik > res.loglik[redo]
             take = redo[better]
             rows[take], cols[take] = nr[better], nc[better]
@@ -444,9 +509,10 @@ def process_chunk(movie_path, table_path, camera: Camera, settings: LocalizeSett
                "crb_y_nm": crb.get("y", 0 * x_px), "crb_z_nm": crb.get("d", 0 * x_px),
                "crb_photons": crb.get("photons", 0 * x_px),
                "crb_background": crb.get("background", 0 * x_px), "loglik": res.loglik,
+               "p_value": res.p_value,
                "iterations": res.iterations, "status": res.status,
-               "theta": res.theta if "theta" in settings.params else theta,
-               "phi": res.phi if "phi" in settings.params else phi,
+               "theta": res.theta if orient_free else theta,
+               "phi": res.phi if orient_free else phi,
                "molecule_id": np.concatenate(mol_ids)}
     ints = ("frame", "iterations", "status", "molecule_id")
     out = {k: np.asarray(v, np.int64 if k in ints else float) for k, v in out.items()}
@@ -478,7 +544,8 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
              settings: LocalizeSettings | None = None, orientation_path=None,
              executor: Executor | None = None, resume: bool = False, progress: bool = True,
              provenance: dict | None = None, echo=print, radius_px: float = 3.0,
-             polarization=None) -> dict:
+             polarization=None, formats=("native",), plot: bool = False,
+             overwrite: bool = False, camera_given: bool | None = None) -> dict:
     """Localize a whole movie; writes ``output`` (native HDF5) and returns a summary.
 
     Parameters
@@ -495,16 +562,34 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
     executor : concurrent.futures.Executor, optional
         Runs :func:`process_chunk` calls; default two threads in this process.
     resume : bool
-        Continue from the chunks finished by an interrupted run with the same output.
+        Continue from the chunks finished by an interrupted run with the same output,
+        inputs (checked by content) and settings.
+    radius_px : float
+        Orientation-file match radius, pixels.
+    polarization : (path, path), optional
+        Movies under excitation polarised along x and along y.
+    formats : sequence of str
+        ``native`` and names of :data:`psflut.io.OUTPUT_FORMATS`, written beside it.
+    plot : bool
+        Also write ``OUT.png`` (:func:`psflut.plots.plot_localizations`).
+    overwrite : bool
+        Replace existing outputs (never inputs).
+    camera_given : bool, optional
+        Whether the user gave a camera (for the dark-level check); default: ``camera``
+        is not None.
 
     Returns
     -------
     dict
-        ``frames``, ``candidates``, dropped counts, ``fits`` by status, ``median_crb_x_nm``,
-        ``localizations``, ``seconds``, ``per_second``.
+        ``frames``, ``candidates``, dropped counts, ``fits`` by status, ``poor_fits``,
+        ``median_crb_x_nm``, ``localizations``, ``seconds``, ``per_second``,
+        ``written`` (the output paths).
     """
+    camera_given = camera is not None if camera_given is None else camera_given
     camera = Camera() if camera is None else camera
     settings = LocalizeSettings() if settings is None else settings
+    check_number(radius_px, "radius_px (--match-radius, px)", 0.0, low_open=True)
+    formats = check_formats(formats)
     movie = open_movie(movie_path)            # one-line errors before any work
     table = PSFTable.open(table_path)
     roi = settings.roi or table.config.roi_max_px
@@ -518,7 +603,7 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
     if min(movie.shape) < roi:
         raise InputError(f"{movie_path}: frames {movie.shape} are smaller than the {roi} px "
                          "ROI of the table")
-    camera.maps(movie.shape)                  # shape and unit checks of the map files
+    maps = camera.maps(movie.shape)           # shape and unit checks of the map files
     orient_free = "theta" in settings.params
     if polarization is not None:
         if orientation_path is not None or len(polarization) != 2:
@@ -532,35 +617,70 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
         OrientationTable(orientation_path, radius_px)  # missing columns fail here
     elif not orient_free and (settings.theta is None or settings.phi is None):
         raise InputError("give --theta and --phi, an orientation file, or fit the orientation")
+    if not camera_given:
+        _warn_dark_level(movie, echo)
+
     output = Path(output)
     if not output.parent.is_dir():
         raise InputError(f"{output}: folder {output.parent} does not exist")
     parts = output.with_name(output.name + ".parts")
+    outputs = {"localization file": output, **format_paths(output, formats)}
+    if plot:
+        outputs["plot"] = output.with_suffix(".png")
+    inputs = {"movie": movie_path, "table": table_path, "camera file": camera.source
+              if camera.source != "camera" else None, "orientation file": orientation_path,
+              **{f"camera {p.stem} map": p for p in camera.map_paths()},
+              **{f"polarization movie {i + 1}": p for i, p in enumerate(polarization or ())}}
+    check_outputs({**outputs, "parts folder": parts}, inputs, overwrite=True)
+    check_outputs(outputs, {}, overwrite=overwrite)
     if parts.exists() and not resume:
-        raise InputError(f"{parts} exists from an interrupted run: use --resume to continue "
-                         "it, or delete it to start again")
-    # The run's identity: a resumed run must be the same run, or parts would mix.
+        if not overwrite:
+            raise InputError(f"{parts} exists from an interrupted run: use --resume to "
+                             "continue it, or --overwrite to start again")
+        shutil.rmtree(parts)
+
+    # The run's identity: a resumed run must be the same run, or parts would mix. Inputs
+    # are identified by content (size, time, sampled hash), not only by path.
     movie_path, table_path = Path(movie_path).resolve(), Path(table_path).resolve()
     if orientation_path is not None:
         orientation_path = Path(orientation_path).resolve()
     if polarization is not None:
         polarization = tuple(Path(p).resolve() for p in polarization)
-    identity = json.dumps({"movie": str(movie_path), "frames": movie.n_frames,
-                           "table": table.sha256, "camera": camera.sha256(),
-                           "settings": dataclasses.asdict(settings),
-                           "orientation": str(orientation_path), "radius_px": radius_px,
-                           "polarization": str(polarization)}, sort_keys=True)
+    if polarization is not None and settings.polarization_max_photons is None:
+        settings = dataclasses.replace(settings, polarization_max_photons=(
+            _polarization_max_photons(movie, polarization, maps, settings, roi)))
+        echo(f"polarization: an in-plane dipole gives {settings.polarization_max_photons:.0f} "
+             "photons per channel (the 99th percentile of a sample of the movie; "
+             "--polarization-max-photons sets it)")
+    identity = json.dumps({"movie": str(movie_path), "movie_content": fingerprint(movie_path),
+                           "frames": movie.n_frames, "table": table.sha256,
+                           "camera": camera.sha256(), "settings": dataclasses.asdict(settings),
+                           "orientation": str(orientation_path),
+                           "orientation_content": orientation_path and fingerprint(
+                               orientation_path),
+                           "radius_px": radius_px, "polarization": str(polarization),
+                           "polarization_content": [fingerprint(p) for p in
+                                                    polarization or ()]}, sort_keys=True)
+    run_id = hashlib.sha256(identity.encode()).hexdigest()
+    created = not parts.exists()
     parts.mkdir(exist_ok=True)
     stamp = parts / "run.json"
     if stamp.exists() and stamp.read_text() != identity:
-        raise InputError(f"{parts} belongs to a run with other inputs or settings; delete it "
-                         "to start again")
+        raise InputError(f"{parts} belongs to a run with other inputs or settings (or its "
+                         "inputs changed since); use --overwrite to start again")
     if not stamp.exists():
         with atomic_path(stamp) as tmp:
             tmp.write_text(identity)
     work = chunks(movie.n_frames, settings.chunk_frames)
-    todo = [(i, a, b) for i, (a, b) in enumerate(work)
-            if not (parts / f"chunk_{i:06d}.h5").exists()]
+    todo = []
+    for i, (a, b) in enumerate(work):
+        part = parts / f"chunk_{i:06d}.h5"
+        if part.exists():
+            problem = check_part(part, COLUMNS, run_id, i, a, b)
+            if problem is None:
+                continue
+            echo(f"redoing {part.name}: {problem}")
+        todo.append((i, a, b))
     if resume:
         echo(f"resuming: {len(work) - len(todo)} of {len(work)} chunks done before")
     own = executor is None
@@ -571,12 +691,23 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
                                    settings, a, b, None if orientation_path is None
                                    else str(orientation_path), radius_px,
                                    None if polarization is None
-                                   else tuple(map(str, polarization))): i
+                                   else tuple(map(str, polarization))): (i, a, b)
                    for i, a, b in todo}
         for fut in tqdm(as_completed(futures), total=len(futures), desc="localize",
                         unit="chunk", disable=not progress):
-            cols, counts = fut.result()
-            write_part(parts / f"chunk_{futures[fut]:06d}.h5", cols, counts)
+            i, a, b = futures[fut]
+            try:
+                cols, counts = fut.result()
+            except InputError as exc:
+                # Bad input fails the same way again: report it where it happened, and
+                # leave nothing that would stand in the way of the corrected run.
+                for other in futures:
+                    other.cancel()
+                if created:
+                    shutil.rmtree(parts, ignore_errors=True)
+                raise InputError(f"frames {a}..{b - 1}: {exc}") from None
+            write_part(parts / f"chunk_{i:06d}.h5", cols, counts,
+                       {"run": run_id, "chunk": i, "start": a, "stop": b})
     finally:
         if own:
             executor.shutdown(wait=True, cancel_futures=True)
@@ -590,8 +721,10 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
     all_cols = {k: np.concatenate([p[k] for p in pieces]) for k in COLUMNS}
     order = np.lexsort((all_cols["x_px"], all_cols["y_px"], all_cols["frame"]))
     all_cols = {k: v[order] for k, v in all_cols.items()}
+    fitted = all_cols["status"] != FitStatus.BAD_INPUT
     summary = {"frames": movie.n_frames, **totals,
                "fits": {s.name: int(np.sum(all_cols["status"] == s)) for s in FitStatus},
+               "poor_fits": int(np.sum(fitted & (all_cols["p_value"] < POOR_FIT_P))),
                "localizations": int(all_cols["frame"].size),
                "median_crb_x_nm": float(np.median(all_cols["crb_x_nm"]))
                if all_cols["frame"].size else 0.0,
@@ -604,8 +737,44 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
             "frames": movie.n_frames,
             "pixel_size_nm": table.optics.pixel_size_nm, **(provenance or {})}
     write_localizations(output, all_cols, COLUMNS, meta, summary)
+    written = write_formats(output, formats)
+    if plot:
+        written.append(plot_localizations(all_cols, meta, outputs["plot"]))
     shutil.rmtree(parts)
+    summary["written"] = [str(p) for p in written]
     return summary
+
+
+def _warn_dark_level(movie, echo) -> None:
+    """One line when the movie looks like raw camera counts and no camera was given."""
+    frame = movie.read(0, 1)[0]
+    finite = frame[np.isfinite(frame)]
+    if finite.size and np.percentile(finite, 5) > DARK_LEVEL_WARN_ADU:
+        echo(f"warning: {movie.path}: the darkest pixels read ~{np.percentile(finite, 5):.0f}, "
+             "as raw camera ADU with an offset would; without --camera they are taken as "
+             "photons and the fits will be poor (give --camera with the baseline and "
+             "sensitivity)")
+
+
+def _polarization_max_photons(movie, polarization, maps, settings, roi,
+                              n_sample: int = 100) -> float:
+    """The 99th percentile of the summed channel brightness of candidates in up to
+    ``n_sample`` frames spread over the movie (the same for every chunk)."""
+    frames = np.unique(np.linspace(0, movie.n_frames - 1, min(n_sample, movie.n_frames))
+                       .round().astype(int))
+    channels = [open_movie(p) for p in polarization]
+    read_var = maps.read_variance_photons2
+    bright = []
+    for f in frames:
+        photons = np.nan_to_num(maps.photons(movie.read(f, f + 1)[0]))
+        rows, cols, _, _ = detect(photons, read_var, settings, roi)
+        if rows.size:
+            bright.append(sum(_channel_photons(c.read(f, f + 1)[0], maps, rows, cols, roi)
+                              for c in channels))
+    if not bright:
+        raise InputError(f"{movie.path}: no emitters found in {frames.size} sampled frames to "
+                         "scale the polarisation channels; give --polarization-max-photons")
+    return max(float(np.percentile(np.nan_to_num(np.concatenate(bright)), 99)), 1.0)
 
 
 def dask_executor(workers: int | None = None, scheduler: str | None = None):

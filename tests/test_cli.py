@@ -138,11 +138,16 @@ def test_fit_command(tmp_path, default_table_file):
         assert f["x_nm"].shape == (30,) and "crb_x" in f and np.all(f["status"][...] == 0)
         _, truth, _ = read_rois(rois)
         assert np.median(np.abs(f["x_nm"][...] - truth["x_nm"])) < 3.0
+    res = run("fit", str(rois), "--table", str(default_table_file), "-o", str(out))
+    assert res.returncode == 2 and "exists (the fit file); use --overwrite" in res.stderr
     orient = tmp_path / "orient.csv"
     orient.write_text("theta,phi\n" + "1.0472,0.7854\n" * 29)
     res = run("fit", str(rois), "--table", str(default_table_file), "-o", str(out),
-              "--orientation", str(orient))
+              "--orientation", str(orient), "--overwrite")
     assert res.returncode == 2 and "29 orientations for 30 ROIs" in res.stderr
+    res = run("fit", str(rois), "--table", str(default_table_file), "-o", str(rois),
+              "--overwrite")
+    assert res.returncode == 2 and "would overwrite the ROI file" in res.stderr
 
 
 def test_accuracy_script_runs(tmp_path, default_table_file):

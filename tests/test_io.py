@@ -17,7 +17,7 @@ def test_output_pixel_conventions_round_trip(tmp_path):
             "crb_y_nm": np.array([4.0, 5.0]), "z_nm": np.array([-100.0, 50.0]),
             "crb_z_nm": np.array([8.0, 9.0]), "loglik": np.array([-1.0, -2.0]),
             "iterations": np.array([3, 4]), "theta": np.array([0.1, 0.2]),
-            "phi": np.array([0.3, 0.4])}
+            "phi": np.array([0.3, 0.4]), "p_value": np.array([0.5, 1e-5])}
     yaml = write_picasso(tmp_path / "a_locs.hdf5", cols, (64, 80), 10, 108.0)
     with h5py.File(tmp_path / "a_locs.hdf5", "r") as f:
         locs = f["locs"][()]

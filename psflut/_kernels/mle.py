@@ -43,14 +43,21 @@ G_S, G_HALF, G_PIXEL, G_D0, G_DD = range(5)
 N_GEOM = 5
 #: Rows of a ROI's bounds (2, 7): lower and upper bound of each parameter.
 LO, HI = 0, 1
-#: Info columns: log-likelihood (with ln z!), iterations, status.
-INFO_LOGLIK, INFO_ITERATIONS, INFO_STATUS = range(3)
-N_INFO = 3
+#: Info columns: log-likelihood (with ln z!), iterations, status; the Poisson deviance
+#: against the saturated model and the sums over pixels of its mean and variance under
+#: the fitted model (``psflut.gof``).
+INFO_LOGLIK, INFO_ITERATIONS, INFO_STATUS, INFO_DEVIANCE, INFO_DEV_MEAN, INFO_DEV_VAR = \
+    range(6)
+N_INFO = 6
+#: The deviance-moments grid vector: ln μ of the first node, node spacing, node count,
+#: and the 1/μ² coefficient of the variance's large-μ series.
+GOF_START, GOF_STEP, GOF_N, GOF_C = range(4)
 
 SplineTable = namedtuple("SplineTable", ["coef", "P", "geom"])
 TableView = namedtuple("TableView", ["coef", "P", "geom", "nodes", "scan_nodes"])
 FitOptions = namedtuple("FitOptions", ["free", "orient_free", "roi_norm", "n_in_scan",
-                                       "estimate_bg", "n_fixed", "scan_d", "max_iter"])
+                                       "estimate_bg", "n_fixed", "scan_d", "max_iter",
+                                       "gof_table", "gof_grid"])
 FitBatch = namedtuple("FitBatch", ["z", "v", "banks", "wts", "start", "bounds", "bad"])
 FitOutput = namedtuple("FitOutput", ["params", "crb", "info"])
 #: One ROI of a batch (row views of :data:`FitBatch`).
@@ -382,6 +389,24 @@ def _lm(p, lcur, idx, max_iter, roi, tab, opts, s):
 
 
 @njit(**JIT)
+def _deviance_moments(mu, log_mu, table, grid):
+    """Mean and variance of one pixel's Poisson deviance at expected count ``mu``: the
+    table of ``psflut.gof`` (linear in ln μ), its large-μ series above, its first node
+    below."""
+    n = int(grid[GOF_N])
+    t = (log_mu - grid[GOF_START]) / grid[GOF_STEP]
+    if t >= n - 1:
+        return (1.0 + 1.0 / (6.0 * mu) + 1.0 / (6.0 * mu * mu),
+                2.0 + 2.0 / (3.0 * mu) + grid[GOF_C] / (mu * mu))
+    if t <= 0.0:
+        return table[0, 0], table[0, 1]
+    i = int(t)
+    f = t - i
+    return ((1.0 - f) * table[i, 0] + f * table[i + 1, 0],
+            (1.0 - f) * table[i, 1] + f * table[i + 1, 1])
+
+
+@njit(**JIT)
 def _start_values(roi, opts, pixel_nm, p):
     """Start values into ``p``: the rim background (unless given), the
     background-corrected sum (N, unless fixed) and centroid (x, y). Returns the
@@ -575,11 +600,21 @@ def fit_one(roi, tab, opts, s, out):
         if status != FAILED or ns < 2:
             break
     ll = 0.0
+    dev = 0.0
+    dev_mean = 0.0
+    dev_var = 0.0
     mu = s.mu
     r = z.shape[0]
     for i in range(r):
         for j in range(r):
-            ll += z[i, j] * math.log(mu[i, j]) - mu[i, j] - math.lgamma(z[i, j] + 1.0)
+            m = mu[i, j]
+            zij = z[i, j]
+            lm = math.log(m)
+            ll += zij * lm - m - math.lgamma(zij + 1.0)
+            dev += 2.0 * ((zij * (math.log(zij) - lm) if zij > 0.0 else 0.0) - (zij - m))
+            mean, var = _deviance_moments(m, lm, opts.gof_table, opts.gof_grid)
+            dev_mean += mean
+            dev_var += var
     if status != FAILED:
         for q in (X, Y, D):
             if free[q] and (p[q] <= lo[q] + 1e-9 * (1.0 + abs(lo[q]))
@@ -591,6 +626,9 @@ def fit_one(roi, tab, opts, s, out):
     info[INFO_LOGLIK] = ll
     info[INFO_ITERATIONS] = it
     info[INFO_STATUS] = status
+    info[INFO_DEVIANCE] = dev
+    info[INFO_DEV_MEAN] = dev_mean
+    info[INFO_DEV_VAR] = dev_var
 
 
 @njit(**JIT)
