@@ -4,14 +4,19 @@ never over an input or an earlier output, and identified cheaply by their conten
 from __future__ import annotations
 
 import contextlib
+import gc
 import hashlib
 import os
+import re
+import shutil
+import sys
 import tempfile
 from pathlib import Path
 
 from .errors import InputError
 
-__all__ = ["atomic_path", "check_outputs", "fingerprint"]
+__all__ = ["atomic_path", "atomic_hdf5", "stderr_closed", "one_line", "check_outputs",
+           "fingerprint"]
 
 _UMASK = os.umask(0o022)  # read once at import (os.umask only reads by setting)
 os.umask(_UMASK)
@@ -47,6 +52,69 @@ def atomic_path(path):
     except BaseException:
         tmp.unlink(missing_ok=True)  # never leave a half-written file behind
         raise
+
+
+@contextlib.contextmanager
+def atomic_hdf5(path, mode: str = "w", copy_from=None):
+    """An HDF5 file for writing, renamed onto ``path`` when the block succeeds.
+
+    The file is built in memory (h5py's ``core`` driver; ``copy_from`` is read in first
+    for ``mode="r+"``) and written to a temporary file beside ``path`` when the block
+    ends, so a failed write (a full disk, a quota) happens in one place: it becomes one
+    :class:`OSError` naming ``path``, with h5py's own complaints (its objects print
+    tracebacks as they are freed) sent to the null device.
+    """
+    import h5py
+
+    with atomic_path(path) as tmp:
+        if copy_from is not None:
+            shutil.copyfile(copy_from, tmp)
+        f = h5py.File(tmp, mode, driver="core", backing_store=True)
+        try:
+            yield f
+        except BaseException:
+            with stderr_closed():
+                _close(f)
+            raise
+        try:
+            with stderr_closed():
+                f.close()  # the file is written here
+        except (RuntimeError, OSError) as exc:
+            with stderr_closed():
+                _close(f)
+            raise OSError(f"{path}: cannot write ({one_line(exc)})") from None
+
+
+def _close(f) -> None:
+    try:
+        f.close()
+    except Exception:  # noqa: BLE001 - already failing; the temporary file goes away
+        pass
+    del f
+    gc.collect()
+
+
+@contextlib.contextmanager
+def stderr_closed():
+    """The process's standard error (file descriptor 2) sent to the null device."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(devnull)
+
+
+def one_line(exc) -> str:
+    """The gist of an exception in one line (the system's error message if it gives one)."""
+    text = str(exc)
+    m = re.search(r"error message = '([^']+)'", text)
+    return m.group(1) if m else text.strip().splitlines()[0] if text.strip() else \
+        type(exc).__name__
 
 
 def check_outputs(outputs, inputs, overwrite: bool = False) -> None:

@@ -37,7 +37,6 @@ __all__ = ["Camera", "CameraMaps", "MAP_KEYS"]
 
 #: Per-pixel map keys of a camera file and their units.
 MAP_KEYS = {"offset": "ADU", "variance": "ADU²", "adu_per_electron": "ADU per electron"}
-_MAX_MAP_PIXELS = 2 ** 26  # 8192 x 8192: larger maps are refused before reading
 _UNITS_HINT = (" (units: baseline ADU, sensitivity electrons/ADU, maps offset ADU, "
                "variance ADU², adu_per_electron ADU/electron)")
 
@@ -287,6 +286,14 @@ class Camera:
                           variance)
 
 
+def _check_map(p, key, found, dtype, shape) -> None:
+    if tuple(found) != tuple(shape):
+        raise InputError(f"{p}: camera {key} map has shape {tuple(found)}, the movie's "
+                         f"frames are {tuple(shape)}")
+    if dtype.kind not in "iuf":
+        raise InputError(f"{p}: camera {key} map must hold real numbers, got {dtype}")
+
+
 def _read_map(path: str, key: str, shape) -> np.ndarray:
     p = Path(path)
     if not p.is_file():
@@ -294,20 +301,19 @@ def _read_map(path: str, key: str, shape) -> np.ndarray:
     try:
         if p.suffix == ".npy":
             arr = np.load(p, mmap_mode="r", allow_pickle=False)
+            _check_map(p, key, arr.shape, arr.dtype, shape)
         else:
             with h5py.File(p, "r") as f:
                 if key not in f or not isinstance(f[key], h5py.Dataset):
                     raise InputError(f"{p}: no dataset {key!r} ({MAP_KEYS[key]})")
                 ds = f[key]
-                if ds.size > _MAX_MAP_PIXELS:
-                    raise InputError(f"{p}: {key} map of {ds.shape} is too large")
+                _check_map(p, key, ds.shape, ds.dtype, shape)  # before reading it
                 arr = ds[()]
-    except (OSError, ValueError) as exc:
+        arr = np.asarray(arr, dtype=float)
+    except InputError:
+        raise
+    except (OSError, RuntimeError, ValueError, TypeError) as exc:
         raise InputError(f"{p}: cannot read the camera {key} map ({exc})") from None
-    if arr.shape != tuple(shape):
-        raise InputError(f"{p}: camera {key} map has shape {arr.shape}, the movie's frames "
-                         f"are {tuple(shape)}")
-    arr = np.asarray(arr, dtype=float)
     if not np.all(np.isfinite(arr)):
         raise InputError(f"{p}: camera {key} map has NaN or inf values")
     return arr

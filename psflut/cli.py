@@ -6,12 +6,16 @@ Heavy imports happen inside the handlers; user errors exit with status 2 and one
 from __future__ import annotations
 
 import argparse
+import gc
 import math
 import re
+import signal
 import sys
+import threading
 from pathlib import Path
 
-from ._files import check_outputs
+from . import _stop
+from ._files import check_outputs, stderr_closed
 from .errors import InputError
 
 __all__ = ["main"]
@@ -469,14 +473,57 @@ def main(argv=None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
+    # SIGTERM (a batch system's stop, kill) ends the command like Ctrl-C: temporary
+    # files are removed and a localize run keeps its finished chunks for --resume.
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _interrupt) if main_thread else None
+    hook = sys.unraisablehook
+    sys.unraisablehook = _drop_interrupts(hook)
+    _stop.clear()
     try:
         return args.func(args)
     except (InputError, OSError) as exc:
         print(f"psflut {args.command}: error: {exc}", file=sys.stderr)
+        _release_quietly(exc)
+        return 2
+    except MemoryError:
+        print(f"psflut {args.command}: error: out of memory (choose smaller inputs, chunks "
+              "or tables)", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"psflut {args.command}: interrupted", file=sys.stderr)
+        hint = " (--resume continues)" if args.command == "localize" else ""
+        print(f"psflut {args.command}: interrupted{hint}", file=sys.stderr)
         return 130
+    finally:
+        sys.unraisablehook = hook
+        if main_thread:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _interrupt(signum, frame):
+    # Raised here (usually enough) and flagged for the next check of the long loops,
+    # for when the signal lands where Python swallows exceptions (a destructor).
+    _stop.request()
+    raise KeyboardInterrupt
+
+
+def _drop_interrupts(hook):
+    """An unraisable-exception hook that drops the KeyboardInterrupt of a stop landing in
+    a destructor (the stop stays requested and is raised at the next check)."""
+    def quiet(unraisable):
+        if not issubclass(unraisable.exc_type, KeyboardInterrupt):
+            hook(unraisable)
+    return quiet
+
+
+def _release_quietly(exc) -> None:
+    """Free what the failed command still holds (its frames) with stderr closed: after a
+    failed write, h5py's objects print their own tracebacks as they are freed, and the
+    one-line error has already said it."""
+    with stderr_closed():
+        while exc is not None:
+            exc.__traceback__, exc.__cause__, exc = None, None, exc.__context__
+        gc.collect()
 
 
 if __name__ == "__main__":  # pragma: no cover

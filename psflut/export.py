@@ -26,7 +26,7 @@ import h5py
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
-from ._files import atomic_path
+from ._files import atomic_hdf5
 from ._version import __version__
 from .errors import InputError
 
@@ -79,7 +79,7 @@ def export_spline(table, theta: float, phi: float, path) -> Path:
     sub = combined[m - 1:g.nd - m + 1, lo:hi, lo:hi]
     coeff = _power_coefficients(sub).astype(np.float32)
     path = Path(path)
-    with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
+    with atomic_hdf5(path) as f:
         f.create_dataset("coeff", data=coeff)
         a = f.attrs
         a["layout"] = "coeff[i + 4j + 16k] of x^i y^j z^k, (64, nx-1, ny-1, nz-1)"

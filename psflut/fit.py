@@ -433,6 +433,8 @@ def fit_rois(table, rois, theta, phi, params: str = "xydNb", background=None, ph
         Orientation, rad (estimates handed to the fitter; start values when fitted). Any
         real values: they are mapped by the PSF's symmetries; fitted orientations are
         reported with θ in [0, π/2] and φ in [0, 2π) (μ and −μ give the same PSF).
+        Scalars evaluate the table collapsed to one bank (faster; its float32 rounding
+        moves fits by ~1e-5 nm against per-ROI arrays of the same values).
     params : str
         ``"xydNb"`` (default), ``"xyd"`` (the paper: background given or from the ROI
         rim, N = sum(ROI − bg) with the ROI-normalised model unless ``photons`` is
@@ -506,6 +508,7 @@ def fit_rois(table, rois, theta, phi, params: str = "xydNb", background=None, ph
     n = rois.shape[0]
     if n == 0:
         raise InputError("rois is empty")
+    shared = np.ndim(theta) == 0 and np.ndim(phi) == 0
     theta = per_roi("theta", theta, n)
     phi = per_roi("phi", phi, n)
     # Start values (rim background, sum, centroid) and the no-signal check happen in the
@@ -547,7 +550,7 @@ def fit_rois(table, rois, theta, phi, params: str = "xydNb", background=None, ph
     free = np.zeros(mle.N_PARAMS, bool)
     free[list(idx)] = True
 
-    coef, banks, wts = _fit_banks(table, theta, phi, orient_free)
+    coef, banks, wts = _fit_banks(table, theta, phi, orient_free, shared)
     if d_start_nm is None:
         if not (isinstance(scan_step_nm, (int, float, np.number))
                 and scan_step_nm >= g.dd_nm):
@@ -592,17 +595,20 @@ def fit_rois(table, rois, theta, phi, params: str = "xydNb", background=None, ph
                          info[:, mle.INFO_DEV_VAR], len(idx) + paper_mode)))
 
 
-def _fit_banks(table, theta, phi, orient_free):
+def _fit_banks(table, theta, phi, orient_free, shared):
     """Coefficients, per-ROI banks (n, k) and weights (n, 1, k) for the fit kernel.
 
-    One orientation for all ROIs (the common case) precombines the table into a single
-    bank once, so every evaluation touches one bank instead of all the layout's.
+    One orientation given for all ROIs (scalars, the common case) precombines the table
+    into a single bank once, so every evaluation touches one bank instead of all the
+    layout's. The choice follows the caller's arguments, not their values: per-ROI arrays
+    always take the per-bank path, so a ROI's fit never depends on which other ROIs share
+    its call (the two paths differ by the float32 rounding of the combined bank).
     """
     n = theta.size
     if orient_free:  # the kernel recomputes the weights at every step
         banks, _ = table.bank_weights(theta, phi)
         return table.coefficients, banks, np.ones((n, 1, banks.shape[1]))
-    if np.all(theta == theta[0]) and np.all(phi == phi[0]):
+    if shared:
         coef = table.combined(float(theta[0]), float(phi[0]))
         return coef, np.zeros((n, 1), np.int64), np.ones((n, 1, 1))
     banks, w = table.bank_weights(theta, phi)

@@ -25,7 +25,7 @@ from typing import Callable
 import h5py
 import numpy as np
 
-from ._files import atomic_path
+from ._files import atomic_hdf5, atomic_path
 from ._version import __version__
 from .camera import CameraMaps
 from .errors import InputError
@@ -59,7 +59,7 @@ def write_rois(path, rois, truth=None, optics=None, axial_term="exact", settings
         JSON-serialisable description of how the ROIs were made.
     """
     path = Path(path)
-    with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
+    with atomic_hdf5(path) as f:
         f.attrs["format"] = ROIS_FORMAT
         f.attrs["format_version"] = ROIS_FORMAT_VERSION
         f.attrs["psflut_version"] = __version__
@@ -76,8 +76,14 @@ def write_rois(path, rois, truth=None, optics=None, axial_term="exact", settings
                 g.create_dataset(name, data=arr)
 
 
+#: Largest ROI file read (bytes of the ROI array, float64).
+MAX_ROI_BYTES = 8 << 30
+
+
 def read_rois(path):
     """Read a ROI stack written by :func:`write_rois`.
+
+    Shapes and sizes are checked before anything is read; a damaged file gives one line.
 
     Returns
     -------
@@ -92,20 +98,37 @@ def read_rois(path):
         raise InputError(f"{path}: no such file") from None
     except OSError as exc:
         raise InputError(f"{path}: not an HDF5 file ({exc})") from None
-    with f:
-        if f.attrs.get("format") != ROIS_FORMAT:
-            raise InputError(f"{path}: not a psflut ROI file (format attribute missing)")
-        version = int(f.attrs.get("format_version", -1))
-        if version != ROIS_FORMAT_VERSION:
-            raise InputError(f"{path}: ROI format version {version}, this psflut reads "
-                             f"{ROIS_FORMAT_VERSION}")
-        rois = f["rois"]
-        if rois.ndim != 3 or rois.shape[1] != rois.shape[2]:
-            raise InputError(f"{path}: rois must have shape (n, roi, roi), got {rois.shape}")
-        data = rois[...]
-        truth = {k: v[...] for k, v in f["truth"].items()} if "truth" in f else {}
-        attrs = dict(f.attrs)
-    return data, truth, attrs
+    try:
+        with f:
+            return _read_rois(f, path)
+    except InputError:
+        raise
+    except (OSError, RuntimeError, KeyError, ValueError, TypeError) as exc:
+        raise InputError(f"{path}: damaged ROI file ({type(exc).__name__}: {exc})") from None
+
+
+def _read_rois(f, path):
+    if f.attrs.get("format") != ROIS_FORMAT:
+        raise InputError(f"{path}: not a psflut ROI file (format attribute missing)")
+    version = f.attrs.get("format_version", -1)
+    if not isinstance(version, (int, np.integer)) or version != ROIS_FORMAT_VERSION:
+        raise InputError(f"{path}: ROI format version {version}, this psflut reads "
+                         f"{ROIS_FORMAT_VERSION}")
+    rois = f.get("rois")
+    if not isinstance(rois, h5py.Dataset) or rois.ndim != 3 or rois.shape[1] != rois.shape[2]:
+        raise InputError(f"{path}: rois must have shape (n, roi, roi), got "
+                         f"{getattr(rois, 'shape', None)}")
+    if rois.dtype.kind not in "iuf" or 8 * rois.size > MAX_ROI_BYTES:
+        raise InputError(f"{path}: rois of {rois.shape} {rois.dtype}: must be numbers, at "
+                         f"most {MAX_ROI_BYTES >> 30} GB")
+    n = rois.shape[0]
+    truth = {}
+    for k, v in (f["truth"].items() if isinstance(f.get("truth"), h5py.Group) else ()):
+        if not isinstance(v, h5py.Dataset) or v.shape != (n,):
+            raise InputError(f"{path}: truth/{k} must be one value per ROI ({n},), got "
+                             f"{getattr(v, 'shape', None)}")
+        truth[k] = v[...]
+    return rois[...].astype(float), truth, dict(f.attrs)
 
 
 def write_fits(path, result, attrs: dict) -> None:
@@ -116,7 +139,7 @@ def write_fits(path, result, attrs: dict) -> None:
     attribute ``status_names`` maps them). Root attributes: ``format``,
     ``format_version``, ``params`` and the given ``attrs`` (provenance).
     """
-    with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
+    with atomic_hdf5(path) as f:
         f.attrs["format"] = FITS_FORMAT
         f.attrs["format_version"] = FITS_FORMAT_VERSION
         f.attrs["params"] = result.params
@@ -172,8 +195,9 @@ def read_columns(path, required, max_rows=None, optional=()) -> dict:
                 warnings.simplefilter("ignore")  # an empty file: reported below
                 table = np.genfromtxt(path, delimiter=",", names=True, dtype=float,
                                       max_rows=max_rows, deletechars="")
-        except (ValueError, TypeError, UnicodeDecodeError) as exc:
-            raise InputError(f"{path}: not a CSV with a header ({exc})") from None
+        except (ValueError, TypeError, IndexError, UnicodeDecodeError) as exc:
+            raise InputError(f"{path}: not a CSV with a header ({type(exc).__name__}: "
+                             f"{exc})") from None
         names = table.dtype.names or ()
         for k in (*required, *optional):
             if k not in names:
@@ -215,13 +239,12 @@ LOCS_FORMAT = "psflut-localizations"
 def write_part(path, cols: dict, counts: dict, ident: dict) -> None:
     """One finished chunk: its columns, counts and identity (run, chunk, frame range),
     written atomically."""
-    with atomic_path(path) as tmp:
-        with h5py.File(tmp, "w") as f:
-            for k, v in cols.items():
-                f.create_dataset(k, data=v)
-            for k, v in counts.items():
-                f.attrs[k] = int(v)
-            f.attrs[_PART_IDENT] = json.dumps(ident, sort_keys=True)
+    with atomic_hdf5(path) as f:
+        for k, v in cols.items():
+            f.create_dataset(k, data=v)
+        for k, v in counts.items():
+            f.attrs[k] = int(v)
+        f.attrs[_PART_IDENT] = json.dumps(ident, sort_keys=True)
 
 
 _PART_IDENT = "part"
@@ -259,17 +282,16 @@ def check_part(path, names, run: str, chunk: int, start: int, stop: int) -> str 
 
 def write_localizations(path, cols: dict, units: dict, meta: dict, summary: dict) -> None:
     """The native file: one dataset per column (with its unit), provenance, summary."""
-    with atomic_path(path) as tmp:
-        with h5py.File(tmp, "w") as f:
-            f.attrs["format"] = LOCS_FORMAT
-            f.attrs["format_version"] = 1
-            f.attrs["provenance"] = json.dumps(meta, sort_keys=True, default=str)
-            f.attrs["summary"] = json.dumps(summary, sort_keys=True)
-            f.attrs["psflut_version"] = __version__
-            g = f.create_group("localizations")
-            for k, v in cols.items():
-                ds = g.create_dataset(k, data=v)
-                ds.attrs["unit"] = units.get(k, "")
+    with atomic_hdf5(path) as f:
+        f.attrs["format"] = LOCS_FORMAT
+        f.attrs["format_version"] = 1
+        f.attrs["provenance"] = json.dumps(meta, sort_keys=True, default=str)
+        f.attrs["summary"] = json.dumps(summary, sort_keys=True)
+        f.attrs["psflut_version"] = __version__
+        g = f.create_group("localizations")
+        for k, v in cols.items():
+            ds = g.create_dataset(k, data=v)
+            ds.attrs["unit"] = units.get(k, "")
 
 
 def read_localizations(path) -> tuple[dict, dict]:
@@ -310,9 +332,8 @@ def write_picasso(path, cols: dict, frame_shape, n_frames: int, pixel_nm: float)
     for k, _ in PICASSO_FIELDS:
         locs[k] = src[k]
     path = Path(path)
-    with atomic_path(path) as tmp:
-        with h5py.File(tmp, "w") as f:
-            f.create_dataset("locs", data=locs)
+    with atomic_hdf5(path) as f:
+        f.create_dataset("locs", data=locs)
     yaml_path = path.with_suffix(".yaml")
     text = (f"Frames: {int(n_frames)}\nHeight: {int(frame_shape[0])}\n"
             f"Width: {int(frame_shape[1])}\nPixelsize: {float(pixel_nm)}\n"

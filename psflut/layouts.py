@@ -117,6 +117,9 @@ class DipoleBasis(Layout):
         f.create_dataset("P", data=table.P)
 
     def read_extras(self, f, recipe, path, expected_P):
+        if f["banks"].shape != (6,) or f["P"].shape != (3, 3):  # before reading them
+            raise TableError(f"{path}: banks {f['banks'].shape} and P {f['P'].shape}, "
+                             "expected (6,) and (3, 3)")
         banks = f["banks"][...]
         P = f["P"][...]
         if P.shape != (3, 3) or not np.allclose(P, expected_P, rtol=1e-10, atol=0):
@@ -170,8 +173,11 @@ class OrientationGrid(Layout):
         f.create_dataset("banks", data=table.banks).attrs["columns"] = "theta_rad,phi_rad"
 
     def read_extras(self, f, recipe, path, expected_P):
-        banks = f["banks"][...]
         tt, pp = self._flat_nodes(recipe.table)
+        if f["banks"].shape != (tt.size, 2):  # before reading it
+            raise TableError(f"{path}: orientation nodes {f['banks'].shape}, expected "
+                             f"{(tt.size, 2)}")
+        banks = f["banks"][...]
         if banks.shape != (tt.size, 2) or not np.allclose(banks, np.stack([tt, pp], 1)):
             raise TableError(f"{path}: orientation nodes differ from the recipe's grid")
         return banks, expected_P

@@ -22,7 +22,7 @@ import math
 import shutil
 import time
 import warnings
-from concurrent.futures import Executor, ThreadPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, Executor, ThreadPoolExecutor, wait
 from pathlib import Path
 
 import numpy as np
@@ -30,13 +30,22 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 from tqdm import tqdm
 
+from . import _stop
 from ._checks import check_choice, check_int, check_number, check_roi_size
 from ._files import atomic_path, check_outputs, fingerprint
 from .camera import Camera, CameraMaps
 from .errors import InputError
 from .fit import best_of, fit_orientation, fit_rois
-from .io import (check_formats, check_part, format_paths, read_columns, read_part,
-                 write_formats, write_localizations, write_part)
+from .io import (
+    check_formats,
+    check_part,
+    format_paths,
+    read_columns,
+    read_part,
+    write_formats,
+    write_localizations,
+    write_part,
+)
 from .movie import open_movie
 from .params import PARAM_SETS
 from .plots import plot_localizations
@@ -471,8 +480,8 @@ def process_chunk(movie_path, table_path, camera: Camera, settings: LocalizeSett
             theta, phi = res.theta, res.phi
         else:
             theta = np.concatenate([p[3] for p in pieces])
-            res = fit_rois(table, rois, theta, phi, params=settings.params, camera=cam,
-                           background=bg)
+            res = fit_rois(table, rois, *_orientation_args(orient, settings, theta, phi),
+                           params=settings.params, camera=cam, background=bg)
         pix = table.optics.pixel_size_nm
         # A ROI whose fit reached the table's lateral offset bound was centred off the
         # emitter (the maximum of a donut-like PSF sits on its ring): re-centre it on the
@@ -491,9 +500,10 @@ def process_chunk(movie_path, table_path, camera: Camera, settings: LocalizeSett
             new_rois = np.stack([extract_rois(frames[f], nr[i:i + 1], nc[i:i + 1], roi)[0]
                                  for i, f in enumerate(local)])
             new_cam = maps.cutouts(nr, nc, roi)
-            start_theta, start_phi = (res.theta, res.phi) if orient_free else (theta, phi)
-            again = fit_rois(table, new_rois, start_theta[redo], start_phi[redo],
-                             params=settings.params, camera=new_cam,
+            start = (res.theta[redo], res.phi[redo]) if orient_free and settings.theta is None \
+                else _orientation_args(orient if pol is None else pol, settings, theta[redo],
+                                       phi[redo])
+            again = fit_rois(table, new_rois, *start, params=settings.params, camera=new_cam,
                              background=None if bg is None else bg[redo])
             better = again.loglik > res.loglik[redo]
             take = redo[better]
@@ -517,6 +527,14 @@ def process_chunk(movie_path, table_path, camera: Camera, settings: LocalizeSett
     ints = ("frame", "iterations", "status", "molecule_id")
     out = {k: np.asarray(v, np.int64 if k in ints else float) for k, v in out.items()}
     return out, counts
+
+
+def _orientation_args(source, settings, theta, phi):
+    """The orientation to hand to fit_rois: the scalars of a constant orientation (the
+    table collapsed to one bank, whatever the chunk holds), else per-ROI arrays."""
+    if source is None and settings.theta is not None:
+        return settings.theta, settings.phi
+    return theta, phi
 
 
 def _replace_rows(res, idx, other, sel):
@@ -693,7 +711,7 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
                                    None if polarization is None
                                    else tuple(map(str, polarization))): (i, a, b)
                    for i, a, b in todo}
-        for fut in tqdm(as_completed(futures), total=len(futures), desc="localize",
+        for fut in tqdm(_as_completed(futures), total=len(futures), desc="localize",
                         unit="chunk", disable=not progress):
             i, a, b = futures[fut]
             try:
@@ -743,6 +761,15 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
     shutil.rmtree(parts)
     summary["written"] = [str(p) for p in written]
     return summary
+
+
+def _as_completed(futures, poll_s: float = 0.2):
+    """``as_completed`` that looks for a stop request while it waits."""
+    pending = set(futures)
+    while pending:
+        done, pending = wait(pending, timeout=poll_s, return_when=FIRST_COMPLETED)
+        _stop.check()
+        yield from done
 
 
 def _warn_dark_level(movie, echo) -> None:

@@ -8,6 +8,8 @@ camera counts (ADU).
 
 from __future__ import annotations
 
+import contextlib
+import logging
 import re
 from pathlib import Path
 
@@ -17,7 +19,10 @@ import tifffile
 
 from .errors import InputError
 
-__all__ = ["Movie", "open_movie"]
+__all__ = ["Movie", "open_movie", "MAX_FRAME_PIXELS"]
+
+#: Largest frame read (pixels); a small file cannot make psflut allocate more.
+MAX_FRAME_PIXELS = 1 << 28
 
 
 class Movie:
@@ -42,10 +47,16 @@ class Movie:
         if not 0 <= start <= stop <= self.n_frames:
             raise InputError(f"{self.path}: frames {start}..{stop} outside 0..{self.n_frames}")
         try:
-            return np.asarray(self._reader(start, stop), dtype=float)
-        except (OSError, ValueError, KeyError) as exc:
-            raise InputError(f"{self.path}: cannot read frames {start}..{stop} ({exc})") \
-                from None
+            with _quiet_tifffile():
+                frames = np.asarray(self._reader(start, stop), dtype=float)
+        except Exception as exc:  # noqa: BLE001 - any reader failure is the file's fault
+            raise InputError(f"{self.path}: cannot read frames {start}..{stop - 1} "
+                             f"({type(exc).__name__}: {exc})") from None
+        if frames.shape != (stop - start, *self.shape):
+            raise InputError(f"{self.path}: frames {start}..{stop - 1} read as "
+                             f"{frames.shape}, expected {(stop - start, *self.shape)} "
+                             "(truncated or damaged)")
+        return frames
 
     def __repr__(self):
         return f"Movie({str(self.path)!r}, {self.kind}, {self.n_frames} x {self.shape})"
@@ -74,27 +85,38 @@ def open_movie(path) -> Movie:
     raise InputError(f"{p}: unknown movie format {suffix!r} (use .tif, .ome.tif, .npy, .h5)")
 
 
+def _check_shape(p, shape) -> None:
+    if 0 in shape:
+        raise InputError(f"{p}: the movie has no frames (shape {tuple(shape)})")
+    if shape[1] * shape[2] > MAX_FRAME_PIXELS:
+        raise InputError(f"{p}: frames of {shape[1]} x {shape[2]} pixels are larger than "
+                         f"{MAX_FRAME_PIXELS} pixels")
+
+
 def _array(p, kind, arr):
     if arr.ndim == 2:
         arr = arr[None]
-    if arr.ndim != 3 or min(arr.shape) < 1:
+    if arr.ndim != 3:
         raise InputError(f"{p}: a movie must be (frames, height, width), got {arr.shape}")
-    if not np.issubdtype(arr.dtype, np.number):
-        raise InputError(f"{p}: movie data must be numbers, got {arr.dtype}")
+    _check_shape(p, arr.shape)
+    if not np.issubdtype(arr.dtype, np.number) or arr.dtype.kind == "c":
+        raise InputError(f"{p}: movie data must be real numbers, got {arr.dtype}")
     return Movie(p, kind, arr.shape[0], arr.shape[1:], lambda a, b: arr[a:b])
 
 
 def _tiff(p):
-    with tifffile.TiffFile(p) as tf:
+    with _quiet_tifffile(), tifffile.TiffFile(p) as tf:
         series = tf.series[0]
         shape = series.shape
         pixel_nm = _ome_pixel_nm(tf.ome_metadata) if tf.is_ome else None
-    if len(shape) == 2:
-        shape = (1,) + tuple(shape)
-    if len(shape) != 3:
-        raise InputError(f"{p}: expected one stack of 2-D frames, got shape {shape}")
+        if len(shape) == 2:
+            shape = (1,) + tuple(shape)
+        if len(shape) != 3:
+            raise InputError(f"{p}: expected one stack of 2-D frames, got shape {shape}")
+        _check_tiff_complete(p, tf, series, shape)
     try:
-        arr = tifffile.memmap(p, mode="r")
+        with _quiet_tifffile():
+            arr = tifffile.memmap(p, mode="r")
         movie = _array(p, "tiff", arr.reshape(shape))
         movie.pixel_size_nm = pixel_nm
         return movie
@@ -108,6 +130,40 @@ def _tiff(p):
     return Movie(p, "tiff", shape[0], shape[1:], read, pixel_nm)
 
 
+def _check_tiff_complete(p, tf, series, shape) -> None:
+    """Refuse a TIFF that declares more frames or bytes than the file holds (truncated)."""
+    if shape[0] == 0 or 0 in shape:
+        raise InputError(f"{p}: the movie has no frames")
+    declared = [m.get("shape") for m in (tf.shaped_metadata or ()) if isinstance(m, dict)]
+    if declared and declared[0] and len(declared[0]) >= 3 and \
+            int(np.prod(declared[0][:-2])) != shape[0]:
+        raise InputError(f"{p}: declares {int(np.prod(declared[0][:-2]))} frames but holds "
+                         f"{shape[0]} (truncated or damaged)")
+    size = tf.filehandle.size
+    if series.dataoffset is not None:  # contiguous: the whole stack must be in the file
+        if series.dataoffset + series.nbytes > size:
+            raise InputError(f"{p}: the file ends before its last frame (truncated)")
+        return
+    pages = series.pages
+    if len(pages) < shape[0]:
+        raise InputError(f"{p}: {len(pages)} pages for {shape[0]} frames (truncated)")
+    last = pages[shape[0] - 1]
+    if last is None or max(o + n for o, n in zip(last.dataoffsets, last.databytecounts)) > size:
+        raise InputError(f"{p}: the file ends before its last frame (truncated)")
+
+
+@contextlib.contextmanager
+def _quiet_tifffile():
+    """tifffile logs its own complaints about damaged files; psflut reports one line."""
+    logger = logging.getLogger("tifffile")
+    level = logger.level
+    logger.setLevel(logging.CRITICAL)
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
+
+
 def _hdf5(p):
     with h5py.File(p, "r") as f:
         if "movie" in f:
@@ -118,9 +174,12 @@ def _hdf5(p):
                 raise InputError(f"{p}: no dataset 'movie' and not exactly one 3-D dataset")
             name = names[0]
         ds = f[name]
-        if ds.ndim != 3:
+        if not isinstance(ds, h5py.Dataset) or ds.ndim != 3:
             raise InputError(f"{p}: dataset {name!r} must be (frames, height, width)")
+        if ds.dtype.kind not in "iuf":
+            raise InputError(f"{p}: movie data must be numbers, got {ds.dtype}")
         n, shape = ds.shape[0], ds.shape[1:]
+        _check_shape(p, (n, *shape))
 
     def read(a, b):
         with h5py.File(p, "r") as f:

@@ -19,7 +19,11 @@ from typing import Any, Mapping
 from ._toml import read_toml, reject_unknown, section, toml_value
 from .errors import ConfigError
 
-__all__ = ["OpticalSystem", "RECIPE_SECTIONS"]
+__all__ = ["OpticalSystem", "RECIPE_SECTIONS", "MAX_PUPIL_SAMPLES"]
+
+#: Finest pupil sampling accepted (the direct model holds 6 complex fields of this
+#: size squared: 0.4 GB at 2049).
+MAX_PUPIL_SAMPLES = 2049
 
 #: Top-level sections a recipe TOML may hold. ``optics`` is read here; ``table``
 #: belongs to the table builder and is ignored by :meth:`OpticalSystem.from_toml`.
@@ -54,7 +58,7 @@ class OpticalSystem:
     pixel_size_nm : float
         Camera pixel size in object space, nm.
     pupil_samples : int
-        Pupil samples across the pupil diameter (odd, >= 15).
+        Pupil samples across the pupil diameter (odd, 15 … 2049).
     zernike : mapping of int to float
         Noll index -> RMS-normalised Zernike coefficient in radians of pupil phase.
         Noll 1 (piston) and 4 (defocus, its own parameter) are rejected; tilt
@@ -96,8 +100,10 @@ class OpticalSystem:
             raise ConfigError(
                 f"optics: na ({self.na}) must be below n_sample ({self.n_sample})")
         ps = self.pupil_samples
-        if isinstance(ps, bool) or not isinstance(ps, Integral) or ps < 15 or ps % 2 == 0:
-            raise ConfigError(f"optics: pupil_samples must be an odd integer >= 15, got {ps!r}")
+        if isinstance(ps, bool) or not isinstance(ps, Integral) or not \
+                15 <= ps <= MAX_PUPIL_SAMPLES or ps % 2 == 0:
+            raise ConfigError(f"optics: pupil_samples must be an odd integer in 15.."
+                              f"{MAX_PUPIL_SAMPLES}, got {ps!r}")
         object.__setattr__(self, "pupil_samples", int(ps))
         zern = {}
         for key, value in dict(self.zernike).items():

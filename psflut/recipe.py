@@ -24,6 +24,11 @@ from .pupil import AXIAL_TERMS
 __all__ = ["TableConfig", "Recipe"]
 
 
+#: Integer table keys and their accepted ranges (upper bounds keep a recipe from asking
+#: for more memory than any machine has; the build also checks its memory estimate).
+INTEGER_RANGES = {"roi_max_px": (1, 255), "nodes_per_px": (1, 32),
+                  "subsamples_per_node": (1, 64), "margin_nodes": (3, 16)}
+
 _UNITS = {
     "layout": "dipole-basis (exact for every orientation) or orientation-grid",
     "axial_term": "exact or hinterer2022 (the published code's axial term)",
@@ -92,11 +97,12 @@ class TableConfig:
         if self.axial_term not in AXIAL_TERMS:
             raise ConfigError(f"table: axial_term must be one of {', '.join(AXIAL_TERMS)}, "
                               f"got {self.axial_term!r}")
-        for name, low in (("roi_max_px", 1), ("nodes_per_px", 1),
-                          ("subsamples_per_node", 1), ("margin_nodes", 3)):
+        for name, (low, high) in INTEGER_RANGES.items():
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, Integral) or value < low:
-                raise ConfigError(f"table: {name} must be an integer >= {low}, got {value!r}")
+            if isinstance(value, bool) or not isinstance(value, Integral) or \
+                    not low <= value <= high:
+                raise ConfigError(f"table: {name} must be an integer in {low}..{high}, "
+                                  f"got {value!r}")
             object.__setattr__(self, name, int(value))
         if self.roi_max_px % 2 == 0:
             raise ConfigError(f"table: roi_max_px must be odd, got {self.roi_max_px}")

@@ -23,7 +23,6 @@ import fcntl
 import hashlib
 import math
 import os
-import shutil
 import time
 from pathlib import Path
 
@@ -31,8 +30,9 @@ import h5py
 import numpy as np
 from tqdm import tqdm
 
+from . import _stop
 from ._checks import check_int, check_roi_size
-from ._files import atomic_path
+from ._files import atomic_hdf5, atomic_path
 from ._kernels import spline as _spline
 from ._roi import DERIVATIVE_KEYS, broadcast_emitters, check_normalize, finish_roi
 from ._version import __version__
@@ -44,7 +44,7 @@ from .optics import OpticalSystem
 from .recipe import Recipe, TableConfig
 
 __all__ = ["PSFTable", "TableGrid", "build_table", "build_or_open", "update_manifest",
-           "table_nbytes", "TABLE_FORMAT", "TABLE_FORMAT_VERSION", "TOLERANCES",
+           "table_nbytes", "build_nbytes", "TABLE_FORMAT", "TABLE_FORMAT_VERSION", "TOLERANCES",
            "MAX_TABLE_BYTES"]
 
 TABLE_FORMAT = "psflut-table"
@@ -115,6 +115,26 @@ class TableGrid:
 #: Largest table build_table makes (bytes of float32 coefficients; the build needs about
 #: twice this in memory).
 MAX_TABLE_BYTES = 16e9
+
+
+#: Largest working memory a build may need (the sample grid of one defocus plane and the
+#: padded node values), bytes.
+MAX_BUILD_BYTES = 8e9
+
+
+def build_nbytes(recipe: Recipe) -> int:
+    """Estimated peak working memory of :func:`build_table` for ``recipe``, bytes: the
+    six complex pupil fields, one defocus plane's DFT intermediates and samples on the
+    grid of step pixel/(s·q), and the padded float64 node values."""
+    cfg = recipe.table
+    grid = TableGrid.from_config(cfg)
+    n_pupil = recipe.optics.pupil_samples
+    sq = cfg.nodes_per_px * cfg.subsamples_per_node
+    n_side = grid.nu + 2 * _PREFILTER_PAD
+    points = (n_side - 1) * cfg.subsamples_per_node + sq
+    per_plane = 16 * 6 * (n_pupil * n_pupil + points * n_pupil + points * points) \
+        + 8 * 6 * points * points
+    return int(per_plane + 8 * 6 * (grid.nd + 2 * _PREFILTER_PAD) * n_side * n_side)
 
 
 def table_nbytes(cfg: TableConfig) -> int:
@@ -226,6 +246,11 @@ def build_table(recipe=None, layout: str | None = None, progress: bool = True,
     if size > MAX_TABLE_BYTES:
         raise InputError(f"table would hold {size / 1e9:.1f} GB of coefficients, more than "
                          f"the {MAX_TABLE_BYTES / 1e9:.0f} GB limit; coarsen the grid")
+    work = build_nbytes(rec)
+    if work > MAX_BUILD_BYTES:
+        raise InputError(f"building this table would need {work / 1e9:.1f} GB of memory, "
+                         f"more than the {MAX_BUILD_BYTES / 1e9:.0f} GB limit; lower "
+                         "nodes_per_px x subsamples_per_node or pupil_samples")
     t0 = time.perf_counter()
     model = DirectPSF(rec.optics, cfg.axial_term)
     pad = _PREFILTER_PAD
@@ -234,6 +259,7 @@ def build_table(recipe=None, layout: str | None = None, progress: bool = True,
     values = np.empty((6, d_nodes.size, n_side, n_side))
     for k, d in enumerate(tqdm(d_nodes, desc="tabulate", unit="plane", disable=not progress,
                                leave=False)):
+        _stop.check()
         values[:, k] = basis_node_values(model, cfg, float(d), pad)
     basis = np.stack([_prefilter(v, pad) for v in values])  # (6, nd, nv, nu) float64
     del values
@@ -532,6 +558,7 @@ class PSFTable:
             ref_g = {k: np.empty((n, roi, roi)) for k in DERIVATIVE_KEYS}
             for lo in tqdm(range(0, n, chunk), desc=f"validate {prefix or 'table'}".strip("_ "),
                            unit="chunk", disable=not progress, leave=False):
+                _stop.check()
                 sl = slice(lo, lo + chunk)
                 img, gr = model.roi(th[sl], ph[sl], x[sl], y[sl], d[sl], roi=roi,
                                     oversampling=q, derivatives=True)
@@ -576,7 +603,7 @@ class PSFTable:
         Path
         """
         path = Path(path)
-        with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
+        with atomic_hdf5(path) as f:
             a = f.attrs
             a["format"] = TABLE_FORMAT
             a["format_version"] = TABLE_FORMAT_VERSION
@@ -605,10 +632,8 @@ class PSFTable:
         readers always see a complete table.
         """
         path = Path(path or self.path)
-        with atomic_path(path) as tmp:
-            shutil.copyfile(path, tmp)
-            with h5py.File(tmp, "r+") as f:
-                _write_validation(f, self.validation)
+        with atomic_hdf5(path, "r+", copy_from=path) as f:
+            _write_validation(f, self.validation)
 
     @classmethod
     def open(cls, path, optics: OpticalSystem | None = None,
@@ -645,8 +670,8 @@ class PSFTable:
                 table = cls._read(f, path)
         except TableError:
             raise
-        except (KeyError, OSError, ValueError, TypeError, AttributeError, IndexError,
-                UnicodeDecodeError) as exc:
+        except (KeyError, OSError, RuntimeError, ValueError, TypeError, AttributeError,
+                IndexError, UnicodeDecodeError) as exc:
             raise TableError(f"{path}: corrupted psflut table ({exc})") from None
         except MemoryError:
             raise TableError(f"{path}: table too large for this machine's memory") from None

@@ -140,6 +140,13 @@ def test_fit_command(tmp_path, default_table_file):
         assert np.median(np.abs(f["x_nm"][...] - truth["x_nm"])) < 3.0
     res = run("fit", str(rois), "--table", str(default_table_file), "-o", str(out))
     assert res.returncode == 2 and "exists (the fit file); use --overwrite" in res.stderr
+    other = tmp_path / "other.h5"  # ROIs simulated with other optics than the table's
+    assert main(["simulate", "-o", str(other), "--n", "5", "--optics", str(
+        _recipe_with(tmp_path, "pixel_size_nm = 216.0"))]) == 0
+    res = run("fit", str(other), "--table", str(default_table_file), "-o",
+              str(tmp_path / "of.h5"))
+    assert res.returncode == 0 and "simulated with other optics" in res.stderr, res.stderr
+    assert "5 with p < 1e-3" in res.stdout
     orient = tmp_path / "orient.csv"
     orient.write_text("theta,phi\n" + "1.0472,0.7854\n" * 29)
     res = run("fit", str(rois), "--table", str(default_table_file), "-o", str(out),
@@ -148,6 +155,12 @@ def test_fit_command(tmp_path, default_table_file):
     res = run("fit", str(rois), "--table", str(default_table_file), "-o", str(rois),
               "--overwrite")
     assert res.returncode == 2 and "would overwrite the ROI file" in res.stderr
+
+
+def _recipe_with(tmp_path, line):
+    path = tmp_path / "optics.toml"
+    path.write_text(f"[optics]\n{line}\n")
+    return path
 
 
 def test_accuracy_script_runs(tmp_path, default_table_file):

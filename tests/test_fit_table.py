@@ -251,36 +251,40 @@ def test_orientation_fit_from_theta_zero(table, model):
     assert abs(np.median(res.theta[res.status == 0]) - 0.6) < 0.02
 
 
-def test_results_do_not_depend_on_batch_order(table, model):
-    """Per-thread scratch is reused across ROIs: a mixed batch in any order, or one ROI at
-    a time, must give the same fits."""
-    rois, _ = simulate_rois(table.optics, 12, 0.8, PHI, -250.0, 5e5, 30.0, rng=13,
+def _assert_same_fits(a, b, rows=slice(None)):
+    """Every field of two FitResults equal bit for bit (b's rows ``rows``)."""
+    for name, value in a.__dict__.items():
+        if isinstance(value, np.ndarray):
+            assert np.array_equal(value, getattr(b, name)[rows]), name
+        elif isinstance(value, dict):
+            for k in value:
+                assert np.array_equal(value[k], b.crb[k][rows]), f"crb {k}"
+
+
+@pytest.mark.parametrize("params", ["xydNb", "xydNb+thetaphi"])
+def test_results_do_not_depend_on_batch_position_size_or_threads(table, model, params):
+    """A ROI's fit is the same, bit for bit, whatever else is in its batch, wherever it
+    sits in it, whichever thread fits it, and from whatever scratch state."""
+    rois, _ = simulate_rois(table.optics, 24, 0.8, PHI, -250.0, 5e5, 30.0, rng=13,
                             model=model)
     rois[2, 4, 4] = np.nan
     rois[5] = np.roll(rois[5], 6, axis=0)
-    theta = np.linspace(0.2, 1.5, 12)
-    ref = fit_rois(table, rois, theta, PHI, params="xydNb+thetaphi")
-    order = np.random.default_rng(0).permutation(12)
-    perm = fit_rois(table, rois[order], theta[order], PHI, params="xydNb+thetaphi")
-    for name in ("x_nm", "d_nm", "theta", "status", "iterations"):
-        assert np.array_equal(getattr(perm, name), getattr(ref, name)[order]), name
-    single = fit_rois(table, rois[7:8], theta[7:8], PHI, params="xydNb+thetaphi")
-    assert single.x_nm[0] == ref.x_nm[7] and single.status[0] == ref.status[7]
-
-
-def test_parallel_equals_serial(table, model):
-    rois, _ = simulate_rois(table.optics, 40, 0.9, PHI, 150.0, 5e5, 50.0, rng=9, model=model)
+    theta = np.linspace(0.2, 1.5, 24)
+    ref = fit_rois(table, rois, theta, PHI, params=params)
     before = numba.get_num_threads()
     try:
-        numba.set_num_threads(1)
-        a = fit_rois(table, rois, 0.9, PHI)
-        numba.set_num_threads(max(2, before))
-        b = fit_rois(table, rois, 0.9, PHI)
+        for threads in (1, 2):
+            numba.set_num_threads(threads)
+            order = np.random.default_rng(threads).permutation(24)
+            _assert_same_fits(fit_rois(table, rois[order], theta[order], PHI, params=params),
+                              ref, order)
+            for size in (1, 5, 11):
+                for lo in range(0, 24, size):
+                    part = fit_rois(table, rois[lo:lo + size], theta[lo:lo + size], PHI,
+                                    params=params)
+                    _assert_same_fits(part, ref, slice(lo, lo + size))
     finally:
         numba.set_num_threads(before)
-    for name in ("x_nm", "y_nm", "d_nm", "photons", "background", "loglik", "iterations",
-                 "status"):
-        assert np.array_equal(getattr(a, name), getattr(b, name)), name
 
 
 @settings(max_examples=40, deadline=None,

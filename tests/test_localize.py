@@ -7,8 +7,10 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 from concurrent.futures import ThreadPoolExecutor
 
+import h5py
 import numpy as np
 import pytest
 import tifffile
@@ -46,19 +48,11 @@ def _run(scene, out, **kw):
 
 
 def _assert_same_localizations(a, b):
-    """Same localizations: integer columns exact, values to floating-point rounding.
-
-    Bit-for-bit equality holds within a process; across processes (Dask workers, a
-    resumed run) the kernels' fastmath reassociation may round the last bits differently
-    (vectorised sums depend on memory alignment), and a convergence test near its
-    threshold may then take one iteration more or less."""
+    """Same localizations, bit for bit: a ROI's fit does not depend on its chunk, its
+    thread or its process."""
     assert a.keys() == b.keys()
-    for k in ("frame", "status", "molecule_id"):
-        assert np.array_equal(a[k], b[k]), k
-    assert np.mean(a["iterations"] != b["iterations"]) <= 0.02
     for k in a:
-        if a[k].dtype.kind == "f":
-            assert np.allclose(a[k], b[k], rtol=1e-7, atol=1e-9), k
+        assert np.array_equal(a[k], b[k]), k
 
 
 def _match(truth, cols, pix=108.0):
@@ -189,14 +183,14 @@ def test_fixed_molecules_matched_by_id_in_every_frame(tmp_path, default_table_fi
         assert np.allclose(cols["theta"][sel], theta[i])
 
 
-def test_executors_give_identical_results(scene, tmp_path):
+def test_executors_and_chunking_give_identical_results(scene, tmp_path):
     _run(scene, tmp_path / "a.h5", chunk_frames=5)
     with ThreadPoolExecutor(max_workers=1) as ex:
         _run(scene, tmp_path / "b.h5", chunk_frames=5, executor=ex)
+    _run(scene, tmp_path / "c.h5", chunk_frames=13)
     a, _ = read_localizations(tmp_path / "a.h5")
-    b, _ = read_localizations(tmp_path / "b.h5")
-    for k in a:
-        assert np.array_equal(a[k], b[k]), k
+    for other in ("b.h5", "c.h5"):
+        _assert_same_localizations(a, read_localizations(tmp_path / other)[0])
 
 
 def test_temporal_median_background_start_reaches_the_same_fits(scene, tmp_path):
@@ -257,6 +251,15 @@ def test_bad_inputs_fail_before_any_work(scene, tmp_path, capsys):
         (base + ["--orientation", str(tmp_path / "o.csv")], "missing 'phi'"),
         (base, "give --theta and --phi"),
         (base + ["--theta", "1", "--phi", "0", "--format", "xml"], "--format"),
+        (base + ["--theta", "1", "--phi", "0", "--workers", "-1"], "--workers must be >= 1"),
+        (base + ["--orientation", str(d / "orientations.csv"), "--match-radius", "-3"],
+         "--match-radius"),
+        (base + ["--theta", "1", "--phi", "0", "--min-net-gradient", "nan"],
+         "--min-net-gradient"),
+        (base + ["--polarization", str(d / "movie.npy"), str(d / "movie.npy"),
+                 "--polarization-max-photons", "-1"], "--polarization-max-photons"),
+        (base + ["--theta", "1", "--phi", "0", "--threshold", "0"], "--threshold"),
+        (base + ["--theta", "1", "--phi", "0", "--chunk-frames", "0"], "--chunk-frames"),
     ]
     np.save(tmp_path / "offset.npy", np.zeros((5, 5)))
     (tmp_path / "c.toml").write_text('[camera]\noffset = "offset.npy"\n')
@@ -278,6 +281,12 @@ def test_bad_inputs_fail_before_any_work(scene, tmp_path, capsys):
                  "--theta", "1", "--phi", "0"]) == 2
     assert "smaller than" in capsys.readouterr().err
     assert not list(tmp_path.glob("*.parts"))
+    adu = tmp_path / "adu.npy"  # raw camera counts without --camera: a warning, a run
+    np.save(adu, np.load(d / "movie.npy")[:4])
+    assert main(["localize", str(adu), "--table", str(table), "-o", str(tmp_path / "a.h5"),
+                 "--orientation", str(d / "orientations.csv")]) == 0
+    err = capsys.readouterr().err
+    assert "raw camera ADU" in err and "give --camera" in err, err
 
 
 def test_matching_is_one_to_one_within_the_radius():
@@ -300,3 +309,95 @@ def test_dask_cluster_gives_identical_results(scene, tmp_path):
     a, _ = read_localizations(tmp_path / "threads.h5")
     b, _ = read_localizations(tmp_path / "dask.h5")
     _assert_same_localizations(a, b)
+
+
+def test_missing_pixels_affect_only_the_rois_that_hold_them(scene, tmp_path):
+    d, truth, table = scene
+    movie = np.load(d / "movie.npy")
+    movie[7, 40:50, 40:50] = np.nan  # a 10 x 10 patch of missing pixels in one frame
+    movie[9] = 0.0  # a dark frame, far below the camera's offset
+    np.save(tmp_path / "m.npy", movie)
+    summary = localize(tmp_path / "m.npy", table, tmp_path / "o.h5",
+                       Camera.from_toml(d / "camera.toml"), LocalizeSettings(chunk_frames=8),
+                       orientation_path=d / "orientations.csv", progress=False,
+                       echo=lambda *_: None)
+    ref = _run(scene, tmp_path / "ref.h5")
+    cols, _ = read_localizations(tmp_path / "o.h5")
+    good, _ = read_localizations(tmp_path / "ref.h5")
+    assert summary["missing_pixels"] == 100
+    # the dark frame: no flood of candidates (the offset map's ±1 photon ripple may still
+    # pass the 1-photon noise floor here and there), and nothing that fits as an emitter
+    assert summary["candidates"] <= ref["candidates"] + 5
+    dark = cols["frame"] == 9
+    assert np.all((cols["status"][dark] != 0) | (cols["p_value"][dark] < 1e-3))
+    # frames other than 7 and 9: the same localizations; in frame 7 only ROIs touching
+    # the patch are affected (BAD_INPUT), the others are found and fitted as before
+    keep = (good["frame"] != 7) & (good["frame"] != 9)
+    mine = (cols["frame"] != 7) & (cols["frame"] != 9)
+    for k in ("x_px", "y_px", "status"):
+        assert np.array_equal(cols[k][mine], good[k][keep]), k
+    near = np.hypot(truth.x_px - 44.5, truth.y_px - 44.5) < 4.5 + 8 * np.sqrt(2)
+    expected = np.sum((truth.frame == 7) & ~near)
+    found = _match(truth, {k: v[cols["frame"] == 7] for k, v in cols.items()})
+    assert len(found) >= expected
+    assert summary["rois_with_missing_pixels"] == np.sum(
+        (cols["frame"] == 7) & (cols["status"] == 3))
+
+
+def test_bad_input_inside_a_worker_leaves_nothing_in_the_way(scene, tmp_path):
+    d, _, table = scene
+    data = np.load(d / "movie.npy").astype(np.float32)
+    tifffile.imwrite(tmp_path / "m.tif", data, compression="zlib")
+    raw = bytearray((tmp_path / "m.tif").read_bytes())
+    with tifffile.TiffFile(tmp_path / "m.tif") as tf:  # garble frame 30's data in place
+        page = tf.pages[30]
+        off, n = page.dataoffsets[0], page.databytecounts[0]
+    raw[off:off + n] = bytes(n)
+    (tmp_path / "bad.tif").write_bytes(bytes(raw))
+    out = tmp_path / "o.h5"
+    args = ["localize", str(tmp_path / "bad.tif"), "--table", str(table), "--camera",
+            str(d / "camera.toml"), "--orientation", str(d / "orientations.csv"), "-o",
+            str(out), "--chunk-frames", "8"]
+    res = subprocess.run([sys.executable, "-m", "psflut.cli", *args], capture_output=True,
+                         text=True)
+    assert res.returncode == 2 and "frames 24..31" in res.stderr and "bad.tif" in res.stderr
+    assert not out.exists() and not (tmp_path / "o.h5.parts").exists()
+    args[1] = str(tmp_path / "m.tif")  # the corrected run is not in the way of anything
+    res = subprocess.run([sys.executable, "-m", "psflut.cli", *args], capture_output=True,
+                         text=True)
+    assert res.returncode == 0, res.stderr
+
+
+def test_every_output_format_end_to_end(scene, tmp_path):
+    d, _, table = scene
+    summary = localize(d / "movie.npy", table, tmp_path / "o.h5",
+                       Camera.from_toml(d / "camera.toml"), LocalizeSettings(chunk_frames=20),
+                       orientation_path=d / "orientations.csv", progress=False,
+                       echo=lambda *_: None, formats=("native", "picasso", "thunderstorm"),
+                       plot=True)
+    names = sorted(Path(p).name for p in summary["written"])
+    assert names == ["o.csv", "o.h5", "o.png", "o_locs.hdf5", "o_locs.yaml"]
+    cols, meta = read_localizations(tmp_path / "o.h5")
+    with h5py.File(tmp_path / "o_locs.hdf5", "r") as f:
+        locs = f["locs"][()]
+    assert np.allclose(locs["x"], cols["x_px"], atol=1e-4)  # float32
+    assert np.allclose(locs["lpz"], cols["crb_z_nm"], rtol=1e-6)
+    assert np.allclose(locs["p_value"], cols["p_value"], rtol=1e-6, atol=1e-30)
+    assert "Frames: 40" in (tmp_path / "o_locs.yaml").read_text()
+    ts = np.loadtxt(tmp_path / "o.csv", delimiter=",", skiprows=1)
+    pix = meta["pixel_size_nm"]
+    assert np.allclose(ts[:, 2], (cols["x_px"] + 0.5) * pix, rtol=1e-5)
+    assert np.allclose(ts[:, 9], cols["p_value"], rtol=1e-5, atol=1e-30)
+    assert (tmp_path / "o.png").stat().st_size > 10_000
+    with pytest.raises(InputError, match="exists"):  # nothing is overwritten silently
+        localize(d / "movie.npy", table, tmp_path / "o.h5",
+                 settings=LocalizeSettings(theta=1.0, phi=1.0), progress=False,
+                 echo=lambda *_: None)
+    with pytest.raises(InputError, match="same file"):  # -o x.csv with a CSV output
+        localize(d / "movie.npy", table, tmp_path / "x.csv",
+                 settings=LocalizeSettings(theta=1.0, phi=1.0), progress=False,
+                 echo=lambda *_: None, formats=("thunderstorm",))
+    with pytest.raises(InputError, match="would overwrite the movie"):
+        localize(d / "movie.npy", table, d / "movie.npy", overwrite=True,
+                 settings=LocalizeSettings(theta=1.0, phi=1.0), progress=False,
+                 echo=lambda *_: None)

@@ -526,7 +526,8 @@ def test_queries_outside_the_usable_range_raise(table):
 @pytest.mark.parametrize("key,value,match", [
     ("defocus_step_nm", -10.0, "defocus_step_nm must be > 0"),
     ("roi_max_px", 16, "roi_max_px must be odd"),
-    ("margin_nodes", 2, "margin_nodes must be an integer >= 3"),
+    ("margin_nodes", 2, "margin_nodes must be an integer in 3..16"),
+    ("subsamples_per_node", 10**6, "subsamples_per_node must be an integer in 1..64"),
     ("defocus_step_nm", 7.0, "whole number"),
     ("phi_step_deg", 25.0, "180 / phi_step_deg"),
     ("layout", "spline", "layout must be one of"),
