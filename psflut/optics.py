@@ -19,7 +19,7 @@ from typing import Any, Mapping
 from ._toml import read_toml, reject_unknown, section, toml_value
 from .errors import ConfigError
 
-__all__ = ["OpticalSystem", "RECIPE_SECTIONS", "MAX_PUPIL_SAMPLES"]
+__all__ = ["OpticalSystem", "RECIPE_SECTIONS", "MAX_PUPIL_SAMPLES", "default_pupil_samples"]
 
 #: Finest pupil sampling accepted (the direct model holds 6 complex fields of this
 #: size squared: 0.4 GB at 2049).
@@ -28,6 +28,25 @@ MAX_PUPIL_SAMPLES = 2049
 #: Top-level sections a recipe TOML may hold. ``optics`` is read here; ``table``
 #: belongs to the table builder and is ignored by :meth:`OpticalSystem.from_toml`.
 RECIPE_SECTIONS = ("optics", "table")
+
+
+#: Default pupil sampling by sin θ3 at the pupil edge (NA / n_immersion): the defocus
+#: phase steepens towards the rim, so wide apertures need finer pupils. Measured in
+#: docs/physics.md §5 (PSF against a 4x finer pupil, |d| <= 500 nm).
+PUPIL_SAMPLES_BY_APERTURE = ((0.75, 129), (0.85, 193), (1.0, 385))
+
+
+def default_pupil_samples(na: float, n_immersion: float) -> int:
+    """Pupil samples chosen from the aperture when a recipe does not set them.
+
+    >>> default_pupil_samples(0.7, 1.0), default_pupil_samples(1.45, 1.518)
+    (129, 385)
+    """
+    aperture = na / n_immersion
+    for limit, samples in PUPIL_SAMPLES_BY_APERTURE:
+        if aperture <= limit:
+            return samples
+    return PUPIL_SAMPLES_BY_APERTURE[-1][1]
 
 
 def _default_zernike() -> Mapping[int, float]:
@@ -44,7 +63,11 @@ class OpticalSystem:
     wavelength_nm : float
         Emission wavelength in vacuum, nm.
     na : float
-        Numerical aperture of the objective; must be below ``n_immersion``.
+        Numerical aperture of the objective: below ``n_immersion`` and, where an
+        intermediate layer is present (``d_intermediate_nm > 0``), at most
+        ``n_intermediate``. It may exceed ``n_sample``: rays beyond the sample's critical
+        angle collect the dipole's evanescent near field (supercritical-angle
+        fluorescence, docs/physics.md §3).
     n_sample : float
         Refractive index of the medium holding the dipole (medium 1).
     n_intermediate : float
@@ -57,8 +80,10 @@ class OpticalSystem:
         Distance of the dipole from the sample/intermediate interface, nm (>= 0).
     pixel_size_nm : float
         Camera pixel size in object space, nm.
-    pupil_samples : int
-        Pupil samples across the pupil diameter (odd, 15 … 2049).
+    pupil_samples : int, optional
+        Pupil samples across the pupil diameter (odd, 15 … 2049). By default chosen
+        from NA / n_immersion by :func:`default_pupil_samples` (129 up to 0.75, 193 up
+        to 0.85, 385 above).
     zernike : mapping of int to float
         Noll index -> RMS-normalised Zernike coefficient in radians of pupil phase.
         Noll 1 (piston) and 4 (defocus, its own parameter) are rejected; tilt
@@ -81,7 +106,7 @@ class OpticalSystem:
     n_immersion: float = 1.0
     z_dipole_nm: float = 0.0
     pixel_size_nm: float = 108.0
-    pupil_samples: int = 129
+    pupil_samples: int | None = None
     zernike: Mapping[int, float] = dataclasses.field(default_factory=_default_zernike)
 
     def __post_init__(self) -> None:
@@ -95,11 +120,16 @@ class OpticalSystem:
         if self.na >= self.n_immersion:
             raise ConfigError(
                 f"optics: na ({self.na}) must be below n_immersion ({self.n_immersion})")
-        if self.na >= self.n_sample:
-            # Supercritical (near-field) collection is not modelled by docs/physics.md §3.
+        if self.d_intermediate_nm > 0 and self.na > self.n_intermediate:
             raise ConfigError(
-                f"optics: na ({self.na}) must be below n_sample ({self.n_sample})")
+                f"optics: na ({self.na}) must not exceed n_intermediate "
+                f"({self.n_intermediate}) when d_intermediate_nm > 0 (light beyond it only "
+                "tunnels through the layer); set d_intermediate_nm = 0 if there is no layer")
         ps = self.pupil_samples
+        # Remembered so that replace(na=...) chooses the sampling afresh.
+        object.__setattr__(self, "_pupil_samples_chosen", ps is None)
+        if ps is None:
+            ps = default_pupil_samples(self.na, self.n_immersion)
         if isinstance(ps, bool) or not isinstance(ps, Integral) or not \
                 15 <= ps <= MAX_PUPIL_SAMPLES or ps % 2 == 0:
             raise ConfigError(f"optics: pupil_samples must be an odd integer in 15.."
@@ -150,7 +180,12 @@ class OpticalSystem:
         return self.canonical_json() == other.canonical_json()
 
     def replace(self, **changes: Any) -> "OpticalSystem":
-        """A copy with some fields changed (validated again)."""
+        """A copy with some fields changed (validated again).
+
+        A sampling chosen by default is chosen afresh for the new optics.
+        """
+        if self._pupil_samples_chosen and "pupil_samples" not in changes:
+            changes["pupil_samples"] = None
         return dataclasses.replace(self, **changes)
 
     # -- derived quantities -----------------------------------------------------------

@@ -15,7 +15,8 @@ from .errors import InputError
 from .optics import OpticalSystem
 
 __all__ = ["AXIAL_TERMS", "PupilGrid", "pupil_grid", "fresnel_stack", "dipole_pupil_fields",
-           "defocus_phase_per_nm", "noll_to_nm", "zernike_noll", "aberration_phase"]
+           "defocus_phase_per_nm", "focus_shift_per_depth",
+           "noll_to_nm", "zernike_noll", "aberration_phase"]
 
 #: ``"exact"``: the correct p-channel axial term (passes the homogeneous-medium check);
 #: ``"hinterer2022"``: the published MATLAB code's term, over-weighted by n_sample.
@@ -81,23 +82,30 @@ def fresnel_stack(optics: OpticalSystem, sin3: np.ndarray):
     Returns
     -------
     t_p, t_s : complex ndarray, shape of ``sin3``
+        Amplitude transmission coefficients, each divided by cos θ1. Every Fresnel
+        coefficient out of medium 1 carries a factor cos θ1, which cancels the pupil
+        amplitude's 1/cos θ1 exactly; dividing it out analytically keeps the amplitude
+        finite at the critical angle (cos θ1 = 0), where the quotient would be 0/0.
     cos1, sin1, cos3 : complex ndarray
-        Ray angles in the sample (1) and immersion (3) media.
+        Ray angles in the sample (1) and immersion (3) media. Beyond the critical angle
+        (n3 sin θ3 > n1) cos θ1 is imaginary with Im > 0: the wave decays away from the
+        interface (evanescent coupling).
     """
     n1, n2, n3 = optics.n_sample, optics.n_intermediate, optics.n_immersion
     sin1 = n3 * sin3 / n1
     sin2 = n3 * sin3 / n2
     cos1, cos2, cos3 = _cos_from_sin(sin1), _cos_from_sin(sin2), _cos_from_sin(sin3)
 
-    def two(ni, ci, nj, cj):
-        tp = 2 * ni * ci / (ni * cj + nj * ci)
-        ts = 2 * ni * ci / (ni * ci + nj * cj)
+    def two(ni, ci, nj, cj, numerator):
+        # Interface i → j; ``numerator`` is ci, or 1 for the coefficient divided by ci.
+        tp = 2 * ni * numerator / (ni * cj + nj * ci)
+        ts = 2 * ni * numerator / (ni * ci + nj * cj)
         rp = (nj * ci - ni * cj) / (ni * cj + nj * ci)
         rs = (ni * ci - nj * cj) / (ni * ci + nj * cj)
         return tp, ts, rp, rs
 
-    tp12, ts12, rp12, rs12 = two(n1, cos1, n2, cos2)
-    tp23, ts23, rp23, rs23 = two(n2, cos2, n3, cos3)
+    tp12, ts12, rp12, rs12 = two(n1, cos1, n2, cos2, 1.0)
+    tp23, ts23, rp23, rs23 = two(n2, cos2, n3, cos3, cos2)
     phase = np.exp(1j * optics.k0_per_nm * n2 * optics.d_intermediate_nm * cos2)
     t_p = tp12 * tp23 * phase / (1 + rp12 * rp23 * phase**2)
     t_s = ts12 * ts23 * phase / (1 + rs12 * rs23 * phase**2)
@@ -120,7 +128,9 @@ def dipole_pupil_fields(optics: OpticalSystem, grid: PupilGrid,
                          f"got {axial_term!r}")
     t_p, t_s, cos1, sin1, cos3 = fresnel_stack(optics, grid.sin3)
     k0 = optics.k0_per_nm
-    amp = (np.sqrt(cos3) / cos1
+    # A = √cos θ3 / cos θ1 · …; the 1/cos θ1 is already inside t_p, t_s (see above).
+    # e^{i k1 z cos θ1} decays as exp(−k0 z √(n3² sin² θ3 − n1²)) beyond the critical angle.
+    amp = (np.sqrt(cos3)
            * np.exp(1j * k0 * optics.n_sample * optics.z_dipole_nm * cos1)
            * np.exp(-1j * k0 * optics.n_immersion * optics.d_intermediate_nm * cos3))
     axial = optics.n_sample if axial_term == "hinterer2022" else 1.0
@@ -152,6 +162,33 @@ def defocus_phase_per_nm(optics: OpticalSystem, grid: PupilGrid) -> np.ndarray:
     cos3 = np.sqrt(1.0 - grid.sin3**2)
     mean = cos3[grid.mask].mean()
     return np.where(grid.mask, optics.k0_per_nm * optics.n_immersion * (cos3 - mean), 0.0)
+
+
+def focus_shift_per_depth(optics: OpticalSystem) -> float:
+    """How far the best focus moves per nm of emitter depth, d nm per z_dipole nm.
+
+    An emitter ``z`` nm deeper in the sample adds the pupil phase k0·n1·z·cos θ1 (the
+    index-mismatch aberration of docs/physics.md §3). Its defocus-like part is the
+    least-squares projection on the defocus phase k0·n3·(cos θ3 − mean), weighted by an
+    isotropic emitter's pupil intensity over the rays that propagate in the sample
+    (evanescent rays carry no depth phase, only decay); what is left is spherical
+    aberration. The result is negative: a deeper emitter is in best focus at a more
+    negative d (focus further into the sample). Paraxially it is −n3/n1.
+
+    >>> round(focus_shift_per_depth(OpticalSystem()), 3)
+    -0.698
+    """
+    grid = pupil_grid(optics)
+    fields = dipole_pupil_fields(optics.replace(z_dipole_nm=0.0, zernike={}), grid)
+    weight = (np.abs(fields) ** 2).sum(axis=(0, 1))
+    sin1 = grid.sin3 * optics.n_immersion / optics.n_sample
+    use = grid.mask & (sin1 < 1.0)
+    w = weight[use] / weight[use].sum()
+    depth = optics.n_sample * np.sqrt(1.0 - sin1[use] ** 2)
+    focus = optics.n_immersion * np.sqrt(1.0 - grid.sin3[use] ** 2)
+    depth = depth - w @ depth
+    focus = focus - w @ focus
+    return float(-(w @ (depth * focus)) / (w @ (focus * focus)))
 
 
 def aberration_phase(optics: OpticalSystem, grid: PupilGrid) -> np.ndarray:

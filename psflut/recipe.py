@@ -21,7 +21,20 @@ from .layouts import LAYOUTS
 from .optics import RECIPE_SECTIONS, OpticalSystem
 from .pupil import AXIAL_TERMS
 
-__all__ = ["TableConfig", "Recipe"]
+__all__ = ["TableConfig", "Recipe", "choose_resolution", "RESOLUTION_KEYS"]
+
+#: Table keys chosen from the optics when a recipe leaves them out (docs/tables.md,
+#: "Resolution from the optics").
+RESOLUTION_KEYS = ("nodes_per_px", "subsamples_per_node", "defocus_step_nm")
+#: Largest spline node spacing, in units of λ/NA: the cubic spline's error falls as
+#: (spacing·NA/λ)⁴; 0.06 gives the paper's s = 2 at NA 0.7, λ 680 nm, 108 nm pixels.
+NODE_SPACING_PER_LAMBDA_NA = 0.06
+#: Largest pixel-integration sub-sample spacing, in units of λ/NA (9 nm at the default).
+SUBSAMPLE_SPACING_PER_LAMBDA_NA = 0.0095
+#: Largest defocus node spacing, in units of the depth of field λ / (n3 (1 − cos θ3,max)).
+DEFOCUS_STEP_PER_DEPTH_OF_FIELD = 0.025
+#: Defocus steps the rule picks from (nm), largest first.
+_NICE_STEPS_NM = (200.0, 100.0, 50.0, 25.0, 20.0, 10.0, 5.0, 2.5, 2.0, 1.0)
 
 
 #: Integer table keys and their accepted ranges (upper bounds keep a recipe from asking
@@ -61,14 +74,17 @@ class TableConfig:
         ``roi_max_px``. The table's usable half-width is
         ``U = (roi_max_px - 1)/2 + emitter_max_px`` pixels; a ROI of R pixels allows
         offsets up to ``U - (R - 1)/2`` (larger for smaller ROIs).
-    nodes_per_px : int
+    nodes_per_px : int, optional
         Spline nodes per pixel (s).
     defocus_min_nm, defocus_max_nm, defocus_step_nm : float
         Usable defocus range and node spacing, nm; the range must be a whole number of
         steps.
-    subsamples_per_node : int
+    subsamples_per_node : int, optional
         Pixel-integration sub-samples per node spacing (q); a pixel integral uses
         ``s*q`` sub-samples per axis.
+
+    ``nodes_per_px``, ``subsamples_per_node`` and ``defocus_step_nm`` left as None are
+    chosen from the optics by :class:`Recipe` (:func:`choose_resolution`).
     margin_nodes : int
         Nodes stored beyond the usable range on every side of every axis (>= 3), so the
         spline's boundary never touches usable values.
@@ -81,11 +97,11 @@ class TableConfig:
     axial_term: str = "exact"
     roi_max_px: int = 17
     emitter_max_px: float = 1.5
-    nodes_per_px: int = 2
+    nodes_per_px: int | None = None
     defocus_min_nm: float = -600.0
     defocus_max_nm: float = 600.0
-    defocus_step_nm: float = 50.0
-    subsamples_per_node: int = 6
+    defocus_step_nm: float | None = None
+    subsamples_per_node: int | None = None
     margin_nodes: int = 3
     theta_step_deg: float = 5.0
     phi_step_deg: float = 10.0
@@ -99,6 +115,8 @@ class TableConfig:
                               f"got {self.axial_term!r}")
         for name, (low, high) in INTEGER_RANGES.items():
             value = getattr(self, name)
+            if value is None and name in RESOLUTION_KEYS:
+                continue
             if isinstance(value, bool) or not isinstance(value, Integral) or \
                     not low <= value <= high:
                 raise ConfigError(f"table: {name} must be an integer in {low}..{high}, "
@@ -109,19 +127,27 @@ class TableConfig:
         for name in ("emitter_max_px", "defocus_min_nm", "defocus_max_nm", "defocus_step_nm",
                      "theta_step_deg", "phi_step_deg"):
             value = getattr(self, name)
+            if value is None and name in RESOLUTION_KEYS:
+                continue
             if isinstance(value, bool) or not isinstance(value, Real) or not math.isfinite(value):
                 raise ConfigError(f"table: {name} must be a finite number, got {value!r}")
             object.__setattr__(self, name, float(value))
         for name in ("emitter_max_px", "defocus_step_nm", "theta_step_deg", "phi_step_deg"):
-            if getattr(self, name) <= 0:
+            if getattr(self, name) is not None and getattr(self, name) <= 0:
                 raise ConfigError(f"table: {name} must be > 0, got {getattr(self, name)}")
         if self.defocus_max_nm <= self.defocus_min_nm:
             raise ConfigError(f"table: defocus_max_nm ({self.defocus_max_nm}) must exceed "
                               f"defocus_min_nm ({self.defocus_min_nm})")
-        _whole("defocus range / defocus_step_nm",
-               (self.defocus_max_nm - self.defocus_min_nm) / self.defocus_step_nm)
+        if self.defocus_step_nm is not None:
+            _whole("defocus range / defocus_step_nm",
+                   (self.defocus_max_nm - self.defocus_min_nm) / self.defocus_step_nm)
         _whole("90 / theta_step_deg", 90.0 / self.theta_step_deg)
         _whole("180 / phi_step_deg", 180.0 / self.phi_step_deg)
+
+    @property
+    def resolved(self) -> bool:
+        """True when every resolution key has a value (see :class:`Recipe`)."""
+        return all(getattr(self, k) is not None for k in RESOLUTION_KEYS)
 
     @property
     def usable_half_width_px(self) -> float:
@@ -150,6 +176,46 @@ class TableConfig:
         return "\n".join(lines) + "\n"
 
 
+def choose_resolution(optics: OpticalSystem, defocus_min_nm: float = -600.0,
+                      defocus_max_nm: float = 600.0) -> dict[str, Any]:
+    """Table resolution from λ/NA, the pixel size and the depth of field.
+
+    The rule of docs/tables.md ("Resolution from the optics"): spline nodes at most
+    0.06·λ/NA apart, pixel-integration sub-samples at most 0.0095·λ/NA apart and
+    defocus nodes at most 0.025 of the depth of field λ / (n3 (1 − cos θ3,max)), the
+    largest of 200, 100, 50, 25, 20, 10, 5, … nm that divides the defocus range.
+
+    Returns
+    -------
+    dict
+        ``nodes_per_px``, ``subsamples_per_node``, ``defocus_step_nm``.
+
+    Examples
+    --------
+    >>> from psflut import OpticalSystem
+    >>> choose_resolution(OpticalSystem())
+    {'nodes_per_px': 2, 'subsamples_per_node': 6, 'defocus_step_nm': 50.0}
+    """
+    scale = optics.wavelength_nm / optics.na
+    pixel = optics.pixel_size_nm
+    s = max(1, math.ceil(pixel / (NODE_SPACING_PER_LAMBDA_NA * scale) - 1e-9))
+    q = max(1, math.ceil(pixel / (s * SUBSAMPLE_SPACING_PER_LAMBDA_NA * scale) - 1e-9))
+    cos_max = math.sqrt(1.0 - (optics.na / optics.n_immersion) ** 2)
+    depth_of_field = optics.wavelength_nm / (optics.n_immersion * (1.0 - cos_max))
+    target = DEFOCUS_STEP_PER_DEPTH_OF_FIELD * depth_of_field
+    span = defocus_max_nm - defocus_min_nm
+    step = None
+    for nice in _NICE_STEPS_NM:
+        if nice <= target and abs(span / nice - round(span / nice)) < 1e-9 * max(1.0, span):
+            step = nice
+            break
+    if step is None:
+        step = span / math.ceil(span / target)
+    return {"nodes_per_px": min(s, INTEGER_RANGES["nodes_per_px"][1]),
+            "subsamples_per_node": min(q, INTEGER_RANGES["subsamples_per_node"][1]),
+            "defocus_step_nm": float(step)}
+
+
 def _whole(what: str, ratio: float) -> None:
     if abs(ratio - round(ratio)) > 1e-9 * max(1.0, abs(ratio)) or round(ratio) < 1:
         raise ConfigError(f"table: {what} must be a whole number, got {ratio:g}")
@@ -171,6 +237,13 @@ class Recipe:
 
     optics: OpticalSystem = dataclasses.field(default_factory=OpticalSystem)
     table: TableConfig = dataclasses.field(default_factory=TableConfig)
+
+    def __post_init__(self) -> None:
+        if not self.table.resolved:
+            chosen = choose_resolution(self.optics, self.table.defocus_min_nm,
+                                       self.table.defocus_max_nm)
+            changes = {k: v for k, v in chosen.items() if getattr(self.table, k) is None}
+            object.__setattr__(self, "table", dataclasses.replace(self.table, **changes))
 
     @classmethod
     def from_toml(cls, path: str | Path) -> "Recipe":

@@ -34,7 +34,7 @@ from . import _stop
 from ._checks import check_int, check_roi_size
 from ._files import atomic_hdf5, atomic_path
 from ._kernels import spline as _spline
-from ._roi import DERIVATIVE_KEYS, broadcast_emitters, check_normalize, finish_roi
+from ._roi import broadcast_emitters, check_normalize, finish_roi
 from ._version import __version__
 from .crb import crb_from_fisher, poisson_fisher
 from .direct import DirectPSF
@@ -287,6 +287,8 @@ TOLERANCES = {"value_max_rel": 1e-3, "deriv_x_max_rel": 1e-2, "deriv_y_max_rel":
 #: in the paper; bg = 1 (nearly b = 0, where dim pixels weigh most) and bg = 1e4 (b = 100).
 VALIDATION_PHOTONS = 5e5
 VALIDATION_BACKGROUNDS = (1.0, 1e4)
+#: Configurations whose θ, φ derivatives validation compares (reported, not checked).
+ORIENTATION_DERIVATIVE_CHECKS = 100
 
 
 class PSFTable:
@@ -516,7 +518,8 @@ class PSFTable:
         difference is the table's interpolation error alone. For the orientation grid,
         the checked figures come from orientations on grid nodes (spatial interpolation);
         the ``orientation_*`` figures, at random orientations, add the orientation
-        interpolation and are reported, not checked.
+        interpolation and are reported, not checked; so are the θ, φ derivatives, on
+        the first ORIENTATION_DERIVATIVE_CHECKS configurations.
 
         Parameters
         ----------
@@ -551,23 +554,34 @@ class PSFTable:
         sets = self.layout_rule.validation_orientations(self, rng, n, theta, phi)
         model = DirectPSF(self.optics, self.axial_term)
         q = self.config.nodes_per_px * self.config.subsamples_per_node
+        spatial = ("x", "y", "d")
+        orient = ("theta", "phi") if self.layout_rule.fits_orientation else ()
+        # θ, φ derivatives are reported, not checked: on the first configurations only
+        # (they double the direct model's work).
+        n_orient = min(n, ORIENTATION_DERIVATIVE_CHECKS)
         report = {}
         chunk = 20
         for prefix, (th, ph) in sets.items():
             ref = np.empty((n, roi, roi))
-            ref_g = {k: np.empty((n, roi, roi)) for k in DERIVATIVE_KEYS}
+            ref_g = {k: np.empty((n, roi, roi)) for k in spatial}
+            ref_g.update({k: np.empty((n_orient, roi, roi)) for k in orient})
             for lo in tqdm(range(0, n, chunk), desc=f"validate {prefix or 'table'}".strip("_ "),
                            unit="chunk", disable=not progress, leave=False):
                 _stop.check()
                 sl = slice(lo, lo + chunk)
                 img, gr = model.roi(th[sl], ph[sl], x[sl], y[sl], d[sl], roi=roi,
-                                    oversampling=q, derivatives=True)
+                                    oversampling=q, derivatives=spatial)
                 ref[sl] = img
-                for k in DERIVATIVE_KEYS:
+                for k in spatial:
                     ref_g[k][sl] = gr[k]
+                if orient and lo < n_orient:
+                    so = slice(lo, min(lo + chunk, n_orient))
+                    _, gr = model.roi(th[so], ph[so], x[so], y[so], d[so], roi=roi,
+                                      oversampling=q, derivatives=orient)
+                    for k in orient:
+                        ref_g[k][so] = gr[k]
             img, gr = self.roi(th, ph, x, y, d, roi=roi, derivatives=True)
-            for key, value in _compare(img, gr, ref, ref_g,
-                                              self.layout_rule.fits_orientation).items():
+            for key, value in _compare(img, gr, ref, ref_g, orient).items():
                 report[prefix + key] = value
         checked = {k: report[k] for k in TOLERANCES}
         report.update(passed=all(v <= TOLERANCES[k] for k, v in checked.items()),
@@ -592,7 +606,42 @@ class PSFTable:
                                "orientation_")) and isinstance(v[key], float):
                 lines.append(f"       {key:20s} {v[key]:.2e}")
         lines.append("  PASSED" if v["passed"] else "  FAILED: out of tolerance")
+        lines.extend("  " + hint for hint in self.resolution_hints())
         return "\n".join(lines)
+
+    def resolution_hints(self) -> list[str]:
+        """Recipe changes expected to pass a failed validation (empty when it passed).
+
+        Interpolation errors of a cubic spline fall as the fourth power of the node
+        spacing: spatial figures (values, x and y derivatives and CRBs) point at
+        ``nodes_per_px``, the defocus figures (when they are the worst) at
+        ``defocus_step_nm``; the suggested values aim at half the tolerance.
+        """
+        v = self.validation
+        if not v or v.get("passed", True):
+            return []
+        cfg = self.config
+
+        def worst(keys):
+            return max(v[k] / TOLERANCES[k] for k in keys)
+
+        spatial = worst(["value_max_rel", "deriv_x_max_rel", "deriv_y_max_rel",
+                         "crb_x_max_dev", "crb_y_max_dev"])
+        axial = worst(["deriv_d_max_rel", "crb_d_max_dev"])
+        hints = []
+        if spatial > 1.0:
+            s = math.ceil(cfg.nodes_per_px * (2.0 * spatial) ** 0.25)
+            q = max(1, math.ceil(cfg.nodes_per_px * cfg.subsamples_per_node / s))
+            hints.append(f"to pass, set [table] nodes_per_px = {s} and subsamples_per_node "
+                         f"= {q} (now {cfg.nodes_per_px} and {cfg.subsamples_per_node})")
+        # A coarse x-y grid also spoils the d derivative; the defocus step is the cause
+        # only when the defocus figures are the worst.
+        if axial > 1.0 and axial >= spatial:
+            span = cfg.defocus_max_nm - cfg.defocus_min_nm
+            steps = math.ceil(span / (cfg.defocus_step_nm / (2.0 * axial) ** 0.25) - 1e-9)
+            hints.append(f"to pass, set [table] defocus_step_nm = {span / steps:g} "
+                         f"(now {cfg.defocus_step_nm:g})")
+        return hints
 
     # -- files ------------------------------------------------------------------------
     def save(self, path) -> Path:
@@ -810,18 +859,20 @@ def update_manifest(table: PSFTable, recipe_label: str, manifest=None) -> Path:
     return manifest
 
 
-def _compare(img, grads, ref, ref_grads, orientation_derivatives: bool) -> dict:
-    """Table-vs-direct figures for (n, R, R) images and their derivative dicts."""
-    n = img.shape[0]
+def _compare(img, grads, ref, ref_grads, orientation_keys) -> dict:
+    """Table-vs-direct figures for (n, R, R) images and their derivative dicts.
+
+    The θ, φ references (``orientation_keys``) may cover only the first configurations.
+    """
     peak = ref.max(axis=(1, 2))
     rel = (img - ref) / peak[:, None, None]
     out = {"value_max_rel": float(np.abs(rel).max()),
            "value_rms_rel": float(np.sqrt(np.mean(rel ** 2))),
            "min_value_rel": float((img.min(axis=(1, 2)) / peak).min())}
-    keys = DERIVATIVE_KEYS if orientation_derivatives else ("x", "y", "d")
-    for k in keys:
-        num = np.linalg.norm((grads[k] - ref_grads[k]).reshape(n, -1), axis=1)
-        den = np.linalg.norm(ref_grads[k].reshape(n, -1), axis=1)
+    for k in ("x", "y", "d", *orientation_keys):
+        m = ref_grads[k].shape[0]
+        num = np.linalg.norm((grads[k][:m] - ref_grads[k]).reshape(m, -1), axis=1)
+        den = np.linalg.norm(ref_grads[k].reshape(m, -1), axis=1)
         out[f"deriv_{k}_max_rel"] = float((num / den).max())
     dev = np.zeros(3)
     for bg in VALIDATION_BACKGROUNDS:

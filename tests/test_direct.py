@@ -51,14 +51,15 @@ def test_homogeneous_medium_power_ratio(n, na_rel):
 
 
 def test_fresnel_stack_without_layer_is_single_interface():
-    # d2 = 0: the three-layer formula must reduce to the direct 1 -> 3 interface.
+    # d2 = 0: the three-layer formula must reduce to the direct 1 -> 3 interface
+    # (returned divided by cos θ1, which the pupil amplitude's 1/cos θ1 cancels).
     from psflut.pupil import fresnel_stack
     optics = OpticalSystem()
     s3 = np.linspace(0, 0.69, 50)
     tp, ts, c1, s1, c3 = fresnel_stack(optics, s3)
     n1, n3 = optics.n_sample, optics.n_immersion
-    assert np.allclose(tp, 2 * n1 * c1 / (n1 * c3 + n3 * c1), rtol=1e-12)
-    assert np.allclose(ts, 2 * n1 * c1 / (n1 * c1 + n3 * c3), rtol=1e-12)
+    assert np.allclose(tp * c1, 2 * n1 * c1 / (n1 * c3 + n3 * c1), rtol=1e-12)
+    assert np.allclose(ts * c1, 2 * n1 * c1 / (n1 * c1 + n3 * c3), rtol=1e-12)
 
 
 @pytest.mark.parametrize("roi, q, expected, tol", [(17, 3, 0.90, 0.01), (101, 1, 0.98, 0.005),

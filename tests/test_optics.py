@@ -37,7 +37,7 @@ def test_hash_changes_with_any_field():
 
 @pytest.mark.parametrize("kwargs, match", [
     ({"na": 1.0}, "below n_immersion"),
-    ({"na": 0.9, "n_immersion": 1.5, "n_sample": 0.9}, "below n_sample"),
+    ({"na": 1.49, "n_immersion": 1.52, "d_intermediate_nm": 10.0}, "n_intermediate"),
     ({"pupil_samples": 128}, "odd"),
     ({"wavelength_nm": -680}, "> 0"),
     ({"z_dipole_nm": -5.0}, ">= 0"),

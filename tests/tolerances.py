@@ -41,3 +41,9 @@ TABLE_CRB_REL = 1e-2
 #: "Table >= -(tiny)": the pixel-integrated PSF is > 9e-4 of the peak in a 9 px ROI and the
 #: interpolation error < 1e-5, so any negative value beyond 1e-6 of the peak is a defect.
 NONNEG_REL = 1e-6
+#: Supercritical power against the 1-D Lukosz–Kunz quadrature (tests/reference/
+#: interface_power.py). The pupil grid bins each sample whole on one side of the critical
+#: circle, an O(1/N) error in the split: measured <= 1.6e-3 at the default 385 samples and
+#: <= 2.3e-4 at 1025; the totals (no split) <= 2.1e-4 and <= 1.3e-4.
+SUPERCRITICAL_SPLIT_REL = {385: 2e-3, 1025: 5e-4}
+SUPERCRITICAL_TOTAL_REL = 5e-4
