@@ -190,6 +190,30 @@ def _cmd_build_tables(args) -> int:
     return 0
 
 
+def _cmd_calibrate(args) -> int:
+    from .calibrate import parse_noll_range
+    from .calibrate_job import run_calibration
+    from .camera import Camera
+
+    camera = Camera.from_toml(args.camera) if args.camera else None
+    if args.roi < 5 or args.roi % 2 == 0:
+        raise InputError(f"--roi must be an odd number of pixels >= 5, got {args.roi}")
+    out = run_calibration(args.beads, args.recipe, args.z_first_nm, args.z_step_nm,
+                          args.output, camera=camera, noll=parse_noll_range(args.zernike),
+                          report=args.report, roi=args.roi, overwrite=args.overwrite,
+                          echo=lambda *a: print(*a, file=sys.stderr))
+    res = out["result"]
+    print(f"calibrated {len(res.noll)} coefficients from {res.data.shape[0]} beads in "
+          f"{out['seconds']:.1f} s ({res.iterations} iterations"
+          f"{'' if res.converged else ', NOT converged'}):")
+    for j, c, se in zip(res.noll, res.coefficients, res.standard_errors):
+        print(f"  Z{j:<3d} {c:+.4f} ± {se:.4f} rad")
+    p = res.plane_p_values
+    print(f"per-plane goodness of fit: p {p.min():.2g} … {p.max():.2g}; wrote {args.output}"
+          + (f" and {args.report}" if args.report else ""))
+    return 0
+
+
 def _cmd_validate(args) -> int:
     from .table import PSFTable
 
@@ -325,6 +349,28 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--overwrite", action="store_true", help="replace an existing file that "
                    "is not a table of this recipe")
     b.set_defaults(func=_cmd_build_tables)
+
+    c = sub.add_parser("calibrate", help="fit the microscope's aberrations to a bead z-stack",
+                       description="Find isolated beads in a z-stack, fit the vectorial "
+                       "model's Zernike coefficients to all of them jointly (Poisson maximum "
+                       "likelihood) and write the base recipe with the fitted "
+                       "[optics.zernike], ready for build-tables (docs/calibration.md).")
+    c.add_argument("beads", help="bead z-stack (TIFF, OME-TIFF, .npy, HDF5)")
+    c.add_argument("--recipe", required=True, help="base recipe TOML (optics and table)")
+    c.add_argument("--z-first-nm", type=float, required=True,
+                   help="defocus of the first plane, nm (psflut's convention: negative "
+                   "moves the focus into the sample)")
+    c.add_argument("--z-step-nm", type=float, required=True,
+                   help="defocus step between planes, nm (may be negative)")
+    c.add_argument("--camera", metavar="TOML", help="camera file, as for localize")
+    c.add_argument("--zernike", default="5-15",
+                   help="Noll indices to fit, e.g. 5-15 (default) or 5,6,11")
+    c.add_argument("--roi", type=int, default=15, help="ROI around each bead, px (default 15)")
+    c.add_argument("-o", "--output", required=True, help="calibrated recipe TOML")
+    c.add_argument("--report", help="PNG: data vs model for one bead, residuals, "
+                   "coefficients with error bars")
+    c.add_argument("--overwrite", action="store_true", help="replace existing outputs")
+    c.set_defaults(func=_cmd_calibrate)
 
     v = sub.add_parser("validate", help="compare a table with the direct model",
                        description="Report the table's error against the direct model "

@@ -153,3 +153,46 @@ def plot_localizations(cols, meta, path, render_nm: float = 10.0):
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def plot_calibration(res, path, bead: int = 0, planes: int = 7):
+    """Calibration report: data, model and residual of one bead at ``planes`` planes, and
+    the fitted coefficients with error bars (docs/calibration.md).
+
+    Parameters
+    ----------
+    res : psflut.calibrate.CalibrationResult
+    path : path of the PNG
+    """
+    plt = _pyplot()
+    K = res.data.shape[1]
+    ks = np.unique(np.linspace(0, K - 1, min(planes, K)).round().astype(int))
+    fig = plt.figure(figsize=(1.6 * len(ks) + 0.5, 7.2))
+    grid = fig.add_gridspec(4, len(ks), height_ratios=(1, 1, 1, 1.3))
+    data = res.data[bead]
+    model = res.model[bead]
+    for col, k in enumerate(ks):
+        vmax = max(data[k].max(), model[k].max())
+        resid = (data[k] - model[k]) / np.sqrt(model[k])
+        for row, (img, label, kw) in enumerate((
+                (data[k], "data", dict(vmin=0, vmax=vmax, cmap="magma")),
+                (model[k], "model", dict(vmin=0, vmax=vmax, cmap="magma")),
+                (resid, "residual / √model", dict(vmin=-4, vmax=4, cmap="RdBu_r")))):
+            ax = fig.add_subplot(grid[row, col])
+            ax.imshow(img, **kw)
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if col == 0:
+                ax.set_ylabel(label, fontsize=8)
+            if row == 0:
+                ax.set_title(f"d = {res.defocus_nm[k] + res.focus_offsets_nm[bead]:.0f} nm",
+                             fontsize=8)
+    ax = fig.add_subplot(grid[3, :])
+    ax.errorbar([f"Z{j}" for j in res.noll], res.coefficients, yerr=res.standard_errors,
+                fmt="o", capsize=3)
+    ax.axhline(0, color="0.7", lw=0.8)
+    ax.set_ylabel("coefficient (rad RMS)")
+    ax.set_title(f"{res.data.shape[0]} beads; bead {bead} shown", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110, format="png")
+    plt.close(fig)

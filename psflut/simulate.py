@@ -23,7 +23,8 @@ from .optics import OpticalSystem
 from .orientation import basis_weights, dipole_vector
 
 __all__ = ["GroundTruth", "simulate_rois", "MAX_LATTICE_PITCH_NM", "MovieTruth",
-           "simulate_movie", "render_movie", "scmos_camera"]
+           "simulate_movie", "render_movie", "scmos_camera", "BeadTruth",
+           "simulate_bead_stack"]
 
 #: Largest pitch of the lattice on which true positions are drawn, nm.
 MAX_LATTICE_PITCH_NM = 1.0
@@ -322,3 +323,65 @@ def scmos_camera(shape, rng=None, offset_adu: float = 100.0, offset_sd_adu: floa
     return CameraMaps(offset_adu + rng.normal(0.0, offset_sd_adu, shape),
                       adu_per_photon * (1.0 + gain_spread * rng.normal(size=shape)),
                       rng.gamma(2.0, variance_mean_adu2 / 2.0, shape))
+
+
+@dataclasses.dataclass
+class BeadTruth:
+    """Ground truth of :func:`simulate_bead_stack`: bead positions (camera pixels, pixel
+    centre = integer), focus offsets (nm) and the defocus of each plane (nm)."""
+
+    x_px: np.ndarray
+    y_px: np.ndarray
+    focus_offset_nm: np.ndarray
+    defocus_nm: np.ndarray
+
+
+def simulate_bead_stack(optics: OpticalSystem | None, n_beads: int, shape=(128, 128),
+                        z_first_nm: float = -750.0, z_step_nm: float = 50.0,
+                        n_planes: int = 31, photons: float = 1e5, background: float = 10.0,
+                        camera: CameraMaps | None = None, rng=None, patch: int = 31,
+                        oversampling: int = 5, focus_spread_nm: float = 50.0):
+    """A noisy z-stack (ADU) of sub-diffraction beads: freely rotating emitters.
+
+    Beads sit on a jittered lattice with at least ``patch`` pixels between them, each
+    with a focus offset Normal(0, ``focus_spread_nm``); plane k is taken at defocus
+    ``z_first_nm + k·z_step_nm`` (plus the bead's offset). Each image is the isotropic
+    sum of the x, y, z dipole images of the direct model (docs/physics.md §6) on a
+    ``patch`` square with ``photons`` collected photons, plus ``background`` photons per
+    pixel; Poisson, then ``camera`` gain, offset and Normal read noise (none without a
+    camera: photons).
+
+    Returns
+    -------
+    stack : (n_planes, H, W) ndarray
+    truth : BeadTruth
+    """
+    rng = np.random.default_rng(rng)
+    model = DirectPSF(optics)
+    h, w = shape
+    half = patch // 2
+    per_row, per_col = (max(0, (n - patch - 3) // patch + 1) for n in (w, h))
+    if per_row * per_col < n_beads:
+        raise InputError(f"{n_beads} beads do not fit {shape} with {patch} px between them")
+    slots = rng.permutation(per_row * per_col)[:n_beads]
+    cx = half + 1 + (slots % per_row) * patch + rng.integers(0, 3, n_beads)
+    cy = half + 1 + (slots // per_row) * patch + rng.integers(0, 3, n_beads)
+    x_px = cx + rng.uniform(-0.5, 0.5, n_beads)
+    y_px = cy + rng.uniform(-0.5, 0.5, n_beads)
+    offsets = rng.normal(0.0, focus_spread_nm, n_beads)
+    planes = z_first_nm + z_step_nm * np.arange(n_planes)
+    expected = np.full((n_planes, h, w), float(background))
+    pix = model.optics.pixel_size_nm
+    norm = np.trace(model.pupil_power())
+    for b in range(n_beads):
+        for k, d in enumerate(planes):
+            basis = model.basis_roi((x_px[b] - cx[b]) * pix, (y_px[b] - cy[b]) * pix,
+                                    d + offsets[b], roi=patch, oversampling=oversampling)
+            expected[k, cy[b] - half:cy[b] + half + 1, cx[b] - half:cx[b] + half + 1] += \
+                photons * (basis[0] + basis[1] + basis[2]) / norm
+    counts = rng.poisson(expected).astype(float)
+    if camera is None:
+        return counts, BeadTruth(x_px, y_px, offsets, planes)
+    stack = camera.adu(counts) + rng.normal(0.0, 1.0, counts.shape) * np.sqrt(
+        camera.variance_adu2)
+    return stack, BeadTruth(x_px, y_px, offsets, planes)

@@ -42,11 +42,17 @@ QUICK = {
     "python scripts/accuracy_fit.py": "--n 10 --defocus-step 500 --cases b100",
     "python scripts/paper/run_all.py": "--n 3 --coarse --only fig4",
     "psflut study table-resolution": "--quick --axes defocus_step_nm",
+    "psflut build-tables tables/tirf-na149-oil.toml": "--validate-n 10",
 }
 #: Commands not run here, and why.
 NOT_RUN = {
     "scripts/demo.sh": "creates .venv and installs psflut, then runs psflut demo (run here)",
     "scripts/test.sh": "runs this suite",
+    "psflut calibrate beads.tif --recipe tables/paper-na07-astig75.toml --z-first-nm -750 "
+    "--z-step-nm 50 --camera camera.toml -o my-scope.toml --report my-scope.png":
+        "needs a real bead stack; docs/calibration.md's Python block runs the same on a "
+        "simulated one, tests/test_calibrate.py the command",
+    "psflut build-tables my-scope.toml": "follows the calibration above",
 }
 
 
@@ -134,7 +140,8 @@ def test_every_code_block_runs(page, workdir):
             for cmd in commands(code):
                 run = _quick(cmd)
                 if run is None:
-                    assert (ROOT / cmd.split()[-1]).exists(), where
+                    program = cmd.split()[0]
+                    assert "/" not in program or (ROOT / program).exists(), where
                     continue
                 res = subprocess.run(run, shell=True, cwd=workdir, env=env,
                                      capture_output=True, text=True, timeout=600)

@@ -1,0 +1,432 @@
+"""Calibration: the microscope's Zernike aberrations from a z-stack of beads.
+
+A bead is a freely rotating emitter: its image is the sum of the x, y and z dipole
+images, normalised (docs/physics.md §6). The pupil phase Σ_j c_j Z_j enters the pupil
+field as a factor exp(i Σ c_j Z_j), so ∂E/∂c_j = i Z_j E exactly. Because every Zernike
+polynomial is a polynomial in the pupil coordinates (kx, ky), the derivative images for
+all c_j follow from the "moment" transforms Σ_k A_y(y, ky) ky^n P(k) A_x(x, kx) kx^m of
+monomials kx^m ky^n (m + n ≤ the highest radial order), which also give the x and y
+derivatives: one first matrix product per power of ky instead of one per coefficient.
+
+Estimation is Poisson maximum likelihood over all planes and beads jointly (the
+camera's read noise as in the fitter): per bead x, y and a focus offset, per bead and
+plane the photons and the background; shared, the coefficients. Levenberg–Marquardt on
+the exact Fisher matrix; standard errors from its inverse (nuisance parameters
+included). See docs/calibration.md.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Callable
+
+import numpy as np
+
+from . import _stop
+from .errors import InputError
+from .gof import deviance, deviance_moments, p_value
+from .optics import OpticalSystem
+from .pupil import (defocus_phase_per_nm, dipole_pupil_fields, noll_to_nm, pupil_grid,
+                    zernike_noll)
+
+__all__ = ["BeadModel", "CalibrationResult", "calibrate_stack", "find_beads",
+           "parse_noll_range", "DEFAULT_NOLL"]
+
+#: Coefficients fitted by default: not piston (1), tilts (2, 3; the bead positions
+#: absorb them) or defocus (4; the bead focus offsets absorb it).
+DEFAULT_NOLL = tuple(range(5, 16))
+#: A coefficient whose standard error exceeds this is reported as not determined.
+UNDETERMINED_SE_RAD = 0.05
+#: Pixel-integration sub-samples per pixel and axis of the calibration model.
+OVERSAMPLING = 3
+
+
+def parse_noll_range(text: str) -> tuple[int, ...]:
+    """``"5-15"`` or ``"5,6,11"`` → Noll indices (each ≥ 5)."""
+    out = []
+    try:
+        for part in str(text).split(","):
+            part = part.strip()
+            if "-" in part:
+                a, b = (int(v) for v in part.split("-", 1))
+                out.extend(range(a, b + 1))
+            else:
+                out.append(int(part))
+    except ValueError:
+        raise InputError(f"--zernike must be Noll indices like 5-15 or 5,6,11, got {text!r}") \
+            from None
+    if not out or min(out) < 5 or len(set(out)) != len(out):
+        raise InputError(f"--zernike must list distinct Noll indices >= 5 (1-4 are piston, "
+                         f"tilt and defocus, absorbed per bead), got {text!r}")
+    return tuple(sorted(out))
+
+
+class BeadModel:
+    """Isotropic-emitter images and their exact derivatives for a set of coefficients.
+
+    Parameters
+    ----------
+    optics : OpticalSystem
+        Its Zernike coefficients for indices not in ``noll`` stay in the pupil (fixed);
+        those in ``noll`` are replaced by the values passed to :meth:`images`.
+    noll : sequence of int
+        The fitted Noll indices.
+    roi : int
+        Odd ROI size, pixels.
+    oversampling : int
+        Sub-samples per pixel and axis.
+    """
+
+    def __init__(self, optics: OpticalSystem, noll, roi: int,
+                 oversampling: int = OVERSAMPLING):
+        self.optics = optics
+        self.noll = tuple(int(j) for j in noll)
+        self.roi = int(roi)
+        self.q = int(oversampling)
+        grid = pupil_grid(optics)
+        self.grid = grid
+        fixed = {j: v for j, v in optics.zernike.items() if j not in self.noll}
+        fields = dipole_pupil_fields(optics.replace(zernike=fixed), grid)  # (3, 2, N, N)
+        self._fields = fields.reshape(6, *fields.shape[2:])
+        n_in = grid.mask.sum()
+        power = np.sum(np.abs(self._fields) ** 2) / n_in  # trace of P
+        p = optics.pixel_size_nm
+        self._scale = (p * grid.dk_per_nm / (2 * math.pi)) ** 2 / n_in / power
+        self._kdef = defocus_phase_per_nm(optics, grid)
+        self._zern = np.zeros((len(self.noll),) + grid.rho.shape)
+        for i, j in enumerate(self.noll):
+            self._zern[i] = np.where(grid.mask, zernike_noll(j, grid.rho, grid.azimuth), 0.0)
+        # Monomial coefficients of each Z_j in (kx, ky) / (k0 NA) (exact: a polynomial).
+        self.degree = max([noll_to_nm(j)[0] for j in self.noll] + [1])
+        self._monomials = [(m, n) for n in range(self.degree + 1)
+                           for m in range(self.degree + 1 - n)]
+        u = grid.k_per_nm / (optics.k0_per_nm * optics.na)
+        X, Y = np.meshgrid(u, u)
+        inside = grid.mask
+        basis = np.stack([X[inside] ** m * Y[inside] ** n for m, n in self._monomials], axis=1)
+        coef, *_ = np.linalg.lstsq(basis, self._zern[:, inside].T, rcond=None)
+        self._zmono = coef.T  # (J, n_monomials)
+        self._u = u
+        step = p / self.q
+        self._sub = (np.arange(self.roi * self.q) - (self.roi * self.q - 1) / 2) * step
+
+    def images(self, coeffs, x_nm, y_nm, d_nm, derivatives: bool = True):
+        """Pixel values of unit-photon beads and their derivatives.
+
+        Parameters
+        ----------
+        coeffs : (J,) array_like
+            Zernike coefficients, rad, in the order of ``noll``.
+        x_nm, y_nm, d_nm : (n,) array_like
+            Bead position relative to the ROI's central pixel centre, and defocus, nm.
+
+        Returns
+        -------
+        img : (n, roi, roi) ndarray
+        grads : (n, 3 + J, roi, roi) ndarray, only if ``derivatives``
+            ∂/∂x, ∂/∂y, ∂/∂d (per nm), then ∂/∂c_j (per rad).
+        """
+        c = np.asarray(coeffs, float)
+        x, y, d = (np.atleast_1d(np.asarray(v, float)) for v in (x_nm, y_nm, d_nm))
+        phase = np.exp(1j * np.tensordot(c, self._zern, axes=1)) if c.size else 1.0
+        base = self._fields * phase  # (6, N, N)
+        k = self.grid.k_per_nm
+        n, r, q = x.size, self.roi, self.q
+        img = np.empty((n, r, r))
+        grads = np.empty((n, 3 + c.size, r, r)) if derivatives else None
+        sub = self._sub
+        pows = range(self.degree + 1) if derivatives else range(1)
+        for i in range(n):
+            _stop.check()
+            pupil = base * np.exp(1j * d[i] * self._kdef)  # (6, N, N)
+            ay = np.exp(-1j * (sub[:, None] - y[i]) * k[None, :])  # (M, N)
+            ax = np.exp(-1j * (sub[:, None] - x[i]) * k[None, :])
+            # rows: Y_n = (A_y · u_y^n) @ P for each power n of the pupil's y coordinate
+            yn = {pw: (ay * self._u[None, :] ** pw) @ pupil for pw in pows}  # (6, M, N)
+            e = yn[0] @ ax.T  # (6, M, M)
+            inten = np.sum(np.abs(e) ** 2, axis=0)
+            img[i] = _pix(inten, r, q) * self._scale
+            if not derivatives:
+                continue
+            # ∂E/∂x0 = Σ (i kx) …, ∂E/∂y0 = Σ (i ky) …
+            ex = yn[0] @ (ax * (1j * k)[None, :]).T
+            ey = (ay * (1j * k)[None, :]) @ pupil @ ax.T
+            ed = (ay @ (pupil * (1j * self._kdef))) @ ax.T
+            for slot, de in enumerate((ex, ey, ed)):
+                grads[i, slot] = _pix(_dint(e, de), r, q) * self._scale
+            if c.size:
+                moments = {}
+                for (m, pw) in self._monomials:
+                    moments[m, pw] = yn[pw] @ (ax * self._u[None, :] ** m).T
+                for jj in range(c.size):
+                    de = sum(self._zmono[jj, t] * moments[mn]
+                             for t, mn in enumerate(self._monomials)
+                             if self._zmono[jj, t] != 0.0) * 1j
+                    grads[i, 3 + jj] = _pix(_dint(e, de), r, q) * self._scale
+        return (img, grads) if derivatives else img
+
+
+def _pix(a, r, q):
+    return a.reshape(r, q, r, q).mean(axis=(1, 3))
+
+
+def _dint(e, de):
+    return 2.0 * np.real(np.sum(e.conj() * de, axis=0))
+
+
+@dataclasses.dataclass
+class CalibrationResult:
+    """What :func:`calibrate_stack` found.
+
+    Attributes
+    ----------
+    noll : tuple of int
+    coefficients, standard_errors : (J,) ndarray, rad
+    beads : (B, 2) ndarray
+        Bead positions in the stack, (x_px, y_px) in camera pixels.
+    focus_offsets_nm : (B,) ndarray
+    photons, background : (B, K) ndarray
+        Per bead and plane.
+    plane_p_values : (K,) ndarray
+        Goodness of fit of each plane over all beads (docs/fitting.md).
+    undetermined : list of int
+        Noll indices whose standard error exceeds ``UNDETERMINED_SE_RAD``.
+    iterations : int
+    converged : bool
+    data, model : (B, K, R, R) ndarray
+        ROIs (photons, read-noise term included) and the fitted model.
+    """
+
+    noll: tuple
+    coefficients: np.ndarray
+    standard_errors: np.ndarray
+    beads: np.ndarray
+    focus_offsets_nm: np.ndarray
+    photons: np.ndarray
+    background: np.ndarray
+    plane_p_values: np.ndarray
+    undetermined: list
+    iterations: int
+    converged: bool
+    data: np.ndarray
+    model: np.ndarray
+    defocus_nm: np.ndarray
+
+    def zernike(self, base: dict) -> dict:
+        """``base`` with the fitted coefficients (zeros dropped) as an optics mapping."""
+        out = {int(k): float(v) for k, v in dict(base).items() if int(k) not in self.noll}
+        out.update({j: float(round(c, 5)) for j, c in zip(self.noll, self.coefficients)})
+        return {j: v for j, v in sorted(out.items()) if v != 0.0}
+
+
+def find_beads(stack_photons, read_var, roi: int, min_separation_px: float | None = None,
+               threshold: float = 8.0):
+    """Isolated beads on the stack's mean projection (the detector of ``localize``).
+
+    The mean over the planes, not the maximum: an aberrated bead's defocused images fall
+    on different pixels, so its maximum projection has several maxima (16 for 6 beads
+    with 0.3 rad aberrations over ±750 nm), its mean one. The difference-of-Gaussians
+    widths (1.5, 4 px) and a maximum per ROI/2 radius make one candidate per bead.
+
+    Returns
+    -------
+    rows, cols : (B,) int arrays
+        Centre pixel of each bead.
+    dropped : int
+        Candidates dropped at the border or too close to another.
+    """
+    from .localize import LocalizeSettings, detect  # the pipeline's detector
+    k = stack_photons.shape[0]
+    projection = np.mean(stack_photons, axis=0)
+    sep = roi if min_separation_px is None else min_separation_px
+    settings = LocalizeSettings(threshold=threshold, min_separation_px=float(sep),
+                                nms_radius_px=max(2, roi // 2), sigma_px=(1.5, 4.0))
+    rows, cols, border, close = detect(projection, np.asarray(read_var) / k, settings, roi)
+    return rows, cols, border + close
+
+
+def calibrate_stack(stack_photons: np.ndarray, read_var: np.ndarray, optics: OpticalSystem,
+                    defocus_nm: np.ndarray, noll=DEFAULT_NOLL, roi: int = 15,
+                    start=None, max_iterations: int = 40, progress: Callable | None = None,
+                    beads=None) -> CalibrationResult:
+    """Fit the Zernike coefficients ``noll`` to a bead z-stack.
+
+    Parameters
+    ----------
+    stack_photons : (K, H, W) ndarray
+        Planes in photons (camera offset and gain removed).
+    read_var : (H, W) ndarray
+        Read-noise variance per pixel, photons² (zeros without a camera file).
+    optics : OpticalSystem
+        Everything but the fitted coefficients (those not fitted are kept fixed).
+    defocus_nm : (K,) array_like
+        Defocus of each plane in psflut's convention, nm.
+    noll : sequence of int
+    roi : int
+        Odd ROI size around each bead, pixels.
+    start : mapping of int to float, optional
+        Start coefficients (default: the optics' own).
+    max_iterations : int
+    progress : callable, optional
+        Called with (iteration, deviance) after each iteration.
+    beads : (rows, cols), optional
+        Bead centre pixels (default :func:`find_beads`).
+
+    Returns
+    -------
+    CalibrationResult
+    """
+    stack = np.asarray(stack_photons, float)
+    if stack.ndim != 3:
+        raise InputError(f"the bead stack must be (planes, height, width), got {stack.shape}")
+    K = stack.shape[0]
+    dz = np.asarray(defocus_nm, float).ravel()
+    if dz.size != K:
+        raise InputError(f"{dz.size} defocus values for {K} planes")
+    noll = tuple(noll)
+    if K < len(noll) + 3:
+        raise InputError(f"{K} planes are too few for {len(noll)} Zernike coefficients "
+                         f"(need at least {len(noll) + 3}); take more planes or fit fewer "
+                         "(--zernike)")
+    if not np.all(np.isfinite(stack)):
+        k = int(np.nonzero(~np.isfinite(stack).all(axis=(1, 2)))[0][0])
+        raise InputError(f"the bead stack has NaN or inf pixels (plane {k})")
+    read_var = np.broadcast_to(np.asarray(read_var, float), stack.shape[1:])
+    if beads is None:
+        rows, cols, _ = find_beads(stack, read_var, roi)
+    else:
+        rows, cols = (np.asarray(v, int) for v in beads)
+    if rows.size == 0:
+        raise InputError("no isolated beads found in the stack's maximum projection")
+    half = roi // 2
+    fixed = {j: v for j, v in optics.zernike.items() if j not in noll}
+    base_optics = optics.replace(zernike=fixed)
+    model = BeadModel(base_optics, noll, roi)
+    # Data ROIs (photons + read-noise variance, as in the fitter).
+    B = rows.size
+    data = np.empty((B, K, roi, roi))
+    rv = np.empty((B, roi, roi))
+    for b, (r0, c0) in enumerate(zip(rows, cols)):
+        data[b] = stack[:, r0 - half:r0 + half + 1, c0 - half:c0 + half + 1]
+        rv[b] = read_var[r0 - half:r0 + half + 1, c0 - half:c0 + half + 1]
+    data = data + rv[:, None]
+    c = np.array([(start or optics.zernike).get(j, 0.0) for j in noll], float)
+    # Per-bead start: centroid over the planes, focus offset 0; photons and background
+    # per plane from the ROI sum and its rim.
+    pix = optics.pixel_size_nm
+    ax = (np.arange(roi) - half) * pix
+    rim = np.concatenate([data[..., 0, :], data[..., -1, :], data[..., 1:-1, 0],
+                          data[..., 1:-1, -1]], axis=-1)
+    bg = np.maximum(np.median(rim, axis=-1) - rv.mean(axis=(1, 2))[:, None], 1e-3)
+    net = np.maximum(data - bg[..., None, None] - rv[:, None], 0.0)
+    tot = net.sum(axis=(-2, -1)).sum(axis=1)
+    x = np.einsum("bkij,j->b", net, ax) / tot
+    y = np.einsum("bkij,i->b", net, ax) / tot
+    delta = np.zeros(B)
+    photons = np.maximum(net.sum(axis=(-2, -1)) / 0.85, 1.0)
+    J = len(noll)
+
+    def evaluate(c, x, y, delta, want):
+        img = np.empty((B, K, roi, roi))
+        grads = np.empty((B, K, 3 + J, roi, roi)) if want else None
+        for b in range(B):
+            out = model.images(c, np.full(K, x[b]), np.full(K, y[b]), dz + delta[b], want)
+            if want:
+                img[b], grads[b] = out
+            else:
+                img[b] = out
+        return img, grads
+
+    def mean_of(img, photons, bg):
+        return photons[..., None, None] * img + bg[..., None, None] + rv[:, None]
+
+    lam = 1e-3
+    img, grads = evaluate(c, x, y, delta, True)
+    mu = mean_of(img, photons, bg)
+    dev = float(deviance(data, mu))
+    converged = False
+    it = 0
+    n_local = 2 * B * K
+    n_bead = 3 * B
+    npar = n_local + n_bead + J
+    for it in range(1, max_iterations + 1):
+        _stop.check()
+        H, g = _normal_equations(data, mu, img, grads, photons, B, K, J)
+        accepted = False
+        for _ in range(12):
+            A = H + lam * np.diag(np.diag(H))
+            try:
+                step = np.linalg.solve(A, g)
+            except np.linalg.LinAlgError:
+                lam *= 10.0
+                continue
+            ph_new = photons + step[:B * K].reshape(B, K)
+            bg_new = bg + step[B * K:2 * B * K].reshape(B, K)
+            sb = step[n_local:n_local + n_bead].reshape(B, 3)
+            x_new, y_new, d_new = x + sb[:, 0], y + sb[:, 1], delta + sb[:, 2]
+            c_new = c + step[n_local + n_bead:]
+            if np.any(ph_new <= 0) or np.any(bg_new < -rv.min()):
+                lam *= 10.0
+                continue
+            img_new, grads_new = evaluate(c_new, x_new, y_new, d_new, True)
+            mu_new = mean_of(img_new, ph_new, bg_new)
+            if np.any(mu_new <= 0):
+                lam *= 10.0
+                continue
+            dev_new = float(deviance(data, mu_new))
+            if dev_new <= dev:
+                accepted = True
+                break
+            lam *= 10.0
+        if not accepted:
+            converged = True  # no improving step: at the optimum to working precision
+            break
+        change = dev - dev_new
+        photons, bg, x, y, delta, c = ph_new, bg_new, x_new, y_new, d_new, c_new
+        img, grads, mu, dev = img_new, grads_new, mu_new, dev_new
+        lam = max(lam / 10.0, 1e-7)
+        if progress is not None:
+            progress(it, dev)
+        if change < 1e-6 * max(1.0, dev) and np.max(np.abs(step[n_local + n_bead:])) < 1e-5:
+            converged = True
+            break
+    H, _ = _normal_equations(data, mu, img, grads, photons, B, K, J)
+    try:
+        cov = np.linalg.inv(H)
+        se = np.sqrt(np.maximum(np.diag(cov)[npar - J:], 0.0))
+    except np.linalg.LinAlgError:
+        se = np.full(J, np.inf)
+    mom_mean, mom_var = deviance_moments(mu)
+    # Per plane: its 2 B photon/background parameters and its share of the rest.
+    plane_p = p_value(deviance(data, mu, axis=(0, 2, 3)), mom_mean.sum(axis=(0, 2, 3)),
+                      mom_var.sum(axis=(0, 2, 3)), 2 * B + (3 * B + J) / K)
+    undetermined = [j for j, s in zip(noll, se) if not s <= UNDETERMINED_SE_RAD]
+    beads_xy = np.stack([cols + x / pix, rows + y / pix], axis=1)
+    return CalibrationResult(noll, c, se, beads_xy, delta, photons, bg, plane_p, undetermined,
+                             it, converged, data, mu, dz)
+
+
+def _normal_equations(data, mu, img, grads, photons, B, K, J):
+    """Fisher matrix H and score g of all parameters, order (N, b, bead x y d, c)."""
+    r = data / mu - 1.0  # score: ∂logL/∂θ = Σ (z/μ − 1) ∂μ/∂θ
+    fish = 1.0 / mu
+    n_local = 2 * B * K
+    npar = n_local + 3 * B + J
+    H = np.zeros((npar, npar))
+    g = np.zeros(npar)
+    # Jacobian blocks per (b, k): dμ/dN = img, dμ/db = 1, dμ/d(x,y,d) = N ∂img, dμ/dc = N ∂img
+    for b in range(B):
+        for k in range(K):
+            jac = np.empty((2 + 3 + J, img.shape[-2] * img.shape[-1]))
+            jac[0] = img[b, k].ravel()
+            jac[1] = 1.0
+            jac[2:] = photons[b, k] * grads[b, k].reshape(3 + J, -1)
+            f = fish[b, k].ravel()
+            rr = r[b, k].ravel()
+            idx = np.concatenate([[b * K + k, B * K + b * K + k],
+                                  n_local + 3 * b + np.arange(3),
+                                  n_local + 3 * B + np.arange(J)])
+            H[np.ix_(idx, idx)] += (jac * f) @ jac.T
+            g[idx] += jac @ rr
+    return H, g

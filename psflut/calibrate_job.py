@@ -1,0 +1,165 @@
+"""``psflut calibrate``: read a bead stack, fit the aberrations, write a recipe.
+
+The numerics are :mod:`psflut.calibrate`; this module reads the files, checks them,
+and writes the calibrated recipe (and the report figure) atomically. Nothing is written
+when anything fails. See docs/calibration.md.
+"""
+
+from __future__ import annotations
+
+import datetime
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from ._files import atomic_path, check_outputs
+from ._version import __version__
+from .calibrate import UNDETERMINED_SE_RAD, calibrate_stack, find_beads
+from .camera import Camera
+from .errors import InputError
+from .movie import open_movie
+from .recipe import Recipe
+
+__all__ = ["run_calibration", "MAX_PLANES", "SATURATION_REPEATS"]
+
+#: Largest stack accepted (planes).
+MAX_PLANES = 2000
+#: A bead whose ROI holds its stack's largest value this many times is saturated.
+SATURATION_REPEATS = 3
+
+
+def run_calibration(beads, recipe, z_first_nm: float, z_step_nm: float, output,
+                    camera: Camera | None = None, noll=None, report=None, roi: int = 15,
+                    overwrite: bool = False, progress: bool = True, echo=print) -> dict:
+    """Calibrate ``recipe``'s Zernike coefficients from the bead stack ``beads``.
+
+    Parameters
+    ----------
+    beads : path
+        Z-stack movie (TIFF / OME-TIFF / .npy / HDF5), ADU (photons without ``camera``).
+    recipe : path
+        Base recipe: everything but the fitted coefficients.
+    z_first_nm, z_step_nm : float
+        Defocus of plane 0 and the step between planes, nm (psflut's convention).
+    output : path
+        The calibrated recipe (TOML).
+    camera : Camera, optional
+    noll : sequence of int, optional
+        Fitted Noll indices (default 5–15).
+    report : path, optional
+        PNG: data against model for one bead, residuals, coefficients with error bars.
+    roi : int
+        ROI size around each bead, px.
+    overwrite : bool
+    progress : bool
+    echo : callable
+
+    Returns
+    -------
+    dict
+        ``result`` (:class:`psflut.calibrate.CalibrationResult`), ``recipe`` (the
+        calibrated :class:`Recipe`), ``seconds``, ``saturated`` (beads dropped).
+    """
+    from .calibrate import DEFAULT_NOLL
+    noll = DEFAULT_NOLL if noll is None else tuple(noll)
+    outputs = {"calibrated recipe": output}
+    if report:
+        outputs["report"] = report
+    inputs = {"bead stack": beads, "base recipe": recipe,
+              "camera file": getattr(camera, "source", None) if camera else None}
+    check_outputs(outputs, inputs, overwrite)
+    for name, value in (("--z-first-nm", z_first_nm), ("--z-step-nm", z_step_nm)):
+        if not np.isfinite(value):
+            raise InputError(f"{name} must be a finite number, got {value!r}")
+    if z_step_nm == 0:
+        raise InputError("--z-step-nm must not be 0")
+    base = Recipe.from_toml(recipe)
+    movie = open_movie(beads)
+    if movie.n_frames > MAX_PLANES:
+        raise InputError(f"{beads}: {movie.n_frames} planes; at most {MAX_PLANES}")
+    raw = movie.read(0, movie.n_frames)
+    maps = (camera or Camera()).maps(movie.shape)
+    stack = maps.photons(raw)
+    read_var = maps.read_variance_photons2
+    if not np.all(np.isfinite(stack)):
+        k = int(np.nonzero(~np.isfinite(stack).all(axis=(1, 2)))[0][0])
+        raise InputError(f"{beads}: NaN or inf pixels (plane {k})")
+    defocus = z_first_nm + z_step_nm * np.arange(movie.n_frames)
+    rows, cols, dropped = find_beads(stack, read_var, roi)
+    if rows.size == 0:
+        raise InputError(f"{beads}: no isolated beads found (the maximum projection has no "
+                         f"spot {roi} px from the border and from other spots)")
+    saturated = _saturated(raw, rows, cols, roi)
+    if saturated.any():
+        echo(f"{beads}: {int(saturated.sum())} saturated bead(s) dropped (at "
+             + ", ".join(f"x {c} y {r}" for r, c in zip(rows[saturated], cols[saturated]))
+             + ")")
+        rows, cols = rows[~saturated], cols[~saturated]
+        if rows.size == 0:
+            raise InputError(f"{beads}: every bead is saturated; lower the exposure or the "
+                             "laser power")
+    echo(f"{rows.size} beads (" + ", ".join(f"x {c} y {r}" for r, c in zip(cols, rows))
+         + f"); {dropped} candidates dropped at the border or too close to another; "
+         f"{movie.n_frames} planes, d {defocus[0]:g} … {defocus[-1]:g} nm")
+    bar = tqdm(desc="calibrate", unit="iteration", disable=not progress, leave=False)
+    t0 = time.perf_counter()
+    try:
+        res = calibrate_stack(stack, read_var, base.optics, defocus, noll=noll, roi=roi,
+                              beads=(rows, cols),
+                              progress=lambda it, dev: (bar.update(1),
+                                                        bar.set_postfix(deviance=f"{dev:.6g}")))
+    finally:
+        bar.close()
+    seconds = time.perf_counter() - t0
+    calibrated = Recipe(base.optics.replace(zernike=res.zernike(base.optics.zernike)),
+                        base.table)
+    text = _recipe_text(calibrated, res, beads, recipe, camera, z_first_nm, z_step_nm)
+    Recipe.from_toml_text(text, source=str(output))  # loadable as written
+    figure = None
+    if report:
+        from .plots import plot_calibration
+        figure = plot_calibration
+    with atomic_path(output) as tmp:
+        tmp.write_text(text)
+        if figure:
+            with atomic_path(report) as tmp_png:
+                figure(res, tmp_png)
+    for j in res.undetermined:
+        se = res.standard_errors[res.noll.index(j)]
+        echo(f"warning: Z{j} is not determined by the data (standard error {se:.3f} rad > "
+             f"{UNDETERMINED_SE_RAD}); a longer defocus range or more beads help")
+    return {"result": res, "recipe": calibrated, "seconds": seconds,
+            "saturated": int(saturated.sum())}
+
+
+def _saturated(raw, rows, cols, roi):
+    half = roi // 2
+    top = raw.max()
+    out = np.zeros(rows.size, bool)
+    for i, (r, c) in enumerate(zip(rows, cols)):
+        patch = raw[:, r - half:r + half + 1, c - half:c + half + 1]
+        out[i] = np.count_nonzero(patch == top) >= SATURATION_REPEATS
+    return out
+
+
+def _recipe_text(recipe, res, beads, base_path, camera, z_first, z_step) -> str:
+    now = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+    lines = [f"# Calibrated by psflut {__version__} calibrate on {now}",
+             f"# from the bead stack {Path(beads).name} ({res.data.shape[1]} planes, d = "
+             f"{z_first:g} + k * {z_step:g} nm) and the base recipe {Path(base_path).name}"
+             + (f", camera {Path(camera.source).name}" if camera else ", no camera file"),
+             f"# {res.data.shape[0]} beads, {res.iterations} iterations"
+             + ("" if res.converged else " (not converged)"),
+             "# Fitted Zernike coefficients (Noll, rad RMS) +- standard error (CRB):"]
+    for j, c, s in zip(res.noll, res.coefficients, res.standard_errors):
+        flag = "  NOT DETERMINED" if j in res.undetermined else ""
+        lines.append(f"#   Z{j:<3d} {c:+.4f} +- {s:.4f}{flag}")
+    p = res.plane_p_values
+    lines.append(f"# Goodness of fit per plane: p-values {p.min():.2g} … {p.max():.2g} "
+                 f"({int(np.sum(p < 1e-3))} of {p.size} below 1e-3)")
+    lines.append("# Bead focus offsets (nm): " + ", ".join(f"{v:+.0f}" for v in
+                                                       res.focus_offsets_nm))
+    lines.append("")
+    return "\n".join(lines) + "\n" + recipe.to_toml_text()
