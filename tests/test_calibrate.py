@@ -167,3 +167,15 @@ def test_coefficients_not_fitted_stay_in_the_model():
     iso = (B[0] + B[1] + B[2]) / np.trace(m.pupil_power())
     img = BeadModel(optics, (6,), 9).images([0.5], [10.0], [-5.0], [150.0], False)
     assert np.max(np.abs(img[0] - iso)) <= 1e-12 * iso.max()
+
+
+def test_a_coefficient_the_data_cannot_fix_is_flagged(tmp_path, capsys):
+    # Dim beads over a short defocus range: spherical terms are not determined.
+    cam = scmos_camera((64, 96), rng=7)
+    stack, truth = simulate_bead_stack(OpticalSystem(), 2, (64, 96), z_first_nm=-60.0,
+                                       z_step_nm=20.0, n_planes=7, photons=1e3,
+                                       camera=cam, rng=8)
+    res = calibrate_stack(cam.photons(stack), cam.read_variance_photons2, OpticalSystem(),
+                          truth.defocus_nm, noll=(6, 11))
+    assert 11 in res.undetermined
+    assert res.standard_errors[1] > 0.05
