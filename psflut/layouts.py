@@ -122,7 +122,11 @@ class DipoleBasis(Layout):
                              "expected (6,) and (3, 3)")
         banks = f["banks"][...]
         P = f["P"][...]
-        if P.shape != (3, 3) or not np.allclose(P, expected_P, rtol=1e-10, atol=0):
+        # Relative to the largest element: the off-diagonal elements of a symmetric pupil
+        # are round-off (1e-17) and differ in every digit between equivalent formulas.
+        scale = np.abs(expected_P).max()
+        if P.shape != (3, 3) or not np.allclose(P, expected_P, rtol=1e-10,
+                                                atol=1e-12 * scale):
             raise TableError(f"{path}: the stored pupil-power matrix P does not match "
                              "the recipe's optics (corrupted)")
         if banks.shape != (6,) or tuple(b.decode() for b in banks) != BASIS_NAMES:

@@ -401,6 +401,13 @@ def test_tampered_pupil_power(table_file, tmp_path):
             f["P"][...] = change(f["P"][...])
         with pytest.raises(TableError, match="pupil-power matrix"):
             PSFTable.open(bad)
+    # Round-off in the off-diagonal zeros (1e-17, different in every digit between
+    # equivalent formulas, e.g. a table from an earlier psflut) is not corruption.
+    ok = _copy(table_file, tmp_path / "P_roundoff.h5")
+    with h5py.File(ok, "r+") as f:
+        P = f["P"][...]
+        f["P"][...] = P + 3e-17 * np.array([[0, 1, -1], [1, 0, 2], [-1, 2, 0]])
+    assert PSFTable.open(ok).P[0, 1] != 0.0
 
 
 def test_size_is_checked_against_stored_bytes(table_file, tmp_path):
