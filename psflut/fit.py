@@ -26,6 +26,7 @@ from tqdm import tqdm
 from . import gof
 from ._checks import check_int, check_roi_size, per_roi
 from ._kernels import mle
+from ._kernels import spline as _spline
 from ._kernels.weights import canonical_orientation
 from .camera import CameraMaps
 from .crb import crb_from_fisher, expected_counts, poisson_fisher
@@ -573,8 +574,9 @@ def fit_rois(table, rois, theta, phi, params: str = "xydNb", background=None, ph
                           gof.kernel_grid())
     out = mle.FitOutput(np.zeros((n, mle.N_PARAMS)), np.zeros((n, mle.N_PARAMS)),
                         np.zeros((n, mle.N_INFO)))
-    mle.fit_batch(mle.FitBatch(data, v, banks, wts, start, bounds, bad), spline,
-                  table.node_map(roi), table.node_map(min(roi, SCAN_ROI_PX)), opts, out)
+    kernel = mle.fit_serial if n <= _spline.SERIAL_MAX else mle.fit_batch
+    kernel(mle.FitBatch(data, v, banks, wts, start, bounds, bad), spline,
+           table.node_map(roi), table.node_map(min(roi, SCAN_ROI_PX)), opts, out)
     p_out, info = out.params, out.info
     status = info[:, mle.INFO_STATUS].astype(np.int64)
     bad = status == FitStatus.BAD_INPUT

@@ -33,8 +33,9 @@ from .status import FitStatus
 
 __all__ = ["ROIS_FORMAT", "ROIS_FORMAT_VERSION", "FITS_FORMAT", "LOCS_FORMAT", "write_rois",
            "read_rois", "write_fits", "read_orientations", "read_columns", "write_part",
-           "read_part", "check_part", "write_localizations", "read_localizations", "write_picasso",
-           "write_thunderstorm", "OutputFormat", "OUTPUT_FORMATS", "check_formats",
+           "read_part", "check_part", "write_localizations", "read_localizations",
+           "write_picasso", "write_thunderstorm", "psf_sigma_nm", "OutputFormat",
+           "OUTPUT_FORMATS", "check_formats",
            "format_paths", "write_formats",
            "write_movie_scene"]
 
@@ -343,22 +344,34 @@ def write_picasso(path, cols: dict, frame_shape, n_frames: int, pixel_nm: float)
     return yaml_path
 
 
-THUNDERSTORM_HEADER = ('"id","frame","x [nm]","y [nm]","z [nm]","intensity [photon]",'
-                       '"offset [photon]","uncertainty_xy [nm]","uncertainty_z [nm]",'
-                       '"p_value"')
+THUNDERSTORM_HEADER = ('"id","frame","x [nm]","y [nm]","z [nm]","sigma1 [nm]","sigma2 [nm]",'
+                       '"intensity [photon]","offset [photon]","uncertainty_xy [nm]",'
+                       '"uncertainty_z [nm]","p_value"')
+#: Fixed decimals per ThunderSTORM column: 0.01 nm for positions at any field size.
+THUNDERSTORM_FORMATS = ["%d", "%d", "%.2f", "%.2f", "%.2f", "%.2f", "%.2f", "%.2f", "%.4f",
+                        "%.4f", "%.4f", "%.6g"]
 
 
-def write_thunderstorm(path, cols: dict, pixel_nm: float) -> None:
-    """ThunderSTORM CSV: 1-based frames, nm from the image corner (+0.5 px)."""
+def psf_sigma_nm(wavelength_nm: float, na: float) -> float:
+    """The equivalent Gaussian width of an in-focus PSF, 0.21 λ/NA, nm (the Gaussian
+    that best fits an Airy spot, Zhang et al., Appl. Opt. 2007); ThunderSTORM's and
+    Picasso's ``sigma`` columns need one, a fixed dipole's PSF has no single width."""
+    return 0.21 * wavelength_nm / na
+
+
+def write_thunderstorm(path, cols: dict, pixel_nm: float, sigma_nm: float) -> None:
+    """ThunderSTORM CSV: 1-based frames, nm from the image corner (+0.5 px), fixed
+    decimals, ``sigma1``/``sigma2`` = ``sigma_nm`` (:func:`psf_sigma_nm`)."""
     n = cols["frame"].size
+    sigma = np.full(n, float(sigma_nm))
     data = np.column_stack([np.arange(1, n + 1), cols["frame"] + 1,
                             (cols["x_px"] + 0.5) * pixel_nm, (cols["y_px"] + 0.5) * pixel_nm,
-                            cols["z_nm"], cols["photons"], cols["background"],
+                            cols["z_nm"], sigma, sigma, cols["photons"], cols["background"],
                             0.5 * (cols["crb_x_nm"] + cols["crb_y_nm"]), cols["crb_z_nm"],
                             cols["p_value"]])
     with atomic_path(path) as tmp:
         np.savetxt(tmp, data, delimiter=",", header=THUNDERSTORM_HEADER, comments="",
-                   fmt=["%d", "%d"] + ["%.6g"] * 8)
+                   fmt=THUNDERSTORM_FORMATS)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -386,7 +399,10 @@ class OutputFormat:
 
 
 def _picasso_paths(native_path) -> list[Path]:
-    locs = _stem(native_path).with_name(_stem(native_path).name + "_locs.hdf5")
+    stem = _stem(native_path).name
+    # ``-o run_locs.h5`` gives run_locs.hdf5, not run_locs_locs.hdf5
+    name = stem if stem.endswith("_locs") else stem + "_locs"
+    locs = _stem(native_path).with_name(name + ".hdf5")
     return [locs, locs.with_suffix(".yaml")]
 
 
@@ -404,7 +420,8 @@ def _thunderstorm_paths(native_path) -> list[Path]:
 
 def _write_thunderstorm_beside(native_path, cols, meta) -> list[Path]:
     (csv_path,) = _thunderstorm_paths(native_path)
-    write_thunderstorm(csv_path, cols, float(meta["pixel_size_nm"]))
+    sigma = meta.get("psf_sigma_nm") or psf_sigma_nm(680.0, 0.7)
+    write_thunderstorm(csv_path, cols, float(meta["pixel_size_nm"]), float(sigma))
     return [csv_path]
 
 

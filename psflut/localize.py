@@ -40,6 +40,7 @@ from .io import (
     check_formats,
     check_part,
     format_paths,
+    psf_sigma_nm,
     read_columns,
     read_part,
     write_formats,
@@ -753,7 +754,9 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
             "camera_sha256": camera.sha256(), "settings": dataclasses.asdict(settings),
             "movie": str(movie_path), "frame_shape": list(movie.shape),
             "frames": movie.n_frames,
-            "pixel_size_nm": table.optics.pixel_size_nm, **(provenance or {})}
+            "pixel_size_nm": table.optics.pixel_size_nm,
+            "psf_sigma_nm": psf_sigma_nm(table.optics.wavelength_nm, table.optics.na),
+            **(provenance or {})}
     write_localizations(output, all_cols, COLUMNS, meta, summary)
     written = write_formats(output, formats)
     if plot:

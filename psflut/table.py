@@ -503,8 +503,9 @@ class PSFTable:
         t[:, 2] = (d - g.d0_nm) / g.dd_nm
         out = np.empty((theta.size, 3 + w.shape[1], roi, roi))
         status = np.empty(theta.size, np.int8)
-        _spline.roi_eval_batch(self.coefficients, banks, w, t, self.node_map(roi),
-                               derivatives, out, status)
+        kernel = (_spline.roi_eval_serial if theta.size <= _spline.SERIAL_MAX
+                  else _spline.roi_eval_batch)
+        kernel(self.coefficients, banks, w, t, self.node_map(roi), derivatives, out, status)
         if np.any(status != _spline.OK):  # unreachable after check_query; never silent
             raise InputError("query outside the stored table grid")
         return out

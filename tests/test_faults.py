@@ -181,10 +181,24 @@ def test_a_corrupt_part_is_named_and_redone(world, tmp_path, capsys):
 
 
 # -- signals -------------------------------------------------------------------------------
+#: The CLI with every chunk slowed by 0.1 s, so that a run cannot finish between two
+#: looks at its parts folder (a warm 24-chunk run takes ~0.1 s: racing it was flaky).
+SLOW_CLI = """import sys, time
+import psflut.localize as localize
+fast = localize.process_chunk
+def slow(*args, **kwargs):
+    time.sleep(0.1)
+    return fast(*args, **kwargs)
+localize.process_chunk = slow
+from psflut.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
 def _start_and_kill(argv, parts, n_parts, sig=signal.SIGKILL):
-    """Start a CLI run, send ``sig`` once ``n_parts`` parts exist (0: at once); returns
-    (returncode, stderr), or None if the run ended first."""
-    proc = subprocess.Popen([sys.executable, "-m", "psflut.cli", *map(str, argv)],
+    """Start a (slowed) CLI run, send ``sig`` once ``n_parts`` parts exist (0: at once);
+    returns (returncode, stderr), or None if the run ended first."""
+    proc = subprocess.Popen([sys.executable, "-c", SLOW_CLI, *map(str, argv)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     t0 = time.time()
     while n_parts and time.time() - t0 < 120 and len(list(parts.glob("chunk_*.h5"))) < n_parts:

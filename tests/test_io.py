@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from psflut import InputError
-from psflut.io import (OUTPUT_FORMATS, read_rois, write_formats, write_picasso,
-                       write_thunderstorm)
+from psflut.io import (OUTPUT_FORMATS, psf_sigma_nm, read_rois, write_formats,
+                       write_picasso, write_thunderstorm)
 
 
 def test_output_pixel_conventions_round_trip(tmp_path):
@@ -27,14 +27,25 @@ def test_output_pixel_conventions_round_trip(tmp_path):
     assert np.allclose(locs["lpx"], cols["crb_x_nm"] / 108.0)
     text = yaml.read_text()
     assert "Width: 80" in text and "Height: 64" in text and "Frames: 10" in text
-    write_thunderstorm(tmp_path / "a.csv", cols, 108.0)
+    cols["x_px"] = cols["x_px"] + 1000.0  # beyond 100 µm: still 0.01 nm
+    write_thunderstorm(tmp_path / "a.csv", cols, 108.0, psf_sigma_nm(680.0, 0.7))
     lines = (tmp_path / "a.csv").read_text().splitlines()
     assert lines[0].startswith('"id","frame","x [nm]"')
+    header = lines[0].replace('"', "").split(",")
+    assert {"sigma1 [nm]", "sigma2 [nm]"} <= set(header)  # Picasso's 3-D importer
+    assert lines[1].split(",")[header.index("x [nm]")] == f"{(cols['x_px'][0] + 0.5) * 108.0:.2f}"
+    assert float(lines[1].split(",")[header.index("sigma1 [nm]")]) == pytest.approx(204.0)
     ts = np.loadtxt(tmp_path / "a.csv", delimiter=",", skiprows=1)
     # ThunderSTORM: 1-based frames, nm from the image corner (+0.5 px): back to pixels
     assert list(ts[:, 1]) == [1, 4]
     assert np.allclose(ts[:, 2] / 108.0 - 0.5, cols["x_px"])
     assert np.allclose(ts[:, 3] / 108.0 - 0.5, cols["y_px"])
+
+
+def test_picasso_name_never_doubles_locs():
+    paths = OUTPUT_FORMATS["picasso"].paths
+    assert [p.name for p in paths("run_locs.h5")] == ["run_locs.hdf5", "run_locs.yaml"]
+    assert [p.name for p in paths("run.h5")] == ["run_locs.hdf5", "run_locs.yaml"]
 
 
 def test_unknown_output_format_is_refused(tmp_path):

@@ -387,7 +387,8 @@ def test_every_output_format_end_to_end(scene, tmp_path):
     ts = np.loadtxt(tmp_path / "o.csv", delimiter=",", skiprows=1)
     pix = meta["pixel_size_nm"]
     assert np.allclose(ts[:, 2], (cols["x_px"] + 0.5) * pix, rtol=1e-5)
-    assert np.allclose(ts[:, 9], cols["p_value"], rtol=1e-5, atol=1e-30)
+    header = (tmp_path / "o.csv").read_text().splitlines()[0].replace('"', "").split(",")
+    assert np.allclose(ts[:, header.index("p_value")], cols["p_value"], rtol=1e-5, atol=1e-30)
     assert (tmp_path / "o.png").stat().st_size > 10_000
     with pytest.raises(InputError, match="exists"):  # nothing is overwritten silently
         localize(d / "movie.npy", table, tmp_path / "o.h5",
