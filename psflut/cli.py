@@ -441,8 +441,9 @@ def build_parser() -> argparse.ArgumentParser:
     lo.add_argument("--polarization-max-photons", type=float, metavar="I_MAX",
                     help="photons of an in-plane dipole along a polarisation, per channel "
                     "(default: the chunk's 99th percentile of the summed brightness)")
-    lo.add_argument("--match-radius", type=float, default=3.0,
-                    help="orientation-file match radius, px (default 3)")
+    lo.add_argument("--match-radius", type=float, default=None,
+                    help="orientation-file match radius, px (default λ/NA in pixels, at "
+                    "least 3: 9 px for the default optics)")
     lo.add_argument("--fit-orientation", action="store_true",
                     help="fit theta and phi too (dipole-basis tables)")
     lo.add_argument("-o", "--output", required=True, help="native localization HDF5")

@@ -175,6 +175,21 @@ def poor_fit_hint(summary) -> str | None:
 
 
 # -- detection ---------------------------------------------------------------------------
+def default_match_radius_px(optics) -> float:
+    """Orientation-file match radius that follows the PSF: λ/NA in pixels, at least 3.
+
+    A near-axial dipole's image is a donut of radius ~0.6 λ/NA, and its detected peak
+    can sit on the ring, 3–6 px from the molecule at NA 0.7 (λ/NA = 9 px there): a fixed
+    3 px radius dropped most of them. Candidates are kept (roi + 1)/2 apart, so a radius
+    of λ/NA does not mix up neighbours.
+
+    >>> from psflut import OpticalSystem
+    >>> round(default_match_radius_px(OpticalSystem()), 2)
+    8.99
+    """
+    return max(3.0, optics.wavelength_nm / optics.na / optics.pixel_size_nm)
+
+
 def detect(photons, read_var, settings: LocalizeSettings, roi: int):
     """Candidates of one frame.
 
@@ -562,7 +577,7 @@ def chunks(n_frames: int, chunk_frames: int):
 def localize(movie_path, table_path, output, camera: Camera | None = None,
              settings: LocalizeSettings | None = None, orientation_path=None,
              executor: Executor | None = None, resume: bool = False, progress: bool = True,
-             provenance: dict | None = None, echo=print, radius_px: float = 3.0,
+             provenance: dict | None = None, echo=print, radius_px: float | None = None,
              polarization=None, formats=("native",), plot: bool = False,
              overwrite: bool = False, camera_given: bool | None = None) -> dict:
     """Localize a whole movie; writes ``output`` (native HDF5) and returns a summary.
@@ -583,8 +598,8 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
     resume : bool
         Continue from the chunks finished by an interrupted run with the same output,
         inputs (checked by content) and settings.
-    radius_px : float
-        Orientation-file match radius, pixels.
+    radius_px : float, optional
+        Orientation-file match radius, pixels (default :func:`default_match_radius_px`).
     polarization : (path, path), optional
         Movies under excitation polarised along x and along y.
     formats : sequence of str
@@ -607,10 +622,13 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
     camera_given = camera is not None if camera_given is None else camera_given
     camera = Camera() if camera is None else camera
     settings = LocalizeSettings() if settings is None else settings
-    check_number(radius_px, "radius_px (--match-radius, px)", 0.0, low_open=True)
+    if radius_px is not None:
+        check_number(radius_px, "radius_px (--match-radius, px)", 0.0, low_open=True)
     formats = check_formats(formats)
     movie = open_movie(movie_path)            # one-line errors before any work
     table = PSFTable.open(table_path)
+    if radius_px is None:
+        radius_px = default_match_radius_px(table.optics)
     roi = settings.roi or table.config.roi_max_px
     if table.max_offset_nm(roi) < 0:
         raise InputError(f"{table_path}: serves ROIs up to {table.config.roi_max_px} px, "

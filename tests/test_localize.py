@@ -183,6 +183,35 @@ def test_fixed_molecules_matched_by_id_in_every_frame(tmp_path, default_table_fi
         assert np.allclose(cols["theta"][sel], theta[i])
 
 
+def test_donuts_keep_their_orientation_with_the_default_match_radius(tmp_path,
+                                                                     default_table_file):
+    # Near-axial dipoles image as donuts whose detected peak may sit on the ring.
+    from psflut import DirectPSF
+    from psflut.simulate import render_movie
+    unit = CameraMaps.uniform(SHAPE)
+    rng = np.random.default_rng(12)
+    n_frames, per = 10, 4
+    x = np.tile([20.0, 70.0, 25.0, 68.0], n_frames) + rng.uniform(-0.5, 0.5, n_frames * per)
+    y = np.tile([22.0, 28.0, 70.0, 66.0], n_frames) + rng.uniform(-0.5, 0.5, n_frames * per)
+    theta = rng.uniform(0.0, 0.25, n_frames * per)
+    phi = rng.uniform(0.0, 2 * np.pi, n_frames * per)
+    frame = np.repeat(np.arange(n_frames), per)
+    movie = render_movie(DirectPSF(), n_frames, SHAPE, frame, x, y, theta, phi,
+                         rng.uniform(-300, 300, n_frames * per), np.full(n_frames * per, 1e5),
+                         20.0, unit, 6)
+    np.save(tmp_path / "m.npy", movie)
+    with open(tmp_path / "o.csv", "w") as fh:
+        fh.write("frame,x,y,theta,phi\n")
+        for row in zip(frame, x, y, theta, phi):
+            fh.write(",".join(map(str, row)) + "\n")
+    s = localize(tmp_path / "m.npy", default_table_file, tmp_path / "o.h5",
+                 orientation_path=tmp_path / "o.csv", progress=False, echo=lambda *_: None)
+    assert s["no_orientation"] == 0
+    # What is still lost: a donut detected as two peaks, dropped as a close pair (one here).
+    assert s["dropped_close"] <= 4
+    assert s["localizations"] == n_frames * per - s["dropped_close"] // 2
+
+
 def test_executors_and_chunking_give_identical_results(scene, tmp_path):
     _run(scene, tmp_path / "a.h5", chunk_frames=5)
     with ThreadPoolExecutor(max_workers=1) as ex:

@@ -4,11 +4,17 @@ fastmath without the no-NaN / no-inf assumptions: a NaN must stay visible so the
 callers can turn it into a status code instead of a silently wrong number. Division by
 zero follows numpy (an inf or NaN, which the callers see), not Python (an exception
 raised from inside a parallel kernel).
+
+Nor reassociation: with it, a kernel compiled afresh and the same kernel loaded from the
+on-disk cache summed in different orders, so a first run (or a Dask worker that
+compiled its own copy) differed from later runs in the last bits (reproduced: a fresh
+clone's Dask test). Without it every sum has one order and results are bit for bit the
+same in every process; it costs ~23 % of the fitter's speed (docs/performance.md).
 """
 
 from ._cache import CACHE
 
-FASTMATH = {"nsz", "arcp", "contract", "afn", "reassoc"}
+FASTMATH = {"nsz", "arcp", "contract", "afn"}
 
 #: Options for serial kernels and helpers callable from other kernels (``njit``). The
 #: on-disk cache is keyed on every kernel source (see :mod:`._cache`).

@@ -642,10 +642,9 @@ def _fit_row(batch, i, tab, opts, s, row):
         row.info[INFO_ITERATIONS] = 0.0
         row.info[INFO_STATUS] = BAD_INPUT
         return
-    # The ROI is copied into the thread's own (aligned) arrays: vectorised sums with
-    # reassociation depend on memory alignment, and a row of the batch has an alignment
-    # that depends on its position. With the copy, a ROI's result does not depend on its
-    # batch, its position in it or the thread.
+    # The ROI is copied into the thread's own (aligned) arrays, so that vectorised loops
+    # see the same alignment whatever the ROI's position in its batch (with the sums'
+    # order fixed too, _flags.FASTMATH, a ROI's result depends on nothing else).
     s.z[:, :] = batch.z[i]
     s.v[:, :] = batch.v[i if batch.v.shape[0] > 1 else 0]
     fit_one(RoiData(s.z, s.v, batch.banks[i], batch.wts[i], batch.start[i], batch.bounds[i]),
