@@ -298,7 +298,7 @@ def calibrate_stack(stack_photons: np.ndarray, read_var: np.ndarray, optics: Opt
     else:
         rows, cols = (np.asarray(v, int) for v in beads)
     if rows.size == 0:
-        raise InputError("no isolated beads found in the stack's maximum projection")
+        raise InputError("no isolated beads found in the stack's mean projection")
     half = roi // 2
     fixed = {j: v for j, v in optics.zernike.items() if j not in noll}
     base_optics = optics.replace(zernike=fixed)
