@@ -311,16 +311,20 @@ def read_localizations(path) -> tuple[dict, dict]:
 #: Picasso /locs fields: name -> (native column or None, dtype).
 PICASSO_FIELDS = (("frame", "u4"), ("x", "f4"), ("y", "f4"), ("photons", "f4"),
                   ("sx", "f4"), ("sy", "f4"), ("bg", "f4"), ("lpx", "f4"), ("lpy", "f4"),
-                  ("z", "f4"), ("lpz", "f4"), ("log_likelihood", "f4"),
-                  ("iterations", "i4"), ("theta", "f4"), ("phi", "f4"), ("p_value", "f4"))
+                  ("z", "f4"), ("lpz", "f4"), ("photons_unc", "f4"), ("bg_unc", "f4"),
+                  ("log_likelihood", "f4"), ("iterations", "i4"), ("status", "i4"),
+                  ("theta", "f4"), ("phi", "f4"), ("p_value", "f4"), ("molecule_id", "i4"))
 
 
 def write_picasso(path, cols: dict, frame_shape, n_frames: int, pixel_nm: float) -> Path:
     """Picasso HDF5 (``/locs``) and its ``_locs.yaml`` sidecar; returns the YAML path.
 
     x, y in camera pixels (pixel centre = integer, Picasso's convention), lpx, lpy the CRB
-    in pixels, z and lpz in nm, bg photons per pixel. ``sx``, ``sy`` (Gaussian widths,
-    which this model has none of) are 1 so Picasso's filters accept the file.
+    in pixels, z and lpz in nm, bg photons per pixel, ``photons_unc`` and ``bg_unc`` the
+    CRBs of photons and background, ``status`` the :class:`psflut.status.FitStatus` code
+    (0 = CONVERGED; filter on it), ``molecule_id`` the orientation file's id or −1.
+    ``sx``, ``sy`` (Gaussian widths, which this model has none of) are 1 so Picasso's
+    filters accept the file.
     """
     n = cols["frame"].size
     locs = np.zeros(n, dtype=[(k, t) for k, t in PICASSO_FIELDS])
@@ -328,8 +332,12 @@ def write_picasso(path, cols: dict, frame_shape, n_frames: int, pixel_nm: float)
            "photons": cols["photons"], "sx": np.ones(n), "sy": np.ones(n),
            "bg": cols["background"], "lpx": cols["crb_x_nm"] / pixel_nm,
            "lpy": cols["crb_y_nm"] / pixel_nm, "z": cols["z_nm"], "lpz": cols["crb_z_nm"],
+           "photons_unc": cols.get("crb_photons", np.full(n, np.nan)),
+           "bg_unc": cols.get("crb_background", np.full(n, np.nan)),
            "log_likelihood": cols["loglik"], "iterations": cols["iterations"],
-           "theta": cols["theta"], "phi": cols["phi"], "p_value": cols["p_value"]}
+           "status": cols.get("status", np.zeros(n)), "theta": cols["theta"],
+           "phi": cols["phi"], "p_value": cols["p_value"],
+           "molecule_id": cols.get("molecule_id", np.full(n, -1))}
     for k, _ in PICASSO_FIELDS:
         locs[k] = src[k]
     path = Path(path)

@@ -412,6 +412,10 @@ def test_every_output_format_end_to_end(scene, tmp_path):
     assert np.allclose(locs["x"], cols["x_px"], atol=1e-4)  # float32
     assert np.allclose(locs["lpz"], cols["crb_z_nm"], rtol=1e-6)
     assert np.allclose(locs["p_value"], cols["p_value"], rtol=1e-6, atol=1e-30)
+    assert np.array_equal(locs["status"], cols["status"])
+    assert np.array_equal(locs["molecule_id"], cols["molecule_id"])
+    assert np.allclose(locs["photons_unc"], cols["crb_photons"], rtol=1e-6)
+    assert np.allclose(locs["bg_unc"], cols["crb_background"], rtol=1e-6)
     assert "Frames: 40" in (tmp_path / "o_locs.yaml").read_text()
     ts = np.loadtxt(tmp_path / "o.csv", delimiter=",", skiprows=1)
     pix = meta["pixel_size_nm"]
