@@ -60,8 +60,9 @@ def run_demo(n_per_point: int = 1000, b: float = 100.0, out_dir="psflut-demo", s
     rows = []
     fit_time = direct_time = 0.0
     n_fits = n_direct = 0
-    fit_rois(table, simulate_rois(optics, 2, 1.0, PHI, 0.0, PHOTONS, b, rng=rng,
-                                  model=model)[0], 1.0, PHI)  # JIT warm-up
+    # JIT warm-up of the parallel fit kernel (batches of <= 8 ROIs take its serial twin)
+    fit_rois(table, simulate_rois(optics, 16, 1.0, PHI, 0.0, PHOTONS, b, rng=rng,
+                                  model=model)[0], 1.0, PHI)
     points = [(t, d) for t in THETAS for d in DEFOCUS_NM]
     for (tlabel, theta), d in tqdm(points, desc="simulate + fit", unit="point", leave=False):
         rois, truth = simulate_rois(optics, n_per_point, theta, PHI, d, PHOTONS, b,
