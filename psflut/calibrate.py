@@ -149,21 +149,22 @@ class BeadModel:
             img[i] = _pix(inten, r, q) * self._scale
             if not derivatives:
                 continue
-            # ∂E/∂x0 = Σ (i kx) …, ∂E/∂y0 = Σ (i ky) …
-            ex = yn[0] @ (ax * (1j * k)[None, :]).T
-            ey = (ay * (1j * k)[None, :]) @ pupil @ ax.T
-            ed = (ay @ (pupil * (1j * self._kdef))) @ ax.T
-            for slot, de in enumerate((ex, ey, ed)):
-                grads[i, slot] = _pix(_dint(e, de), r, q) * self._scale
-            if c.size:
-                moments = {}
-                for (m, pw) in self._monomials:
+            # Moment transforms M_mn = Σ A_y u_y^n P A_x^T u_x^m (u = k / (k0 NA)): the
+            # Zernike derivatives are combinations of them, and so are ∂E/∂x0 = i k0 NA M_10
+            # and ∂E/∂y0 = i k0 NA M_01 (the rows Y_n are shared, not recomputed).
+            moments = {(0, 0): e}
+            for (m, pw) in self._monomials:
+                if (m, pw) != (0, 0):
                     moments[m, pw] = yn[pw] @ (ax * self._u[None, :] ** m).T
-                for jj in range(c.size):
-                    de = sum(self._zmono[jj, t] * moments[mn]
-                             for t, mn in enumerate(self._monomials)
-                             if self._zmono[jj, t] != 0.0) * 1j
-                    grads[i, 3 + jj] = _pix(_dint(e, de), r, q) * self._scale
+            kna = 1j * self.optics.k0_per_nm * self.optics.na
+            ed = (ay @ (pupil * (1j * self._kdef))) @ ax.T
+            for slot, de in enumerate((kna * moments[1, 0], kna * moments[0, 1], ed)):
+                grads[i, slot] = _pix(_dint(e, de), r, q) * self._scale
+            for jj in range(c.size):
+                de = sum(self._zmono[jj, t] * moments[mn]
+                         for t, mn in enumerate(self._monomials)
+                         if self._zmono[jj, t] != 0.0) * 1j
+                grads[i, 3 + jj] = _pix(_dint(e, de), r, q) * self._scale
         return (img, grads) if derivatives else img
 
 

@@ -16,7 +16,7 @@ from tqdm import tqdm
 
 from ._files import atomic_path, check_outputs
 from ._version import __version__
-from .calibrate import UNDETERMINED_SE_RAD, calibrate_stack, find_beads
+from .calibrate import DEFAULT_NOLL, UNDETERMINED_SE_RAD, calibrate_stack, find_beads
 from .camera import Camera
 from .errors import InputError
 from .movie import open_movie
@@ -62,7 +62,6 @@ def run_calibration(beads, recipe, z_first_nm: float, z_step_nm: float, output,
         ``result`` (:class:`psflut.calibrate.CalibrationResult`), ``recipe`` (the
         calibrated :class:`Recipe`), ``seconds``, ``saturated`` (beads dropped).
     """
-    from .calibrate import DEFAULT_NOLL
     noll = DEFAULT_NOLL if noll is None else tuple(noll)
     outputs = {"calibrated recipe": output}
     if report:
