@@ -49,26 +49,23 @@ def _ours(py_file) -> bool:
     return os.path.dirname(os.path.abspath(py_file)) == _DIR
 
 
-class _InTree(caching.InTreeCacheLocator):
+class _SourceDigest:
+    """Keyed on every kernel source; only for psflut's own kernel files."""
+
+    def get_source_stamp(self):
+        return sources_digest()
+
+    @classmethod
+    def from_function(cls, py_func, py_file):
+        return super().from_function(py_func, py_file) if _ours(py_file) else None
+
+
+class _InTree(_SourceDigest, caching.InTreeCacheLocator):
     """``__pycache__`` beside the sources (a writable checkout)."""
 
-    def get_source_stamp(self):
-        return sources_digest()
 
-    @classmethod
-    def from_function(cls, py_func, py_file):
-        return super().from_function(py_func, py_file) if _ours(py_file) else None
-
-
-class _UserWide(caching.UserWideCacheLocator):
+class _UserWide(_SourceDigest, caching.UserWideCacheLocator):
     """numba's user-wide cache folder (an installed, read-only package)."""
-
-    def get_source_stamp(self):
-        return sources_digest()
-
-    @classmethod
-    def from_function(cls, py_func, py_file):
-        return super().from_function(py_func, py_file) if _ours(py_file) else None
 
 
 def _install() -> bool:
