@@ -14,9 +14,14 @@ SCRIPTS = Path(__file__).resolve().parents[1] / "scripts" / "paper"
 
 
 @pytest.fixture(scope="module")
-def figures(tmp_path_factory, default_table_file):
+def tables(tmp_path_factory, default_table_file):
     tables = tmp_path_factory.mktemp("tables")
     shutil.copy(default_table_file, tables / "paper-na07-astig75.h5")  # reused, not rebuilt
+    return tables
+
+
+@pytest.fixture(scope="module")
+def figures(tmp_path_factory, tables):
     out = tmp_path_factory.mktemp("figures")
     res = subprocess.run([sys.executable, str(SCRIPTS / "run_all.py"), "--n", "3", "--coarse",
                           "--validate-n", "0", "--tables-dir", str(tables), "--out-dir",
@@ -35,7 +40,8 @@ def test_every_figure_writes_csv_and_png(figures):
     from run_all import FIGURES
     # coarse: θ x {−500, 0, 500} nm; Fig. 2/S2 with both starts; special axes below
     expected = {name: 12 for name in FIGURES}
-    expected.update(fig2=24, figS2=24, fig3=6, fig6=3 * 2 * 4, figS1=4 * 3 * 2)
+    # Fig. 6: 3 defocus x 2 backgrounds x 4 ROI sizes, each with N summed and N known
+    expected.update(fig2=24, figS2=24, fig3=6, fig6=3 * 2 * 4 * 2, figS1=4 * 3 * 2)
     for name in (*FIGURES, "compare_axial"):
         assert (figures / f"{name}.png").stat().st_size > 10_000, name
         rows = _rows(figures, name)
@@ -65,3 +71,27 @@ def test_reported_crbs_match_the_reference_figures(figures):
         if r["theta"] in ("π/2", "0"):
             assert float(r["crb_x_exact"]) == pytest.approx(float(r["crb_x_hinterer2022"]),
                                                             rel=1e-9)
+
+
+def test_paper_protocol_runs(figures, tables, tmp_path):
+    # --protocol paper (exact axial term: the tables the fixture built are reused) writes
+    # its own file names beside the psflut-protocol ones and fits by the paper's procedure
+    out = tmp_path / "paper"
+    res = subprocess.run([sys.executable, str(SCRIPTS / "run_all.py"), "--protocol", "paper",
+                          "--axial-term", "exact", "--only", "fig5,fig3,fig6", "--n", "20",
+                          "--coarse", "--validate-n", "0", "--tables-dir", str(tables),
+                          "--out-dir", str(out)], capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert sorted(p.name for p in out.glob("*.csv")) == [
+        "fig3-paper-exact.csv", "fig5-paper-exact.csv", "fig6-paper-exact.csv"]
+    rows = _rows(out, "fig5-paper-exact")
+    assert {r["start"] for r in rows} == {"paper"}
+    # b = 100 with astigmatism and the orientation known: the paper's start reaches the
+    # CRB as psflut's does (20 fits: σ within a factor 1.7 of the CRB, the 99.9 % range
+    # of a sample σ from 20 normal draws being 0.55-1.5)
+    for r in rows:
+        for k in "xy":
+            assert 0.4 < float(r[f"sigma_{k}"]) / float(r[f"crb_{k}"]) < 1.7, (r, k)
+    fig3 = {r["panel"]: r for r in _rows(out, "fig3-paper-exact")}
+    assert {r["params"] for r in fig3.values()} == {"xyd+thetaphi", "xyd+theta"}
+    assert "paper" in (out / "summary-paper-exact.md").read_text()

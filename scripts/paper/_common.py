@@ -9,9 +9,15 @@ fitter with the figure's angle noise. The CRB is the table's, for the same param
 set, taken as the root-mean-square over a 3 x 3 set of positions inside the central
 pixels (the fits spread over them).
 
+``--protocol paper`` fits instead as the paper did (``_paper_fit``): a least-squares
+pre-fit from x, y uniform in the central 2 × 2 pixels and d uniform in [−500, 500] nm,
+then ML, with N = sum(ROI − b²) and b² known in every figure (Fig. 3 included), and the
+published code's axial term unless ``--axial-term`` says otherwise.
+
 Outputs go to ``--out-dir`` (default ``paper-figures/``): ``<fig>.csv`` with every
-plotted number and ``<fig>.png``; the suffix ``-hinterer2022`` marks runs with the
-published code's axial term. Tables are built on first use into ``tables/`` and reused.
+plotted number and ``<fig>.png``; the suffix ``-hinterer2022`` marks psflut-protocol runs
+with the published code's axial term, ``-paper`` paper-protocol runs (``-paper-exact``
+with the exact term). Tables are built on first use into ``tables/`` and reused.
 """
 
 from __future__ import annotations
@@ -24,10 +30,11 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _paper_fit import paper_fit, random_start
 from tqdm import tqdm
 
 from psflut import DirectPSF, OpticalSystem, Recipe, TableConfig
-from psflut.crb import crb_table
+from psflut.crb import crb_from_fisher, crb_table, expected_counts, poisson_fisher
 from psflut.fit import fit_rois
 from psflut.simulate import simulate_rois
 from psflut.status import FitStatus
@@ -40,6 +47,7 @@ DEFOCUS_NM = np.arange(-500.0, 500.0 + 1e-9, 100.0)
 #: Fits that produced an estimate (all but BAD_INPUT and FAILED) enter bias and σ.
 ESTIMATED = (FitStatus.CONVERGED, FitStatus.MAX_ITERATIONS, FitStatus.HIT_BOUND)
 AXIAL_TERMS = ("exact", "hinterer2022")
+PROTOCOLS = ("psflut", "paper")
 
 
 def parser(doc: str, n_default: int) -> argparse.ArgumentParser:
@@ -48,8 +56,13 @@ def parser(doc: str, n_default: int) -> argparse.ArgumentParser:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--n", type=int, default=n_default,
                     help=f"fits per point (default {n_default}, as in the paper)")
-    ap.add_argument("--axial-term", choices=AXIAL_TERMS, default="exact",
-                    help="axial dipole term of simulation and table (default exact)")
+    ap.add_argument("--protocol", choices=PROTOCOLS, default="psflut",
+                    help="psflut: psflut's fitter and starts (default); paper: the paper's "
+                    "random start, least-squares pre-fit, N and b known, published axial "
+                    "term")
+    ap.add_argument("--axial-term", choices=AXIAL_TERMS, default=None,
+                    help="axial dipole term of simulation and table (default exact; "
+                    "hinterer2022 with --protocol paper)")
     ap.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     ap.add_argument("--out-dir", default="paper-figures", help="where CSV and PNG go")
     ap.add_argument("--tables-dir", default="tables", help="where tables are built/reused")
@@ -64,7 +77,22 @@ def parse(ap: argparse.ArgumentParser, argv):
     args = ap.parse_args(argv)
     if args.n < 2:
         ap.error("--n must be at least 2 (a standard deviation needs two fits)")
+    if args.axial_term is None:
+        args.axial_term = "hinterer2022" if args.protocol == "paper" else "exact"
     return args
+
+
+def run_tag(protocol: str, axial_term: str) -> str:
+    """File-name suffix of a run: "" (psflut, exact), "-hinterer2022", "-paper"
+    (paper protocol, published term) or "-paper-exact"."""
+    if protocol == "paper":
+        return "-paper" + ("" if axial_term == "hinterer2022" else f"-{axial_term}")
+    return "" if axial_term == "exact" else f"-{axial_term}"
+
+
+def run_label(args) -> str:
+    """Plot caption of a run's protocol and axial term."""
+    return f"{args.protocol} protocol, {args.axial_term} axial term"
 
 
 def axis(args, values):
@@ -99,8 +127,7 @@ def model_for(args, optics: OpticalSystem) -> DirectPSF:
 def output(args, fig: str, ext: str) -> Path:
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    suffix = "" if args.axial_term == "exact" else f"-{args.axial_term}"
-    return out / f"{fig}{suffix}.{ext}"
+    return out / f"{fig}{run_tag(args.protocol, args.axial_term)}.{ext}"
 
 
 def rms_crb(table, theta, phi, d_nm, photons, background, roi=17, params="xyd",
@@ -112,6 +139,20 @@ def rms_crb(table, theta, phi, d_nm, photons, background, roi=17, params="xyd",
                     np.full(9, photons), np.full(9, background), roi=roi, params=params,
                     photons_in_roi=photons_in_roi)
     return {k: float(np.sqrt(np.mean(v ** 2))) for k, v in crb.items()}
+
+
+def crb_known_nb(table, theta, phi, x_nm, y_nm, d_nm, photons, background, orientation):
+    """CRB of x, y, d and the orientation with N and b known (the paper's Fig. 3 fit).
+
+    ``orientation`` is "theta" or "thetaphi"; N counts the photons inside the ROI. The
+    Fisher matrix of ``xydNb+<orientation>`` with the N and b rows and columns removed.
+    """
+    mu, jac = expected_counts(table, theta, phi, x_nm, y_nm, d_nm, photons, background,
+                              oversampling=None, photons_in_roi=True,
+                              params=f"xydNb+{orientation}")
+    keep = [0, 1, 2] + list(range(5, jac.shape[1]))
+    sd = crb_from_fisher(poisson_fisher(jac[:, keep], mu))
+    return {k: sd[:, i] for i, k in enumerate("xyd")}
 
 
 def error_stats(res, truth, keys=("x", "y", "d")) -> dict:
@@ -140,7 +181,8 @@ class DefocusFigure:
     photons: float = 5e5
     reduced_excitation: bool = False
     pixel_nm: float = 108.0
-    #: "robust": the fitter's defocus scan; "random": one start uniform in [−500, 500] nm.
+    #: "robust": the fitter's defocus scan; "random": one start uniform in [−500, 500] nm
+    #: (x, y from the centroid). ``--protocol paper`` replaces both by "paper".
     starts: tuple = ("robust",)
 
 
@@ -188,6 +230,7 @@ def run_defocus_figure(fig: str, argv=None) -> list[dict]:
     rng = np.random.default_rng(args.seed)
     thetas = THETAS_REDUCED if spec.reduced_excitation else THETAS
     bg = spec.b ** 2
+    starts = ("paper",) if args.protocol == "paper" else spec.starts
     rows = []
     jobs = [(tl, t, d) for tl, t in thetas for d in axis(args, DEFOCUS_NM)]
     for tl, theta, d in tqdm(jobs, desc=fig, unit="point"):
@@ -197,18 +240,23 @@ def run_defocus_figure(fig: str, argv=None) -> list[dict]:
                                     angle_noise_deg=spec.angle_noise_deg)
         n_eff = float(truth.photons[0])
         crb = rms_crb(table, theta, spec.phi, float(d), n_eff, bg)
-        for start in spec.starts:
-            kw = {}
-            if start == "random":
-                kw["d_start_nm"] = rng.uniform(-500.0, 500.0, args.n)
-            res = fit_rois(table, rois, truth.theta_fit, truth.phi_fit, params="xyd",
-                           background=bg, **kw)
+        for start in starts:
+            if start == "paper":
+                res = paper_fit(table, rois, random_start(rng, args.n, spec.pixel_nm,
+                                                          truth.theta_fit, truth.phi_fit), bg)
+            else:
+                kw = {}
+                if start == "random":
+                    kw["d_start_nm"] = rng.uniform(-500.0, 500.0, args.n)
+                res = fit_rois(table, rois, truth.theta_fit, truth.phi_fit, params="xyd",
+                               background=bg, **kw)
             row = {"fig": fig, "start": start, "theta": tl, "theta_rad": theta,
                    "d_nm": float(d), "photons": n_eff, "b": spec.b}
             row.update(error_stats(res, truth))
             row.update({f"crb_{k}": v for k, v in crb.items()})
             rows.append(row)
-    save_figure(args, fig, rows, lambda p: plot_defocus(rows, p, spec, args.axial_term), t0)
+    save_figure(args, fig, rows, lambda p: plot_defocus(rows, p, spec, starts,
+                                                        run_label(args)), t0)
     return rows
 
 
@@ -257,10 +305,10 @@ def draw_lines(ax, xs, rows, keys, crb=True):
     ax.axhline(0.0, color="0.85", lw=0.6, zorder=0)
 
 
-def plot_defocus(rows, path, spec: DefocusFigure, axial_term: str) -> None:
+def plot_defocus(rows, path, spec: DefocusFigure, starts, label: str) -> None:
     plt = pyplot()
     thetas = [tl for tl, _ in (THETAS_REDUCED if spec.reduced_excitation else THETAS)]
-    groups = [(s, keys) for s in spec.starts for keys in (("x", "y"), ("d",))]
+    groups = [(s, keys) for s in starts for keys in (("x", "y"), ("d",))]
     fig, axes = plt.subplots(len(groups), len(thetas), figsize=(3.1 * len(thetas),
                              2.3 * len(groups)), squeeze=False, sharex=True)
     for i, (start, keys) in enumerate(groups):
@@ -273,7 +321,7 @@ def plot_defocus(rows, path, spec: DefocusFigure, axial_term: str) -> None:
             title = f"θ = {tl}"
             if spec.reduced_excitation:
                 title += f", N = {sel[0]['photons']:.2g}"
-            if len(spec.starts) > 1:
+            if len(starts) > 1:
                 title += f" ({start} start)"
             ax.set_title(title, fontsize=8)
             if j == 0:
@@ -282,8 +330,7 @@ def plot_defocus(rows, path, spec: DefocusFigure, axial_term: str) -> None:
                 ax.set_xlabel("defocus d (nm)")
             if j == len(thetas) - 1:
                 ax.legend(fontsize=6, loc="best")
-    fig.suptitle(f"{spec.title} — σ solid, bias dotted, CRB dashed "
-                 f"({axial_term} axial term)", fontsize=9)
+    fig.suptitle(f"{spec.title} — σ solid, bias dotted, CRB dashed ({label})", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -31,7 +31,8 @@ def main(argv=None):
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out-dir", default="paper-figures", help="where CSV and PNG go")
     args = ap.parse_args(argv)
-    args.axial_term = "exact"  # names the outputs without a suffix: they hold both models
+    # names the outputs without a suffix: they hold both models
+    args.axial_term, args.protocol = "exact", "psflut"
     t0 = time.perf_counter()
     optics = paper_optics()
     models = {a: DirectPSF(optics, axial_term=a) for a in ("exact", "hinterer2022")}

@@ -5,16 +5,22 @@ Astigmatism, N = 5·10⁵, b = 100, a random orientation per simulation (uniform
 hemisphere), 5000 simulations per defocus point. (a) θ and φ free; (b) φ known, θ free.
 The paper fits x, y, d and the angles with N and b known; the table fitter fits
 ``xydNb+thetaphi`` and ``xydNb+theta`` (N and b free as well). Each fit starts from one
-uninformed orientation as in the paper: θ₀ = π/4 and, in (a), φ₀ uniform in [0, 2π).
+uninformed orientation (the paper gives none): θ₀ = π/4 and, in (a), φ₀ uniform in [0, 2π).
 The CRB is the RMS over a sample of 300 of the simulated configurations.
+
+``--protocol paper``: N = sum(ROI − b²) and b² known, the model renormalised over the
+ROI, fitted (``xyd+thetaphi``, ``xyd+theta``) by least squares from x, y uniform in the
+central 2 × 2 pixels, d uniform in [−500, 500] nm and θ₀ uniform in [0, π/2] (φ₀
+uniform in [0, 2π) in (a)), then ML; the CRB is that of N and b known.
 """
 
 import math
 import time
 
 import numpy as np
-from _common import (DEFOCUS_NM, axis, draw_lines, error_stats, model_for, paper_optics,
-                     paper_table, parse, parser, pyplot, save_figure)
+from _common import (DEFOCUS_NM, axis, crb_known_nb, draw_lines, error_stats, model_for,
+                     paper_optics, paper_table, parse, parser, pyplot, run_label, save_figure)
+from _paper_fit import paper_fit, random_start
 from tqdm import tqdm
 
 from psflut.crb import crb_table
@@ -23,6 +29,7 @@ from psflut.simulate import simulate_rois
 
 B = 100.0
 PANELS = {"a": "xydNb+thetaphi", "b": "xydNb+theta"}
+PAPER_PANELS = {"a": "xyd+thetaphi", "b": "xyd+theta"}
 CRB_SAMPLE = 300
 
 
@@ -40,9 +47,15 @@ def main(argv=None):
         rois, truth = simulate_rois(None, args.n, theta, phi, float(d), 5e5, B, model=model,
                                     rng=rng, photons_in_roi=True)
         k = min(CRB_SAMPLE, args.n)
-        for panel, params in PANELS.items():
-            phi0 = rng.uniform(0.0, 2 * math.pi, args.n) if panel == "a" else phi
-            res = fit_rois(table, rois, math.pi / 4, phi0, params=params)
+        paper = args.protocol == "paper"
+        for panel, params in (PAPER_PANELS if paper else PANELS).items():
+            if paper:
+                start = random_start(rng, args.n, optics.pixel_size_nm,
+                                     phi=None if panel == "a" else phi)
+                res = paper_fit(table, rois, start, B * B, params=params)
+            else:
+                phi0 = rng.uniform(0.0, 2 * math.pi, args.n) if panel == "a" else phi
+                res = fit_rois(table, rois, math.pi / 4, phi0, params=params)
             row = {"fig": "fig3", "panel": panel, "params": params, "d_nm": float(d)}
             row.update(error_stats(res, truth))
             # orientation error up to the μ ≡ −μ symmetry: the angle between the axes
@@ -50,12 +63,17 @@ def main(argv=None):
             mu_f = _axis(res.theta, res.phi if panel == "a" else phi)
             ang = np.degrees(np.arccos(np.clip(np.abs(np.sum(mu_t * mu_f, 1)), 0, 1)))
             row["median_axis_error_deg"] = float(np.median(ang))
-            crb = crb_table(table, theta[:k], phi[:k], truth.x_nm[:k], truth.y_nm[:k],
-                            truth.d_nm[:k], truth.photons[:k], truth.background[:k],
-                            params=params, photons_in_roi=True)
+            #: fits more than 10° off the true axis (a wrong orientation, mostly θ ↔ π − θ)
+            row["axis_error_over_10deg"] = float(np.mean(ang > 10.0))
+            sample = (theta[:k], phi[:k], truth.x_nm[:k], truth.y_nm[:k], truth.d_nm[:k],
+                      truth.photons[:k], truth.background[:k])
+            if paper:
+                crb = crb_known_nb(table, *sample, params.split("+")[1])
+            else:
+                crb = crb_table(table, *sample, params=params, photons_in_roi=True)
             row.update({f"crb_{c}": float(np.sqrt(np.mean(crb[c] ** 2))) for c in "xyd"})
             rows.append(row)
-    save_figure(args, "fig3", rows, lambda p: plot(rows, p, args.axial_term), t0)
+    save_figure(args, "fig3", rows, lambda p: plot(rows, p, run_label(args)), t0)
     return rows
 
 
@@ -64,11 +82,11 @@ def _axis(theta, phi):
                      np.cos(theta)], axis=1)
 
 
-def plot(rows, path, axial_term):
+def plot(rows, path, label):
     plt = pyplot()
     fig, axes = plt.subplots(2, 2, figsize=(7.5, 5.0), sharex=True, squeeze=False)
     titles = {"a": "(a) θ, φ fitted", "b": "(b) φ known, θ fitted"}
-    for i, panel in enumerate(PANELS):
+    for i, panel in enumerate(("a", "b")):
         sel = [r for r in rows if r["panel"] == panel]
         for j, keys in enumerate((("x", "y"), ("d",))):
             ax = axes[i, j]
@@ -79,7 +97,7 @@ def plot(rows, path, axial_term):
                 ax.set_xlabel("defocus d (nm)")
             ax.legend(fontsize=6)
     fig.suptitle(f"Fig. 3: orientation fitted, random orientations, b = 100 — σ solid, "
-                 f"bias dotted, CRB dashed ({axial_term} axial term)", fontsize=8)
+                 f"bias dotted, CRB dashed ({label})", fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -6,13 +6,16 @@ number of sub-samples per pixel and axis used to simulate (1…15); the fits (xy
 tables whose pixel integration equals the paper's fit oversampling n = 1 (one point
 sample per pixel: 1 node per pixel, 1 sub-sample) and n = 3 (3 nodes per pixel,
 1 sub-sample each), black and blue as in the paper. 1500 fits per point.
+``--protocol paper`` fits by the paper's procedure (least squares from a random start,
+then ML).
 """
 
 import time
 
 import numpy as np
 from _common import (THETAS, axis, error_stats, model_for, paper_optics, paper_table,
-                     parse, parser, pyplot, save_figure)
+                     parse, parser, pyplot, run_label, save_figure)
+from _paper_fit import paper_fit, random_start
 from tqdm import tqdm
 
 from psflut.fit import fit_rois
@@ -38,16 +41,20 @@ def main(argv=None):
         rois, truth = simulate_rois(None, args.n, theta, PHI, D_NM, 5e5, 0.0, oversampling=q,
                                     model=model, rng=rng, photons_in_roi=True)
         for n_fit, table in tables.items():
-            res = fit_rois(table, rois, theta, PHI, params="xyd", background=0.0)
+            if args.protocol == "paper":
+                res = paper_fit(table, rois, random_start(rng, args.n, optics.pixel_size_nm,
+                                                          theta, PHI), 0.0)
+            else:
+                res = fit_rois(table, rois, theta, PHI, params="xyd", background=0.0)
             row = {"fig": "figS1", "theta": tl, "sim_oversampling": q,
                    "fit_oversampling": n_fit}
             row.update(error_stats(res, truth))
             rows.append(row)
-    save_figure(args, "figS1", rows, lambda p: plot(rows, p, args.axial_term), t0)
+    save_figure(args, "figS1", rows, lambda p: plot(rows, p, run_label(args)), t0)
     return rows
 
 
-def plot(rows, path, axial_term):
+def plot(rows, path, label):
     plt = pyplot()
     fig, axes = plt.subplots(1, len(THETAS), figsize=(3.1 * len(THETAS), 2.8), squeeze=False)
     for j, (tl, _) in enumerate(THETAS):
@@ -63,7 +70,7 @@ def plot(rows, path, axial_term):
         if j == 0:
             ax.set_ylabel("bias (nm)")
     axes[0, -1].legend(fontsize=6)
-    fig.suptitle(f"Fig. S1: bias against PSF discretisation ({axial_term} axial term)",
+    fig.suptitle(f"Fig. S1: bias against PSF discretisation ({label})",
                  fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)

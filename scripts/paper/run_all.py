@@ -4,7 +4,9 @@
 Runs each figure script of this folder in turn, in this process (tables are built once
 and reused), then ``compare_axial.py``. Options are passed to every script; ``--n``
 overrides each figure's own default (1000 fits per point; 1500 for S1, 5000 for Fig. 3).
-The full run takes about 17 minutes on 2 cores; see docs/paper-reproduction.md.
+``--protocol paper`` fits every figure by the paper's procedure instead (its outputs end
+in ``-paper``; ``compare_axial.py``, which fits nothing, runs with the default protocol
+only). See docs/paper-reproduction.md.
 """
 
 import argparse
@@ -14,6 +16,8 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+from _common import AXIAL_TERMS, PROTOCOLS, run_tag  # noqa: E402
 FIGURES = ("fig2", "figS2", "fig3", "fig4", "figS3", "figS4", "figS5", "fig5", "figS6",
            "fig6", "fig7", "figS7", "figS8", "figS9", "figS10", "fig8", "figS1")
 
@@ -22,7 +26,11 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--n", type=int, help="fits per point for every figure")
-    ap.add_argument("--axial-term", choices=("exact", "hinterer2022"), default="exact")
+    ap.add_argument("--protocol", choices=PROTOCOLS, default="psflut",
+                    help="psflut (default) or paper: the paper's starts, pre-fit, N and b "
+                    "known, published axial term")
+    ap.add_argument("--axial-term", choices=AXIAL_TERMS, default=None,
+                    help="default exact; hinterer2022 with --protocol paper")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out-dir", default="paper-figures")
     ap.add_argument("--tables-dir", default="tables")
@@ -33,26 +41,28 @@ def main(argv=None):
     ap.add_argument("--skip-existing", action="store_true",
                     help="skip figures whose CSV and PNG exist (continue an interrupted run)")
     args = ap.parse_args(argv)
-    names = FIGURES + ("compare_axial",)
+    if args.axial_term is None:
+        args.axial_term = "hinterer2022" if args.protocol == "paper" else "exact"
+    names = FIGURES + (("compare_axial",) if args.protocol == "psflut" else ())
     if args.only:
         names = tuple(n for n in args.only.split(",") if n)
         unknown = set(names) - set(FIGURES) - {"compare_axial"}
         if unknown:
             ap.error(f"unknown figure(s) {', '.join(sorted(unknown))}; "
                      f"choose from {', '.join(FIGURES)}, compare_axial")
-    common = ["--axial-term", args.axial_term, "--seed", str(args.seed),
+    common = ["--protocol", args.protocol, "--axial-term", args.axial_term,
+              "--seed", str(args.seed),
               "--out-dir", args.out_dir, "--tables-dir", args.tables_dir,
               "--validate-n", str(args.validate_n)]
     if args.n is not None:
         common += ["--n", str(args.n)]
     if args.coarse:
         common.append("--coarse")
-    sys.path.insert(0, str(HERE))
     t0 = time.perf_counter()
     times = {}
     for name in names:
-        tag = name if name == "compare_axial" or args.axial_term == "exact" else \
-            f"{name}-{args.axial_term}"
+        tag = name if name == "compare_axial" else \
+            name + run_tag(args.protocol, args.axial_term)
         done = all((Path(args.out_dir) / f"{tag}.{ext}").exists() for ext in ("csv", "png"))
         if args.skip_existing and done:
             print(f"{name}: done before, skipped")
@@ -62,7 +72,7 @@ def main(argv=None):
         module.main(["--out-dir", args.out_dir] if name == "compare_axial" else common)
         times[name] = time.perf_counter() - t
     from summarize import summarize
-    print(summarize(args.out_dir, "" if args.axial_term == "exact" else f"-{args.axial_term}"))
+    print(summarize(args.out_dir, run_tag(args.protocol, args.axial_term)))
     print("\n".join(f"  {k:14s} {v:7.1f} s" for k, v in times.items()))
     print(f"all figures in {time.perf_counter() - t0:.0f} s -> {args.out_dir}/")
 

@@ -16,13 +16,13 @@ def summarize(out_dir, suffix=""):
     lines = ["| figure | σx,y max (nm) | \\|μx,y\\| max (nm) | σ/CRB x,y,d | \\|μd\\| max (nm) "
              "| converged min |", "|---|---|---|---|---|---|"]
     for path in sorted(out.glob(f"fig*{suffix}.csv")):
-        if suffix == "" and "-" in path.stem:
-            continue  # another axial term's run
+        if "-" in path.stem[:len(path.stem) - len(suffix)]:
+            continue  # another run's (axial term, protocol) file
         with path.open() as fh:
             rows = list(csv.DictReader(fh))
         if not rows or "sigma_x" not in rows[0]:
             continue
-        group = "start" if "start" in rows[0] else "panel" if "panel" in rows[0] else None
+        group = next((g for g in ("start", "panel", "n_mode") if g in rows[0]), None)
         for g in sorted({r[group] for r in rows}) if group else [None]:
             sel = [r for r in rows if group is None or r[group] == g]
             f = lambda k, sel=sel: [float(r[k]) for r in sel]  # noqa: E731
@@ -42,7 +42,8 @@ def summarize(out_dir, suffix=""):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--out-dir", default="paper-figures")
-    ap.add_argument("--suffix", default="", help="e.g. --suffix=-hinterer2022")
+    ap.add_argument("--suffix", default="",
+                    help="e.g. --suffix=-hinterer2022 or --suffix=-paper")
     args = ap.parse_args(argv)
     print(summarize(args.out_dir, args.suffix))
 
