@@ -280,14 +280,24 @@ def _cmd_fit(args) -> int:
 
 
 def _cmd_export_spline(args) -> int:
-    from .export import export_spline
+    from .export import export_spline, read_picasso_spline
     from .table import PSFTable
 
     check_outputs({"spline calibration": args.output}, {"table": args.table}, args.overwrite)
     table = PSFTable.open(args.table)
-    path = export_spline(table, args.theta, args.phi, args.output)
-    print(f"wrote {path}: one orientation (theta {args.theta:g}, phi {args.phi:g} rad) of "
-          f"{args.table} as per-voxel cubic polynomials ({path.stat().st_size / 1e6:.1f} MB)")
+    path = export_spline(table, args.theta, args.phi, args.output, format=args.format)
+    size = f"{path.stat().st_size / 1e6:.1f} MB"
+    what = f"one orientation (theta {args.theta:g}, phi {args.phi:g} rad) of {args.table}"
+    if args.format == "voxels":
+        print(f"wrote {path}: {what} as per-voxel cubic polynomials ({size})")
+        return 0
+    cal = read_picasso_spline(path)
+    lo, hi = cal["psflut_defocus_range_nm"]
+    print(f"wrote {path}: {what} as a Picasso spline-3d calibration ({size}): box "
+          f"{cal['box']} px (fit with that box), z = defocus {lo:g} … {hi:g} nm every "
+          f"{cal['z_step_nm']:g} nm, photons = N; resampled to one knot per pixel, max error "
+          f"{cal['resampling_max_error_rel_peak']:.1e} of the PSF peak "
+          f"(RMS {cal['resampling_rms_error_rel_peak']:.1e})")
     return 0
 
 
@@ -405,13 +415,21 @@ def build_parser() -> argparse.ArgumentParser:
     f.set_defaults(func=_cmd_fit)
 
     e = sub.add_parser("export-spline", help="write one orientation as a cubic-spline "
-                       "calibration (64 coefficients per voxel)",
-                       description="Convert one orientation of a table into per-voxel cubic "
-                       "polynomials, coeff (64, nx-1, ny-1, nz-1), the layout of SMAP / "
-                       "Picasso-style spline fitters (exact conversion of the B-spline).")
+                       "calibration (per-voxel polynomials, or Picasso's spline-3d)",
+                       description="Write one orientation of a table as a cubic-spline "
+                       "calibration. --format voxels (default): the table's per-voxel "
+                       "cubic polynomials, coeff (64, nx-1, ny-1, nz-1), an exact "
+                       "conversion of its B-spline, for one's own code. --format picasso: "
+                       "a NAME_spline_calib.hdf5 that Picasso loads and fits with its "
+                       "spline / spline-MLE methods (one knot per pixel, resampled from "
+                       "the table, the error in its metadata; Picasso's z is the defocus "
+                       "d in nm, its photons N).")
     e.add_argument("table", help="PSF table")
     e.add_argument("--theta", type=angle, required=True, help="inclination, rad")
     e.add_argument("--phi", type=angle, required=True, help="azimuth, rad")
+    e.add_argument("--format", choices=("voxels", "picasso"), default="voxels",
+                   help="voxels (default: per-voxel polynomials of the table) or picasso "
+                   "(Picasso spline-3d calibration; -o must end in .hdf5 or .h5)")
     e.add_argument("-o", "--output", required=True, help="output HDF5 file")
     e.add_argument("--overwrite", action="store_true",
                    help="replace an existing output (never an input)")
