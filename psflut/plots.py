@@ -92,6 +92,10 @@ def plot_table_resolution(rows, path, axes_labels):
         ax[0, j].axhline(1e-3, color="r", lw=0.7, ls=":", label="target 1e-3")
         line(ax[1, j], "kl_mean", "o-", "mean KL (N = 5e5, b = 0)")
         line(ax[2, j], "paired_p95_over_crb", "o-", "p95 |table − direct fit| / CRB")
+        if all("paired_p95_hi_over_crb" in r for r in sel):  # its 95 % interval
+            ax[2, j].fill_between(xs, [max(r["paired_p95_lo_over_crb"], 1e-12) for r in sel],
+                                  [max(r["paired_p95_hi_over_crb"], 1e-12) for r in sel],
+                                  alpha=0.25, lw=0)
         line(ax[2, j], "max_bias_over_crb", "s--", "max |bias| / CRB")
         ax[2, j].axhline(0.1, color="r", lw=0.7, ls=":", label="0.1 CRB")
         line(ax[3, j], "file_bytes", "o-", "file size (bytes)")
