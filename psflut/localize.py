@@ -24,13 +24,14 @@ import time
 import warnings
 from concurrent.futures import FIRST_COMPLETED, Executor, ThreadPoolExecutor, wait
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 from scipy import ndimage
-from scipy.spatial import cKDTree
 from tqdm import tqdm
 
 from . import _stop
+from ._kernels import detect as _detect
 from ._checks import check_choice, check_int, check_number, check_roi_size
 from ._files import atomic_path, check_outputs, fingerprint
 from .camera import Camera, CameraMaps
@@ -66,6 +67,7 @@ COLUMNS = {
     "p_value": "goodness of fit: probability of a worse fit under the model",
     "iterations": "", "status": "psflut.status.FitStatus", "theta": "rad (used)",
     "phi": "rad (used)", "molecule_id": "id from the orientation file, or -1",
+    "net_gradient": "Picasso's net gradient at the candidate (box_px), photons",
 }
 
 
@@ -190,13 +192,28 @@ def default_match_radius_px(optics) -> float:
     return max(3.0, optics.wavelength_nm / optics.na / optics.pixel_size_nm)
 
 
-def detect(photons, read_var, settings: LocalizeSettings, roi: int):
-    """Candidates of one frame.
+class Candidates(NamedTuple):
+    """Detected candidates of a stack of frames, in frame then row-major order."""
+
+    #: (n,) int64: index of the frame in the stack.
+    frame: np.ndarray
+    #: (n,) int64: pixel (row, column) of the re-centred maximum.
+    rows: np.ndarray
+    cols: np.ndarray
+    #: (n,) float64: Picasso's net gradient at the candidate (``box_px``), photons.
+    net_gradient: np.ndarray
+    #: Candidates within roi/2 of the edge, and closer than the minimum separation.
+    dropped_border: int
+    dropped_close: int
+
+
+def detect_frames(photons, read_var, settings: LocalizeSettings, roi: int) -> Candidates:
+    """Candidates of a stack of photon-converted frames (numba, one pass per frame).
 
     Parameters
     ----------
-    photons : (h, w) ndarray
-        Photon-converted frame.
+    photons : (k, h, w) or (h, w) ndarray
+        Photon-converted frames (finite).
     read_var : (h, w) ndarray
         Read-noise variance, photons².
     settings : LocalizeSettings
@@ -204,41 +221,68 @@ def detect(photons, read_var, settings: LocalizeSettings, roi: int):
 
     Returns
     -------
+    Candidates
+        Every maximum above the threshold (difference of Gaussians in noise units, or
+        the net gradient with ``detector="gradient"``), moved to the rounded centroid of
+        the score in its (2 nms_radius_px + 1)² window, kept when a whole ROI fits and no
+        other candidate is closer than ``min_separation_px``. Slow twin:
+        ``tests/reference/detect_scipy.py``.
+    """
+    photons = np.asarray(photons, float)
+    stack = photons[None] if photons.ndim == 2 else photons
+    k, h, w = stack.shape
+    read_var = np.ascontiguousarray(np.broadcast_to(np.asarray(read_var, float), (h, w)))
+    r = settings.nms_radius_px
+    half = roi // 2
+    sep = float(settings.min_separation_px or (roi + 1) / 2)
+    box = settings.box_px
+    s1, s2 = settings.sigma_px
+    w1, w2 = _gaussian_weights(s1), _gaussian_weights(s2)
+    noise_scale = settings.threshold * math.sqrt(_dog_energy(s1, s2))
+    scratch = np.empty((5, h, w))
+    rows = np.empty(h * w, np.int64)
+    cols = np.empty(h * w, np.int64)
+    ng = np.empty(h * w)
+    out = [], [], [], []
+    border = close = 0
+    for f in range(k):
+        img = np.ascontiguousarray(stack[f])
+        if settings.detector == "gradient":
+            score = np.ascontiguousarray(net_gradient(img, box))
+            n = _detect.local_maxima(score, np.full((h, w), settings.min_net_gradient),
+                                     box // 2, rows, cols)
+        else:
+            n = _detect.detect_frame(img, read_var, w1, w2, noise_scale, NOISE_FLOOR_PHOTONS,
+                                     r, BACKGROUND_BLOCK_PX, BACKGROUND_PERCENTILE, scratch,
+                                     rows, cols)
+            score = scratch[0]
+        m, nb, nc = _detect.finish_candidates(score, img, rows, cols, min(n, rows.size), r,
+                                              half, sep, box, ng)
+        border += nb
+        close += nc
+        for lst, v in zip(out, (np.full(m, f), rows[:m], cols[:m], ng[:m])):
+            lst.append(v.copy())
+    cat = [np.concatenate(v) if v else np.zeros(0, t)
+           for v, t in zip(out, (np.int64, np.int64, np.int64, float))]
+    return Candidates(*cat, border, close)
+
+
+def detect(photons, read_var, settings: LocalizeSettings, roi: int):
+    """Candidates of one frame: :func:`detect_frames` of a (h, w) frame.
+
+    Returns
+    -------
     rows, cols : (k,) int arrays
-        Kept candidates (pixel of the filtered maximum).
+        Kept candidates (pixel of the re-centred maximum).
     dropped_border, dropped_close : int
     """
-    r = settings.nms_radius_px
-    if settings.detector == "gradient":
-        score = net_gradient(photons, settings.box_px)
-        size = settings.box_px
-        limit = settings.min_net_gradient
-    else:
-        s1, s2 = settings.sigma_px
-        score = ndimage.gaussian_filter(photons, s1) - ndimage.gaussian_filter(photons, s2)
-        # Local background: a smooth low-percentile map (robust to the emitters), then
-        # the noise of the filtered image from the DoG kernel's energy.
-        bg = _background_map(photons)
-        # At least one photon of variance per pixel: a frame below the camera's offset (a
-        # dark or a wrongly converted frame) must not make every pixel a candidate.
-        limit = settings.threshold * np.sqrt(np.maximum(bg, 0.0) + read_var
-                                             + NOISE_FLOOR_PHOTONS) * math.sqrt(
-            _dog_energy(s1, s2))
-        size = 2 * r + 1
-    peak = ndimage.maximum_filter(score, size=size, mode="nearest")
-    rows, cols = np.nonzero((score == peak) & (score > limit))
-    rows, cols = _recentre(np.maximum(score, 0.0), rows, cols, r)
-    half = roi // 2
-    h, w = photons.shape
-    inside = (rows >= half) & (rows < h - half) & (cols >= half) & (cols < w - half)
-    sep = settings.min_separation_px or (roi + 1) / 2
-    close = np.zeros(rows.size, bool)
-    if rows.size > 1:  # pairs closer than sep, found in O(n log n)
-        pairs = cKDTree(np.stack([rows, cols], axis=1)).query_pairs(
-            np.nextafter(sep, 0.0), output_type="ndarray")
-        close[pairs.ravel()] = True
-    keep = inside & ~close
-    return rows[keep], cols[keep], int(np.sum(~inside)), int(np.sum(inside & close))
+    c = detect_frames(photons, read_var, settings, roi)
+    return c.rows, c.cols, c.dropped_border, c.dropped_close
+
+
+#: Background map for the detection threshold: this percentile of blocks of this size.
+BACKGROUND_PERCENTILE = 30.0
+BACKGROUND_BLOCK_PX = 32
 
 
 def net_gradient(img, box: int) -> np.ndarray:
@@ -255,20 +299,13 @@ def net_gradient(img, box: int) -> np.ndarray:
             + ndimage.correlate(gy, -ky / norm, mode="nearest"))
 
 
-def _recentre(img, rows, cols, r):
-    """Move each maximum to the rounded centroid of ``img`` in its (2r+1)² window: the
-    maximum of an elongated, defocused PSF can sit more than a pixel off its centre."""
-    h, w = img.shape
-    out_r, out_c = rows.copy(), cols.copy()
-    for i, (a, b) in enumerate(zip(rows, cols)):
-        r0, r1, c0, c1 = max(a - r, 0), min(a + r + 1, h), max(b - r, 0), min(b + r + 1, w)
-        win = img[r0:r1, c0:c1]
-        s = win.sum()
-        if s > 0:
-            yy, xx = np.mgrid[r0:r1, c0:c1]
-            out_r[i] = int(round(float((yy * win).sum() / s)))
-            out_c[i] = int(round(float((xx * win).sum() / s)))
-    return out_r, out_c
+@functools.lru_cache(maxsize=8)
+def _gaussian_weights(sigma):
+    """scipy.ndimage.gaussian_filter's 1-D weights (truncated at 4 σ)."""
+    radius = int(4.0 * sigma + 0.5)
+    x = np.arange(-radius, radius + 1, dtype=float)
+    phi = np.exp(-0.5 / (sigma * sigma) * x * x)
+    return phi / phi.sum()
 
 
 @functools.lru_cache(maxsize=8)
@@ -280,26 +317,16 @@ def _dog_energy(s1, s2):
     return float(np.sum(k * k))
 
 
-def _background_map(photons, block=32):
-    """Smooth background: the 30th percentile of blocks, bilinearly interpolated."""
-    h, w = photons.shape
-    nb_r, nb_c = max(1, h // block), max(1, w // block)
-    edges_r = np.linspace(0, h, nb_r + 1).astype(int)
-    edges_c = np.linspace(0, w, nb_c + 1).astype(int)
-    grid = np.array([[np.percentile(photons[edges_r[i]:edges_r[i + 1],
-                                            edges_c[j]:edges_c[j + 1]], 30)
-                      for j in range(nb_c)] for i in range(nb_r)])
-    if grid.size == 1:
-        return np.full((h, w), grid[0, 0])
-    return ndimage.zoom(grid, (h / nb_r, w / nb_c), order=1, mode="nearest",
-                        grid_mode=True)[:h, :w]
-
-
-def extract_rois(frame, rows, cols, roi):
-    """(k, roi, roi) cut-outs of ``frame`` centred on the candidates (all inside)."""
+def extract_rois(frames, rows, cols, roi, frame=None):
+    """(k, roi, roi) cut-outs centred on the candidates (all inside): of the (h, w)
+    ``frames``, or of frames ``frame`` (k,) of a (n, h, w) stack."""
     half = roi // 2
     idx = np.arange(-half, half + 1)
-    return frame[(rows[:, None] + idx)[:, :, None], (cols[:, None] + idx)[:, None, :]]
+    r = (rows[:, None] + idx)[:, :, None]
+    c = (cols[:, None] + idx)[:, None, :]
+    if frame is None:
+        return frames[r, c]
+    return frames[np.asarray(frame)[:, None, None], r, c]
 
 
 # -- orientation files -------------------------------------------------------------------
@@ -357,6 +384,20 @@ class OrientationTable:
         ids = np.where(found, self.cols["id"][a:b][j], -1).astype(np.int64)
         return theta, phi, found, ids
 
+    def match_frames(self, frames, x, y):
+        """:meth:`match` for candidates of several frames: ``frames``, x, y (n,)."""
+        frames = np.asarray(frames)
+        if self.by_id:
+            return self.match(0, x, y)
+        n = frames.size
+        theta, phi, found = np.zeros(n), np.zeros(n), np.zeros(n, bool)
+        ids = np.full(n, -1, np.int64)
+        x, y = np.asarray(x), np.asarray(y)
+        for f in np.unique(frames):
+            sel = np.flatnonzero(frames == f)
+            theta[sel], phi[sel], found[sel], ids[sel] = self.match(int(f), x[sel], y[sel])
+        return theta, phi, found, ids
+
 
 # -- one chunk -----------------------------------------------------------------------------
 @functools.lru_cache(maxsize=4)
@@ -400,9 +441,10 @@ def polarization_orientations(i_a, i_b, i_max):
     return theta, np.stack([phi0, -phi0, np.pi - phi0, np.pi + phi0])
 
 
-def _channel_photons(frame_adu, camera: CameraMaps, rows, cols, roi):
-    """Background-corrected photons of each ROI (rim median as background)."""
-    photons = extract_rois(camera.photons(frame_adu), rows, cols, roi)
+def _channel_photons(frames_adu, camera: CameraMaps, frame, rows, cols, roi):
+    """Background-corrected photons of each ROI (rim median as background); ROIs of
+    frames ``frame`` of the (n, h, w) stack ``frames_adu``."""
+    photons = extract_rois(camera.photons(frames_adu), rows, cols, roi, frame)
     rim = np.concatenate([photons[:, 0], photons[:, -1], photons[:, 1:-1, 0],
                           photons[:, 1:-1, -1]], axis=1)
     return photons.sum(axis=(1, 2)) - np.median(rim, axis=1) * roi * roi
@@ -421,11 +463,10 @@ def process_chunk(movie_path, table_path, camera: Camera, settings: LocalizeSett
     roi = settings.roi or table.config.roi_max_px
     maps = _camera_maps(camera, movie.shape, _map_stamp(camera))
     frames = movie.read(start, stop)
-    pieces, counts = [], {"candidates": 0, "dropped_border": 0, "dropped_close": 0,
-                          "no_orientation": 0, "refitted": 0, "missing_pixels": 0,
-                          "rois_with_missing_pixels": 0}
+    counts = {"candidates": 0, "dropped_border": 0, "dropped_close": 0,
+              "no_orientation": 0, "refitted": 0, "missing_pixels": 0,
+              "rois_with_missing_pixels": 0}
     orient = _open_orientations(str(orientation_path), radius_px) if orientation_path else None
-    mol_ids = []
     pol = None
     if polarization is not None:
         pol = [open_movie(p).read(start, stop) for p in polarization]
@@ -434,55 +475,44 @@ def process_chunk(movie_path, table_path, camera: Camera, settings: LocalizeSett
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)  # a pixel missing in every frame
             median = np.nan_to_num(np.nanmedian(maps.photons(frames), axis=0))
-    read_var = maps.read_variance_photons2
-    for k in range(frames.shape[0]):
-        photons = maps.photons(frames[k])
-        missing = ~np.isfinite(photons)
-        if missing.any():  # missing data: local to the ROIs that contain them (BAD_INPUT)
-            counts["missing_pixels"] += int(missing.sum())
-            fill = np.median(photons[~missing]) if not missing.all() else 0.0
-            photons = np.where(missing, fill, photons)
-        rows, cols, nb, nc = detect(photons, read_var, settings, roi)
-        counts["candidates"] += rows.size + nb + nc
-        counts["dropped_border"] += nb
-        counts["dropped_close"] += nc
-        if pol is not None:  # filled in below, with the whole chunk's brightness
-            theta = np.stack([_channel_photons(c[k], maps, rows, cols, roi) for c in pol])
-            phi = np.zeros(rows.size)
-        elif orient is not None:
-            theta, phi, found, mol = orient.match(start + k, cols, rows)
-            counts["no_orientation"] += int(np.sum(~found))
-            rows, cols, theta, phi = rows[found], cols[found], theta[found], phi[found]
-            mol = mol[found]
-        else:  # constants; for a fitted orientation without them, an uninformed start
-            theta = np.full(rows.size, math.pi / 4 if settings.theta is None
-                            else settings.theta)
-            phi = np.full(rows.size, math.pi / 4 if settings.phi is None else settings.phi)
-        if orient is None:
-            mol = np.full(rows.size, -1, np.int64)
-        if rows.size:
-            mol_ids.append(mol)
-            bg = (extract_rois(median, rows, cols, roi).mean(axis=(1, 2)) if median is not None
-                  else np.full(rows.size, np.nan))
-            cut = extract_rois(frames[k], rows, cols, roi)
-            if missing.any():
-                counts["rois_with_missing_pixels"] += int(np.sum(
-                    ~np.isfinite(cut).all(axis=(1, 2))))
-            pieces.append((start + k, rows, cols, theta, phi, cut,
-                           maps.cutouts(rows, cols, roi), np.maximum(bg, 0.0)))
+    photons = maps.photons(frames)
+    missing = ~np.isfinite(photons)
+    if missing.any():  # missing data: local to the ROIs that contain them (BAD_INPUT)
+        counts["missing_pixels"] = int(missing.sum())
+        for k in np.flatnonzero(missing.any(axis=(1, 2))):
+            bad = missing[k]
+            photons[k][bad] = np.median(photons[k][~bad]) if not bad.all() else 0.0
+    cand = detect_frames(photons, maps.read_variance_photons2, settings, roi)
+    del photons
+    counts["candidates"] = cand.frame.size + cand.dropped_border + cand.dropped_close
+    counts["dropped_border"] = cand.dropped_border
+    counts["dropped_close"] = cand.dropped_close
+    local, rows, cols, ng = cand.frame, cand.rows, cand.cols, cand.net_gradient
+    mol = np.full(rows.size, -1, np.int64)
+    if pol is not None:  # brightness per channel; orientations from the whole chunk below
+        theta = np.stack([_channel_photons(c, maps, local, rows, cols, roi) for c in pol])
+        phi = np.zeros(rows.size)
+    elif orient is not None:
+        theta, phi, found, mol = orient.match_frames(start + local, cols, rows)
+        counts["no_orientation"] = int(np.sum(~found))
+        local, rows, cols, ng = local[found], rows[found], cols[found], ng[found]
+        theta, phi, mol = theta[found], phi[found], mol[found]
+    else:  # constants; for a fitted orientation without them, an uninformed start
+        theta = np.full(rows.size, math.pi / 4 if settings.theta is None else settings.theta)
+        phi = np.full(rows.size, math.pi / 4 if settings.phi is None else settings.phi)
     out = {c: np.zeros(0) for c in COLUMNS}
-    if pieces:
-        frame_idx = np.concatenate([np.full(p[1].size, p[0]) for p in pieces])
-        rows = np.concatenate([p[1] for p in pieces])
-        cols = np.concatenate([p[2] for p in pieces])
-        rois = np.concatenate([p[5] for p in pieces])
-        cam = pieces[0][6].concatenate([p[6] for p in pieces[1:]])
-        bg = np.concatenate([p[7] for p in pieces]) if median is not None else None
-        phi = np.concatenate([p[4] for p in pieces])
+    if rows.size:
+        frame_idx = start + local
+        rois = extract_rois(frames, rows, cols, roi, local)
+        if missing.any():
+            counts["rois_with_missing_pixels"] = int(np.sum(
+                ~np.isfinite(rois).all(axis=(1, 2))))
+        cam = maps.cutouts(rows, cols, roi)
+        bg = (np.maximum(extract_rois(median, rows, cols, roi).mean(axis=(1, 2)), 0.0)
+              if median is not None else None)
         orient_free = "theta" in settings.params
         if pol is not None:
-            bright = np.concatenate([p[3] for p in pieces], axis=1)  # (2, n)
-            theta, phis = polarization_orientations(bright[0], bright[1],
+            theta, phis = polarization_orientations(theta[0], theta[1],
                                                     settings.polarization_max_photons)
             res, choice, margin = best_of([fit_rois(table, rois, theta, ph,
                                                     params=settings.params, camera=cam,
@@ -495,7 +525,6 @@ def process_chunk(movie_path, table_path, camera: Camera, settings: LocalizeSett
             counts["orientation_ambiguous"] = int(ambiguous.sum())
             theta, phi = res.theta, res.phi
         else:
-            theta = np.concatenate([p[3] for p in pieces])
             res = fit_rois(table, rois, *_orientation_args(orient, settings, theta, phi),
                            params=settings.params, camera=cam, background=bg)
         pix = table.optics.pixel_size_nm
@@ -512,14 +541,12 @@ def process_chunk(movie_path, table_path, camera: Camera, settings: LocalizeSett
                          h - half - 1)
             nc = np.clip(cols[redo] + np.rint(res.x_nm[redo] / pix).astype(int), half,
                          w - half - 1)
-            local = frame_idx[redo] - start
-            new_rois = np.stack([extract_rois(frames[f], nr[i:i + 1], nc[i:i + 1], roi)[0]
-                                 for i, f in enumerate(local)])
+            new_rois = extract_rois(frames, nr, nc, roi, local[redo])
             new_cam = maps.cutouts(nr, nc, roi)
-            start = (res.theta[redo], res.phi[redo]) if orient_free and settings.theta is None \
+            init = (res.theta[redo], res.phi[redo]) if orient_free and settings.theta is None \
                 else _orientation_args(orient if pol is None else pol, settings, theta[redo],
                                        phi[redo])
-            again = fit_rois(table, new_rois, *start, params=settings.params, camera=new_cam,
+            again = fit_rois(table, new_rois, *init, params=settings.params, camera=new_cam,
                              background=None if bg is None else bg[redo])
             better = again.loglik > res.loglik[redo]
             take = redo[better]
@@ -539,7 +566,7 @@ def process_chunk(movie_path, table_path, camera: Camera, settings: LocalizeSett
                "iterations": res.iterations, "status": res.status,
                "theta": res.theta if orient_free else theta,
                "phi": res.phi if orient_free else phi,
-               "molecule_id": np.concatenate(mol_ids)}
+               "molecule_id": mol, "net_gradient": ng}
     ints = ("frame", "iterations", "status", "molecule_id")
     out = {k: np.asarray(v, np.int64 if k in ints else float) for k, v in out.items()}
     return out, counts
@@ -817,7 +844,8 @@ def _polarization_max_photons(movie, polarization, maps, settings, roi,
         photons = np.nan_to_num(maps.photons(movie.read(f, f + 1)[0]))
         rows, cols, _, _ = detect(photons, read_var, settings, roi)
         if rows.size:
-            bright.append(sum(_channel_photons(c.read(f, f + 1)[0], maps, rows, cols, roi)
+            bright.append(sum(_channel_photons(c.read(f, f + 1), maps, np.zeros_like(rows),
+                                               rows, cols, roi)
                               for c in channels))
     if not bright:
         raise InputError(f"{movie.path}: no emitters found in {frames.size} sampled frames to "

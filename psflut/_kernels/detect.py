@@ -1,0 +1,356 @@
+"""Candidate detection over a chunk of frames, one serial pass per frame.
+
+Difference of Gaussians (two separable correlations with scipy's ``reflect`` edges), a
+smooth background map (the 30th percentile of blocks, interpolated bilinearly as
+``scipy.ndimage.zoom(order=1, grid_mode=True, mode="nearest")`` does), the noise-unit
+threshold, local maxima (a pixel no other in its (2r+1)² window exceeds), centroid
+re-centring, and Picasso's net gradient at each candidate. The slow twin is
+``tests/reference/detect_scipy.py``.
+
+Serial and ``nogil``: the pipeline runs chunks in parallel threads.
+"""
+
+import math
+
+import numpy as np
+from numba import njit
+
+from ._flags import JIT
+
+#: Per-pixel flag of :func:`detect_frame`'s mask: a local maximum above the threshold.
+PEAK = 1
+
+
+@njit(**JIT)
+def _reflect(i, n):
+    """scipy's ``reflect`` edge (d c b a | a b c d | d c b a) for any index."""
+    period = 2 * n
+    i = i % period
+    return i if i < n else period - 1 - i
+
+
+@njit(**JIT)
+def _correlate_columns(img, wt, out):
+    """out = wt ∗ img along axis 0 (scipy ``reflect`` edges; symmetric weights, 2 R + 1).
+
+    Whole rows at a time, so the inner loop runs over contiguous memory.
+    """
+    h, w = img.shape
+    r = wt.size // 2
+    for i in range(h):
+        o = out[i]
+        c = img[i]
+        w0 = wt[r]
+        for j in range(w):
+            o[j] = w0 * c[j]
+        for t in range(1, r + 1):
+            a = img[_reflect(i - t, h)]
+            b = img[_reflect(i + t, h)]
+            wk = wt[r + t]
+            for j in range(w):
+                o[j] += wk * (a[j] + b[j])
+
+
+@njit(**JIT)
+def _correlate_rows(img, wt, sign, pad, out):
+    """out (+)= sign · wt ∗ img along axis 1 (scipy ``reflect`` edges; symmetric weights):
+    ``sign`` 1 writes ``out``, −1 subtracts from it. pad : (w + 2 R,) work array."""
+    h, w = img.shape
+    r = wt.size // 2
+    for i in range(h):
+        src = img[i]
+        for j in range(w):
+            pad[r + j] = src[j]
+        for t in range(r):
+            pad[r - 1 - t] = src[_reflect(-1 - t, w)]
+            pad[r + w + t] = src[_reflect(w + t, w)]
+        o = out[i]
+        w0 = sign * wt[r]
+        if sign > 0:
+            for j in range(w):
+                o[j] = w0 * pad[r + j]
+        else:
+            for j in range(w):
+                o[j] += w0 * pad[r + j]
+        for t in range(1, r + 1):
+            wk = sign * wt[r + t]
+            for j in range(w):
+                o[j] += wk * (pad[r + j - t] + pad[r + j + t])
+
+
+@njit(**JIT)
+def dog(img, w1, w2, tmp, out):
+    """out = G(σ1) ∗ img − G(σ2) ∗ img, separable: columns first, then rows (scipy's
+    order). img, out : (h, w); w1, w2 : symmetric weights; tmp : (2, h, w)."""
+    pad = np.empty(img.shape[1] + max(w1.size, w2.size))
+    _correlate_columns(img, w1, tmp[0])
+    _correlate_columns(img, w2, tmp[1])
+    _correlate_rows(tmp[0], w1, 1.0, pad, out)
+    _correlate_rows(tmp[1], w2, -1.0, pad, out)
+
+
+@njit(**JIT)
+def _select(a, k):
+    """Reorder ``a`` in place so that a[k] is its k-th smallest value, a[:k] ≤ a[k] ≤
+    a[k + 1:] (quickselect, median-of-three pivots); returns a[k]."""
+    lo = 0
+    hi = a.size - 1
+    while hi > lo:
+        mid = (lo + hi) // 2
+        if a[mid] < a[lo]:
+            a[mid], a[lo] = a[lo], a[mid]
+        if a[hi] < a[lo]:
+            a[hi], a[lo] = a[lo], a[hi]
+        if a[hi] < a[mid]:
+            a[hi], a[mid] = a[mid], a[hi]
+        pivot = a[mid]
+        i = lo
+        j = hi
+        while i <= j:
+            while a[i] < pivot:
+                i += 1
+            while a[j] > pivot:
+                j -= 1
+            if i <= j:
+                a[i], a[j] = a[j], a[i]
+                i += 1
+                j -= 1
+        if k <= j:
+            hi = j
+        elif k >= i:
+            lo = i
+        else:
+            break
+    return a[k]
+
+
+@njit(**JIT)
+def _percentile(values, q):
+    """numpy's default (linear) ``percentile`` of a 1-D array, reordered in place."""
+    n = values.size
+    pos = q / 100.0 * (n - 1)
+    lo = int(math.floor(pos))
+    frac = pos - lo
+    a = _select(values, lo)
+    if frac == 0.0 or lo + 1 >= n:
+        return a
+    b = values[lo + 1]
+    for k in range(lo + 2, n):
+        if values[k] < b:
+            b = values[k]
+    return a + (b - a) * frac
+
+
+@njit(**JIT)
+def _edges(n, nb):
+    """``np.linspace(0, n, nb + 1).astype(int)``."""
+    e = np.empty(nb + 1, np.int64)
+    step = n / nb
+    for k in range(nb):
+        e[k] = int(k * step)
+    e[nb] = n
+    return e
+
+
+@njit(**JIT)
+def background_map(img, block, q, out):
+    """The ``q``-th percentile of ``block``-sized blocks, interpolated to every pixel.
+
+    img, out : (h, w). Blocks: max(1, h // block) x max(1, w // block), edges as
+    ``np.linspace``; interpolation as ``ndimage.zoom(..., order=1, mode="nearest",
+    grid_mode=True)``: block centres at (k + 0.5) h / nb − 0.5, constant beyond them.
+    """
+    h, w = img.shape
+    nbr = max(1, h // block)
+    nbc = max(1, w // block)
+    er = _edges(h, nbr)
+    ec = _edges(w, nbc)
+    grid = np.empty((nbr, nbc))
+    buf = np.empty((er[1:] - er[:-1]).max() * (ec[1:] - ec[:-1]).max())
+    for a in range(nbr):
+        for b in range(nbc):
+            m = 0
+            for i in range(er[a], er[a + 1]):
+                for j in range(ec[b], ec[b + 1]):
+                    buf[m] = img[i, j]
+                    m += 1
+            grid[a, b] = _percentile(buf[:m], q)
+    c0 = np.empty(w, np.int64)
+    c1 = np.empty(w, np.int64)
+    fc = np.empty(w)
+    for j in range(w):
+        x = min(max((j + 0.5) * nbc / w - 0.5, 0.0), nbc - 1.0)
+        c0[j] = min(int(x), nbc - 1)
+        c1[j] = min(c0[j] + 1, nbc - 1)
+        fc[j] = x - c0[j]
+    line = np.empty(nbc)
+    for i in range(h):
+        y = min(max((i + 0.5) * nbr / h - 0.5, 0.0), nbr - 1.0)
+        i0 = min(int(y), nbr - 1)
+        i1 = min(i0 + 1, nbr - 1)
+        fy = y - i0
+        for b in range(nbc):
+            line[b] = grid[i0, b] * (1.0 - fy) + grid[i1, b] * fy
+        o = out[i]
+        for j in range(w):
+            o[j] = line[c0[j]] * (1.0 - fc[j]) + line[c1[j]] * fc[j]
+
+
+@njit(**JIT)
+def local_maxima(score, limit, r, rows, cols):
+    """Pixels with ``score > limit`` that no pixel of their (2r+1)² window (clipped at
+    the edges) exceeds, in row-major order, written to ``rows``/``cols``; returns how
+    many (at most ``rows.size``; more are not written but counted)."""
+    h, w = score.shape
+    n = 0
+    for i in range(h):
+        for j in range(w):
+            s = score[i, j]
+            if not s > limit[i, j]:
+                continue
+            peak = True
+            for a in range(max(i - r, 0), min(i + r + 1, h)):
+                for b in range(max(j - r, 0), min(j + r + 1, w)):
+                    if score[a, b] > s:
+                        peak = False
+                        break
+                if not peak:
+                    break
+            if peak:
+                if n < rows.size:
+                    rows[n] = i
+                    cols[n] = j
+                n += 1
+    return n
+
+
+@njit(**JIT)
+def recentre(score, rows, cols, r):
+    """Move each maximum to the rounded (half to even) centroid of max(score, 0) in its
+    (2r+1)² window clipped at the edges; in place."""
+    h, w = score.shape
+    for k in range(rows.size):
+        a, b = rows[k], cols[k]
+        s = 0.0
+        sy = 0.0
+        sx = 0.0
+        for i in range(max(a - r, 0), min(a + r + 1, h)):
+            for j in range(max(b - r, 0), min(b + r + 1, w)):
+                v = score[i, j]
+                if v > 0.0:
+                    s += v
+                    sy += i * v
+                    sx += j * v
+        if s > 0.0:
+            rows[k] = int(np.rint(sy / s))
+            cols[k] = int(np.rint(sx / s))
+
+
+@njit(**JIT)
+def close_pairs(rows, cols, sep, close):
+    """close[k] = True for every candidate closer than ``sep`` to another."""
+    n = rows.size
+    order = np.argsort(rows, kind="mergesort")
+    s2 = sep * sep
+    for a in range(n):
+        i = order[a]
+        for b in range(a + 1, n):
+            j = order[b]
+            dr = rows[j] - rows[i]
+            if dr >= sep:
+                break
+            dc = cols[j] - cols[i]
+            if dr * dr + dc * dc < s2:
+                close[i] = True
+                close[j] = True
+
+
+@njit(**JIT)
+def _gradient(img, i, j, h, w):
+    """np.gradient of img at (i, j): central differences, one-sided at the edges."""
+    if i == 0:
+        gy = img[1, j] - img[0, j]
+    elif i == h - 1:
+        gy = img[h - 1, j] - img[h - 2, j]
+    else:
+        gy = (img[i + 1, j] - img[i - 1, j]) * 0.5
+    if j == 0:
+        gx = img[i, 1] - img[i, 0]
+    elif j == w - 1:
+        gx = img[i, w - 1] - img[i, w - 2]
+    else:
+        gx = (img[i, j + 1] - img[i, j - 1]) * 0.5
+    return gy, gx
+
+
+@njit(**JIT)
+def net_gradient_at(img, rows, cols, box, out):
+    """Picasso's net gradient at each candidate: Σ over the ``box`` x ``box``
+    neighbourhood (centre excluded; positions beyond the edge take the nearest pixel) of
+    the gradient projected on the unit vector towards the centre. Frames of at least 2
+    pixels per side."""
+    h, w = img.shape
+    half = box // 2
+    for k in range(rows.size):
+        acc = 0.0
+        for di in range(-half, half + 1):
+            for dj in range(-half, half + 1):
+                if di == 0 and dj == 0:
+                    continue
+                i = min(max(rows[k] + di, 0), h - 1)
+                j = min(max(cols[k] + dj, 0), w - 1)
+                gy, gx = _gradient(img, i, j, h, w)
+                norm = math.sqrt(di * di + dj * dj)
+                acc -= (gx * dj + gy * di) / norm
+        out[k] = acc
+
+
+@njit(**JIT)
+def detect_frame(photons, read_var, w1, w2, noise_scale, noise_floor, r, block, q,
+                 scratch, rows, cols):
+    """DoG candidates of one frame (before re-centring); returns their count.
+
+    photons, read_var : (h, w); scratch : (5, h, w) work arrays, on return scratch[0]
+    holds the DoG score; noise_scale = threshold · √(DoG kernel energy); a pixel's limit
+    is noise_scale · √(max(bg, 0) + read_var + noise_floor).
+    """
+    h, w = photons.shape
+    score = scratch[0]
+    limit = scratch[1]
+    dog(photons, w1, w2, scratch[2:4], score)
+    background_map(photons, block, q, scratch[4])
+    bg = scratch[4]
+    for i in range(h):
+        for j in range(w):
+            limit[i, j] = noise_scale * math.sqrt(max(bg[i, j], 0.0) + read_var[i, j]
+                                                  + noise_floor)
+    return local_maxima(score, limit, r, rows, cols)
+
+
+@njit(**JIT)
+def finish_candidates(score, photons, rows, cols, n, r, half, sep, box, ng):
+    """Re-centre the ``n`` maxima in ``rows``/``cols``, drop those within ``half`` of the
+    edge or closer than ``sep`` to another, compact the kept ones to the front and write
+    their net gradient (on ``photons``) to ``ng``. Returns (kept, border, close)."""
+    h, w = score.shape
+    rr = rows[:n]
+    cc = cols[:n]
+    recentre(score, rr, cc, r)
+    close = np.zeros(n, np.bool_)
+    if n > 1:
+        close_pairs(rr, cc, sep, close)
+    m = 0
+    n_border = 0
+    n_close = 0
+    for k in range(n):
+        a, b = rr[k], cc[k]
+        if a < half or a >= h - half or b < half or b >= w - half:
+            n_border += 1
+        elif close[k]:
+            n_close += 1
+        else:
+            rows[m] = a
+            cols[m] = b
+            m += 1
+    net_gradient_at(photons, rows[:m], cols[:m], box, ng[:m])
+    return m, n_border, n_close
