@@ -114,7 +114,7 @@ def _cmd_localize(args) -> int:
                      orientation_path=args.orientation, executor=executor,
                      resume=args.resume, radius_px=args.match_radius,
                      polarization=args.polarization, formats=formats, plot=args.plot,
-                     overwrite=args.overwrite,
+                     overwrite=args.overwrite, picasso_all_rows=args.picasso_all_rows,
                      provenance={"command": " ".join(["psflut", *sys.argv[1:]])},
                      echo=lambda *a: print(*a, file=sys.stderr))
     finally:
@@ -467,6 +467,8 @@ def build_parser() -> argparse.ArgumentParser:
     lo.add_argument("-o", "--output", required=True, help="native localization HDF5")
     lo.add_argument("--format", default="native", help="comma-separated: native (always), "
                     + ", ".join(f"{f.name} ({f.description})" for f in OUTPUT_FORMATS.values()))
+    lo.add_argument("--picasso-all-rows", action="store_true", help="the Picasso file keeps "
+                    "every fit with its status column (default: CONVERGED fits only)")
     lo.add_argument("--chunk-frames", type=int, default=200, help="frames per work unit")
     lo.add_argument("--threshold", type=float, default=6.0,
                     help="detection threshold, in units of the filtered image's noise")

@@ -606,7 +606,8 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
              executor: Executor | None = None, resume: bool = False, progress: bool = True,
              provenance: dict | None = None, echo=print, radius_px: float | None = None,
              polarization=None, formats=("native",), plot: bool = False,
-             overwrite: bool = False, camera_given: bool | None = None) -> dict:
+             overwrite: bool = False, camera_given: bool | None = None,
+             picasso_all_rows: bool = False) -> dict:
     """Localize a whole movie; writes ``output`` (native HDF5) and returns a summary.
 
     Parameters
@@ -638,6 +639,8 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
     camera_given : bool, optional
         Whether the user gave a camera (for the dark-level check); default: ``camera``
         is not None.
+    picasso_all_rows : bool
+        The Picasso file keeps every fit, with its status (default: CONVERGED only).
 
     Returns
     -------
@@ -798,12 +801,12 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
     meta = {"table_sha256": table.sha256, "camera": camera.to_dict(),
             "camera_sha256": camera.sha256(), "settings": dataclasses.asdict(settings),
             "movie": str(movie_path), "frame_shape": list(movie.shape),
-            "frames": movie.n_frames,
+            "frames": movie.n_frames, "roi_px": roi,
             "pixel_size_nm": table.optics.pixel_size_nm,
             "psf_sigma_nm": psf_sigma_nm(table.optics.wavelength_nm, table.optics.na),
             **(provenance or {})}
     write_localizations(output, all_cols, COLUMNS, meta, summary)
-    written = write_formats(output, formats)
+    written = write_formats(output, formats, picasso_all_rows=picasso_all_rows)
     if plot:
         written.append(plot_localizations(all_cols, meta, outputs["plot"]))
     shutil.rmtree(parts)

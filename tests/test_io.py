@@ -42,6 +42,42 @@ def test_output_pixel_conventions_round_trip(tmp_path):
     assert np.allclose(ts[:, 3] / 108.0 - 0.5, cols["y_px"])
 
 
+def test_picasso_file_carries_its_metadata_and_only_converged_rows(tmp_path):
+    import json
+    n = 4
+    cols = {k: np.arange(n, dtype=float) for k in (
+        "x_px", "y_px", "photons", "background", "crb_x_nm", "crb_y_nm", "z_nm", "crb_z_nm",
+        "loglik", "theta", "phi", "p_value", "crb_photons", "crb_background",
+        "net_gradient")}
+    cols.update(frame=np.arange(n), iterations=np.full(n, 5), status=np.array([0, 2, 0, 1]),
+                molecule_id=np.full(n, -1))
+    meta = {"frame_shape": [64, 80], "frames": 10, "pixel_size_nm": 108.0, "roi_px": 17,
+            "movie": "m.tif", "settings": {"detector": "dog", "threshold": 6.0,
+                                           "sigma_px": [1.5, 4.0], "box_px": 7},
+            "camera": {"baseline": 100.0, "sensitivity": 0.5, "em_gain": 1.0,
+                       "quantum_efficiency": 0.9}}
+    from psflut.io import picasso_info
+    for all_rows, kept in ((False, [0, 2]), (True, [0, 1, 2, 3])):
+        path = tmp_path / f"{all_rows}_locs.hdf5"
+        yaml = write_picasso(path, cols, (64, 80), 10, 108.0,
+                             info=picasso_info(meta, 10, all_rows), all_rows=all_rows)
+        with h5py.File(path, "r") as f:
+            locs = f["locs"][()]
+            info = json.loads(f["metadata"][()])   # Picasso ≥ 0.11 reads this without YAML
+        assert list(locs["frame"]) == kept
+        assert np.allclose(locs["net_gradient"], cols["net_gradient"][kept])
+        assert [d.get("Width") for d in info] == [80, None, None]
+        assert info[1]["Box Size"] == 17 and info[2]["Baseline"] == 100.0
+        assert info[2]["Sensitivity"] == 0.5 and info[2]["Qe"] == 0.9
+        assert info[2]["Pixelsize"] == 108.0
+        docs = yaml.read_text().split("---\n")
+        assert len(docs) == 3
+        # every YAML line is `key: <JSON scalar or list>`, the same values as embedded
+        for doc, d in zip(docs, info):
+            parsed = dict(line.split(": ", 1) for line in doc.splitlines())
+            assert {k: json.loads(v) for k, v in parsed.items()} == d
+
+
 def test_picasso_name_never_doubles_locs():
     paths = OUTPUT_FORMATS["picasso"].paths
     assert [p.name for p in paths("run_locs.h5")] == ["run_locs.hdf5", "run_locs.yaml"]

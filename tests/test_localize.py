@@ -1,8 +1,10 @@
 """The movie pipeline: camera, movie readers, output conventions, an end-to-end run on a
 direct-model movie with an sCMOS camera, executors, and kill-and-resume."""
 
+import json
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -18,7 +20,7 @@ import tifffile
 from psflut import InputError
 from psflut.camera import Camera, CameraMaps
 from psflut.cli import main
-from psflut.io import read_localizations, write_movie_scene
+from psflut.io import read_localizations, write_formats, write_movie_scene
 from psflut.localize import LocalizeSettings, localize, match_localizations
 from psflut.movie import open_movie
 from psflut.simulate import simulate_movie
@@ -407,8 +409,13 @@ def test_every_output_format_end_to_end(scene, tmp_path):
     names = sorted(Path(p).name for p in summary["written"])
     assert names == ["o.csv", "o.h5", "o.png", "o_locs.hdf5", "o_locs.yaml"]
     cols, meta = read_localizations(tmp_path / "o.h5")
+    all_cols = cols
+    ok = cols["status"] == 0
+    assert ok.sum() >= 100  # CONVERGED rows to compare
+    cols = {k: v[ok] for k, v in all_cols.items()}   # the Picasso file's default rows
     with h5py.File(tmp_path / "o_locs.hdf5", "r") as f:
         locs = f["locs"][()]
+        assert json.loads(f["metadata"][()])[0]["Frames"] == 40  # loads without the YAML
     assert np.allclose(locs["x"], cols["x_px"], atol=1e-4)  # float32
     assert np.allclose(locs["lpz"], cols["crb_z_nm"], rtol=1e-6)
     assert np.allclose(locs["p_value"], cols["p_value"], rtol=1e-6, atol=1e-30)
@@ -416,6 +423,13 @@ def test_every_output_format_end_to_end(scene, tmp_path):
     assert np.array_equal(locs["molecule_id"], cols["molecule_id"])
     assert np.allclose(locs["photons_unc"], cols["crb_photons"], rtol=1e-6)
     assert np.allclose(locs["bg_unc"], cols["crb_background"], rtol=1e-6)
+    assert np.allclose(locs["net_gradient"], cols["net_gradient"], rtol=1e-6)
+    assert np.all(cols["net_gradient"] > 0)  # a maximum of the spot's net gradient
+    shutil.copy(tmp_path / "o.h5", tmp_path / "all.h5")
+    write_formats(tmp_path / "all.h5", ("picasso",), picasso_all_rows=True)
+    with h5py.File(tmp_path / "all_locs.hdf5", "r") as f:
+        assert np.array_equal(f["locs"]["status"], all_cols["status"])
+    cols = all_cols
     assert "Frames: 40" in (tmp_path / "o_locs.yaml").read_text()
     ts = np.loadtxt(tmp_path / "o.csv", delimiter=",", skiprows=1)
     pix = meta["pixel_size_nm"]
