@@ -20,6 +20,7 @@ import hashlib
 import json
 import math
 import shutil
+import threading
 import time
 import warnings
 from concurrent.futures import FIRST_COMPLETED, Executor, ThreadPoolExecutor, wait
@@ -646,8 +647,9 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
     -------
     dict
         ``frames``, ``candidates``, dropped counts, ``fits`` by status, ``poor_fits``,
-        ``median_crb_x_nm``, ``localizations``, ``seconds``, ``per_second``,
-        ``written`` (the output paths).
+        ``median_crb_x_nm``, ``localizations``, ``seconds`` and ``per_second`` (the
+        run itself), ``kernel_warm_up_s`` (loading or compiling the numba kernels,
+        before it), ``written`` (the output paths).
     """
     camera_given = camera is not None if camera_given is None else camera_given
     camera = Camera() if camera is None else camera
@@ -752,6 +754,20 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
         echo(f"resuming: {len(work) - len(todo)} of {len(work)} chunks done before")
     own = executor is None
     executor = ThreadPoolExecutor(max_workers=2) if own else executor
+    # The kernels compile (once per installation) or load from the cache here, outside
+    # the timed run: a 2-frame chunk of the movie itself, so every kernel the run needs.
+    try:
+        warm_up_s = prepare_kernels(lambda: process_chunk(
+            str(movie_path), str(table_path), camera, settings, 0, min(2, movie.n_frames),
+            None if orientation_path is None else str(orientation_path), radius_px,
+            None if polarization is None else tuple(map(str, polarization))),
+            echo if progress else (lambda *_: None)) if todo else 0.0
+    except InputError as exc:
+        if own:
+            executor.shutdown(wait=False)
+        if created:
+            shutil.rmtree(parts, ignore_errors=True)
+        raise InputError(f"frames 0..{min(2, movie.n_frames) - 1}: {exc}") from None
     t0 = time.perf_counter()
     try:
         futures = {executor.submit(process_chunk, str(movie_path), str(table_path), camera,
@@ -795,7 +811,7 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
                "localizations": int(all_cols["frame"].size),
                "median_crb_x_nm": float(np.median(all_cols["crb_x_nm"]))
                if all_cols["frame"].size else 0.0,
-               "seconds": seconds,
+               "seconds": seconds, "kernel_warm_up_s": warm_up_s,
                "per_second": float(all_cols["frame"].size / seconds) if todo and seconds > 0
                else 0.0}
     meta = {"table_sha256": table.sha256, "camera": camera.to_dict(),
@@ -812,6 +828,28 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
     shutil.rmtree(parts)
     summary["written"] = [str(p) for p in written]
     return summary
+
+
+#: A warm-up still running after this many seconds is compiling: say so.
+COMPILE_NOTE_AFTER_S = 3.0
+
+
+def prepare_kernels(work, echo=print) -> float:
+    """Run ``work()`` (a small job that calls every kernel a run needs) and return its
+    seconds; when it takes longer than :data:`COMPILE_NOTE_AFTER_S`, numba is compiling
+    (the first run after installing or upgrading) and ``echo`` says so meanwhile."""
+    done = threading.Event()
+
+    def note():
+        if not done.wait(COMPILE_NOTE_AFTER_S):
+            echo("compiling the numba kernels (once per installation; about a minute)...")
+    threading.Thread(target=note, daemon=True).start()
+    t0 = time.perf_counter()
+    try:
+        work()
+    finally:
+        done.set()
+    return time.perf_counter() - t0
 
 
 def _as_completed(futures, poll_s: float = 0.2):

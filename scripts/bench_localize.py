@@ -10,12 +10,26 @@ Reports detection recall, precision and Jaccard at 250 nm matching (EPFL 2016 ru
 lateral and axial RMSE against the RMS of the CRBs (and the lateral RMSE against the
 value predicted with the orientation error: CRB plus the first-order shift an
 orientation error of σ causes), and localizations per second. A
-warm-up run on the first chunk compiles the kernels first. In-process (2 threads);
-``--workers N`` also times a local Dask cluster of N workers when Dask is installed.
+warm-up run on the first chunk compiles the kernels first; the one-time compilation is
+timed apart, in a fresh process with the kernel cache off (``compile_s``) and one that
+loads it (``cache_load_s``). In-process (2 threads); ``--workers N`` also times a local
+Dask cluster of N workers when Dask is installed.
+
+When Picasso (PyPI ``picassosr``) is importable (``scripts/check_picasso.sh`` makes a venv
+with both), its ``identify`` + ``gausslq`` fit with its defaults (box 7, minimum net
+gradient 5000, the movie's mean camera baseline and sensitivity) runs on the same movie
+in the same process, after psflut, and the ratio is reported.
+
+``--rss-frames N`` also runs ``psflut localize`` in a child process on an N-frame movie
+(the simulated frames' central 64 x 64 pixels, repeated) and reports its peak resident
+memory: the pipeline's memory is bounded by the chunk, not by the movie.
 """
 
 import argparse
 import json
+import os
+import resource
+import subprocess
 import sys
 import tempfile
 import time
@@ -38,7 +52,86 @@ ap.add_argument("--angle-noise", type=float, default=2.0, help="degrees (default
 ap.add_argument("--workers", type=int, default=0, help="also time a local Dask cluster")
 ap.add_argument("--table", default="tables/paper-na07-astig75.h5")
 ap.add_argument("--seed", type=int, default=0)
+ap.add_argument("--rss-frames", type=int, default=0,
+                help="also measure peak memory on a movie of this many frames")
 args = ap.parse_args()
+
+WARM_UP = """
+import sys, time
+t0 = time.perf_counter()
+from psflut.camera import Camera
+from psflut.localize import LocalizeSettings, process_chunk
+process_chunk(sys.argv[1], sys.argv[2], Camera.from_toml(sys.argv[3]), LocalizeSettings(),
+              0, 2, sys.argv[4])
+print(time.perf_counter() - t0)
+"""
+
+
+def first_call_seconds(files, cache: bool) -> float:
+    """Seconds from import to the end of a 2-frame chunk in a fresh process."""
+    env = dict(os.environ, PSFLUT_NO_KERNEL_CACHE="0" if cache else "1")
+    out = subprocess.run([sys.executable, "-c", WARM_UP, str(files["movie"]), args.table,
+                          str(files["camera"]), str(files["orientations"])], env=env,
+                         check=True, capture_output=True, text=True)
+    return float(out.stdout.split()[-1])
+
+
+def picasso_throughput(movie_path, maps):
+    """Picasso's identify + gausslq fit on the movie (its defaults), or None."""
+    try:
+        from picasso import localize as plz
+    except ImportError:
+        return None
+    movie = np.load(movie_path, mmap_mode="r")
+    camera = {"Baseline": float(np.mean(maps.offset_adu)),
+              "Sensitivity": float(1.0 / np.mean(maps.adu_per_photon)), "Gain": 1.0,
+              "Qe": 1.0, "Pixelsize": 108}
+    box, ng = 7, 5000
+
+    def run(m):
+        ids = plz.identify(m, ng, box, return_info=False)
+        locs, _ = plz.fit(m, camera_info=camera, identifications=ids, box=box)
+        return len(locs)
+    run(np.ascontiguousarray(movie[:20]))  # warm-up
+    t0 = time.perf_counter()
+    n = run(movie)
+    wall = time.perf_counter() - t0
+    return {"localizations": n, "wall_s": round(wall, 1),
+            "localizations_per_s": round(n / wall)}
+
+
+def peak_rss(files, n_frames, tmp):
+    """Peak resident memory (MB) of ``psflut localize`` on an n_frames movie."""
+    src = np.load(files["movie"], mmap_mode="r")
+    h, w = src.shape[1:]
+    crop = np.ascontiguousarray(src[:, h // 2 - 32:h // 2 + 32, w // 2 - 32:w // 2 + 32])
+    path = Path(tmp) / "long.npy"
+    out = np.lib.format.open_memmap(path, mode="w+", dtype=np.float32,
+                                    shape=(n_frames, 64, 64))
+    for a in range(0, n_frames, crop.shape[0]):
+        b = min(n_frames, a + crop.shape[0])
+        out[a:b] = crop[:b - a]
+    out.flush()
+    del out
+    for k in ("offset", "variance", "adu_per_electron"):  # the maps' central 64 x 64
+        m = np.load(Path(files["camera"]).parent / f"{k}.npy")
+        np.save(Path(tmp) / f"long_{k}.npy",
+                m[h // 2 - 32:h // 2 + 32, w // 2 - 32:w // 2 + 32])
+    cam = Path(tmp) / "long.toml"
+    cam.write_text('[camera]\noffset = "long_offset.npy"\nvariance = "long_variance.npy"\n'
+                   'adu_per_electron = "long_adu_per_electron.npy"\n')
+    t0 = time.perf_counter()
+    proc = subprocess.Popen([sys.executable, "-m", "psflut.cli", "localize", str(path),
+                             "--table", args.table, "--camera", str(cam), "--theta", "1.0",
+                             "--phi", "0.5", "-o", str(Path(tmp) / "long.h5")],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    _, status, usage = os.wait4(proc.pid, 0)
+    if status:
+        raise SystemExit(f"psflut localize on the long movie failed ({status})")
+    return {"frames": n_frames, "frame_shape": [64, 64],
+            "movie_mb": round(path.stat().st_size / 2 ** 20),
+            "wall_s": round(time.perf_counter() - t0, 1),
+            "peak_rss_mb": round(usage.ru_maxrss / 1024)}
 
 
 def predicted_lateral_rmse(table, truth, idx, background, sigma_deg):
@@ -128,6 +221,17 @@ def main():
             pred = predicted_lateral_rmse(table, truth, t, 100.0, args.angle_noise)
             out[name]["predicted_lateral_rmse_nm"] = pred
             out[name]["rmse_over_predicted_lateral"] = out[name]["rmse_lateral_nm"] / pred
+        out["compile_s"] = round(first_call_seconds(files, cache=False), 1)
+        out["cache_load_s"] = round(first_call_seconds(files, cache=True), 1)
+        pic = picasso_throughput(files["movie"], maps)
+        if pic is not None:
+            out["picasso_identify_gausslq"] = pic
+            out["ratio_to_picasso"] = round(out["in_process"]["localizations_per_s"]
+                                            / pic["localizations_per_s"], 2)
+        out["peak_rss_mb_this_process"] = round(
+            resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+        if args.rss_frames:
+            out["long_movie"] = peak_rss(files, args.rss_frames, d)
     json.dump(out, sys.stdout, indent=1)
     print()
 

@@ -8,6 +8,8 @@ folder's sources, so a change to any of them recompiles all of them.
 
 The locators extend numba's own; where numba lacks the hook this needs, :data:`CACHE` is
 False and kernels are compiled without an on-disk cache (slower to start, never stale).
+The environment variable ``PSFLUT_NO_KERNEL_CACHE=1`` turns the cache off as well (every
+process compiles afresh: how ``scripts/bench_localize.py`` times the compilation).
 """
 
 import functools
@@ -80,4 +82,4 @@ def _install() -> bool:
 
 
 #: Whether kernels may use the on-disk cache (the source-digest locators are installed).
-CACHE = _install()
+CACHE = os.environ.get("PSFLUT_NO_KERNEL_CACHE", "") in ("", "0") and _install()
