@@ -52,6 +52,8 @@ ap.add_argument("--angle-noise", type=float, default=2.0, help="degrees (default
 ap.add_argument("--workers", type=int, default=0, help="also time a local Dask cluster")
 ap.add_argument("--table", default="tables/paper-na07-astig75.h5")
 ap.add_argument("--seed", type=int, default=0)
+ap.add_argument("--skip-compile-time", action="store_true",
+                help="do not time the compilation (a minute in a fresh process)")
 ap.add_argument("--rss-frames", type=int, default=0,
                 help="also measure peak memory on a movie of this many frames")
 args = ap.parse_args()
@@ -221,8 +223,9 @@ def main():
             pred = predicted_lateral_rmse(table, truth, t, 100.0, args.angle_noise)
             out[name]["predicted_lateral_rmse_nm"] = pred
             out[name]["rmse_over_predicted_lateral"] = out[name]["rmse_lateral_nm"] / pred
-        out["compile_s"] = round(first_call_seconds(files, cache=False), 1)
-        out["cache_load_s"] = round(first_call_seconds(files, cache=True), 1)
+        if not args.skip_compile_time:
+            out["compile_s"] = round(first_call_seconds(files, cache=False), 1)
+            out["cache_load_s"] = round(first_call_seconds(files, cache=True), 1)
         pic = picasso_throughput(files["movie"], maps)
         if pic is not None:
             out["picasso_identify_gausslq"] = pic
