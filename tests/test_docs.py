@@ -48,6 +48,7 @@ QUICK = {
 NOT_RUN = {
     "scripts/demo.sh": "creates .venv and installs psflut, then runs psflut demo (run here)",
     "scripts/test.sh": "runs this suite",
+    "scripts/check_picasso.sh": "installs Picasso from PyPI into .venv-picasso; run by hand",
     "psflut calibrate beads.tif --recipe tables/paper-na07-astig75.toml --z-first-nm -750 "
     "--z-step-nm 50 --camera camera.toml -o my-scope.toml --report my-scope.png":
         "needs a real bead stack; docs/calibration.md's Python block runs the same on a "
