@@ -94,7 +94,8 @@ def test_picasso_export_reproduces_the_table(picasso_export):
     cal, t = picasso_export
     assert cal["model"] == "spline-3d" and cal["box"] == t.config.roi_max_px
     assert cal["coefficients"].dtype == np.float32
-    assert cal["coefficients"].shape == (64, 16, 16, 24)  # 17 knots (one per pixel) per lateral axis, 25 in z
+    # 17 knots (one per pixel) along x and y, 25 along z: 16, 16, 24 intervals
+    assert cal["coefficients"].shape == (64, 16, 16, 24)
     # Measured 1.02e-3 of the peak for this orientation (2 table nodes per pixel resampled
     # to 1); interpolating the pixel samples with natural ends instead gave 5e-2.
     assert 2e-4 < cal["resampling_max_error_rel_peak"] < 2e-3
