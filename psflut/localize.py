@@ -463,7 +463,7 @@ def process_chunk(movie_path, table_path, camera: Camera, settings: LocalizeSett
     table = _open_table(str(table_path))
     roi = settings.roi or table.config.roi_max_px
     maps = _camera_maps(camera, movie.shape, _map_stamp(camera))
-    frames = movie.read(start, stop)
+    frames = movie.read(start, stop, dtype=None)   # camera counts, the file's type
     counts = {"candidates": 0, "dropped_border": 0, "dropped_close": 0,
               "no_orientation": 0, "refitted": 0, "missing_pixels": 0,
               "rois_with_missing_pixels": 0}
@@ -476,10 +476,12 @@ def process_chunk(movie_path, table_path, camera: Camera, settings: LocalizeSett
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)  # a pixel missing in every frame
             median = np.nan_to_num(np.nanmedian(maps.photons(frames), axis=0))
-    photons = maps.photons(frames)
-    missing = ~np.isfinite(photons)
-    if missing.any():  # missing data: local to the ROIs that contain them (BAD_INPUT)
-        counts["missing_pixels"] = int(missing.sum())
+    photons = np.empty(frames.shape)
+    n_missing = _detect.to_photons(frames, *(np.ascontiguousarray(np.broadcast_to(
+        a, frames.shape[1:]), float) for a in maps.arrays()[:2]), photons)
+    if n_missing:  # missing data: local to the ROIs that contain them (BAD_INPUT)
+        counts["missing_pixels"] = n_missing
+        missing = ~np.isfinite(photons)
         for k in np.flatnonzero(missing.any(axis=(1, 2))):
             bad = missing[k]
             photons[k][bad] = np.median(photons[k][~bad]) if not bad.all() else 0.0
@@ -504,8 +506,8 @@ def process_chunk(movie_path, table_path, camera: Camera, settings: LocalizeSett
     out = {c: np.zeros(0) for c in COLUMNS}
     if rows.size:
         frame_idx = start + local
-        rois = extract_rois(frames, rows, cols, roi, local)
-        if missing.any():
+        rois = extract_rois(frames, rows, cols, roi, local).astype(float)
+        if n_missing:
             counts["rois_with_missing_pixels"] = int(np.sum(
                 ~np.isfinite(rois).all(axis=(1, 2))))
         cam = maps.cutouts(rows, cols, roi)
@@ -542,7 +544,7 @@ def process_chunk(movie_path, table_path, camera: Camera, settings: LocalizeSett
                          h - half - 1)
             nc = np.clip(cols[redo] + np.rint(res.x_nm[redo] / pix).astype(int), half,
                          w - half - 1)
-            new_rois = extract_rois(frames, nr, nc, roi, local[redo])
+            new_rois = extract_rois(frames, nr, nc, roi, local[redo]).astype(float)
             new_cam = maps.cutouts(nr, nc, roi)
             init = (res.theta[redo], res.phi[redo]) if orient_free and settings.theta is None \
                 else _orientation_args(orient if pol is None else pol, settings, theta[redo],

@@ -42,13 +42,18 @@ class Movie:
         self.shape = tuple(int(s) for s in shape)
         self._reader = reader
 
-    def read(self, start: int, stop: int) -> np.ndarray:
-        """Frames ``start`` … ``stop − 1`` as a (k, height, width) float64 array."""
+    def read(self, start: int, stop: int, dtype=float) -> np.ndarray:
+        """Frames ``start`` … ``stop − 1`` as a (k, height, width) array of ``dtype``
+        (None: the file's own numeric type, native byte order, C-contiguous)."""
         if not 0 <= start <= stop <= self.n_frames:
             raise InputError(f"{self.path}: frames {start}..{stop} outside 0..{self.n_frames}")
         try:
             with _quiet_tifffile():
-                frames = np.asarray(self._reader(start, stop), dtype=float)
+                frames = np.asarray(self._reader(start, stop), dtype=dtype)
+                if dtype is None:
+                    native = frames.dtype.newbyteorder("=")
+                    frames = np.ascontiguousarray(frames, dtype=native if native.kind in "iuf"
+                                                  else float)
         except Exception as exc:  # noqa: BLE001 - any reader failure is the file's fault
             raise InputError(f"{self.path}: cannot read frames {start}..{stop - 1} "
                              f"({type(exc).__name__}: {exc})") from None

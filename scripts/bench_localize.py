@@ -94,7 +94,7 @@ def picasso_throughput(movie_path, maps):
         ids = plz.identify(m, ng, box, return_info=False)
         locs, _ = plz.fit(m, camera_info=camera, identifications=ids, box=box)
         return len(locs)
-    run(np.ascontiguousarray(movie[:20]))  # warm-up
+    run(movie[:20])  # warm-up (a slice of the memory map: Picasso fits only those)
     t0 = time.perf_counter()
     n = run(movie)
     wall = time.perf_counter() - t0

@@ -22,6 +22,22 @@ PEAK = 1
 
 
 @njit(**JIT)
+def to_photons(raw, offset, adu_per_photon, out):
+    """out = (raw − offset) / adu_per_photon for a (k, h, w) stack of camera counts of
+    any numeric type and (h, w) maps; returns how many results are not finite."""
+    k, h, w = raw.shape
+    bad = 0
+    for f in range(k):
+        for i in range(h):
+            for j in range(w):
+                v = (raw[f, i, j] - offset[i, j]) / adu_per_photon[i, j]
+                out[f, i, j] = v
+                if not math.isfinite(v):
+                    bad += 1
+    return bad
+
+
+@njit(**JIT)
 def _reflect(i, n):
     """scipy's ``reflect`` edge (d c b a | a b c d | d c b a) for any index."""
     period = 2 * n
