@@ -38,9 +38,10 @@ QUICK = {
     "python scripts/bench_fit.py": "--n 600 --n-direct 2",
     "python scripts/bench_tables.py": "--n 200 --repeat 1",
     "python scripts/bench_direct.py": "--repeat 1",
-    "python scripts/bench_localize.py": "--frames 4 --per-frame 4",
+    "python scripts/bench_localize.py": "--frames 4 --per-frame 4 --skip-compile-time",
     "python scripts/accuracy_fit.py": "--n 10 --defocus-step 500 --cases b100",
     "python scripts/paper/run_all.py": "--n 3 --coarse --only fig4",
+    "python scripts/paper/fig3_cause.py": "--n 5 --coarse --bfgs-defocus 0",
     "psflut study table-resolution": "--quick --axes defocus_step_nm",
     "psflut build-tables tables/tirf-na149-oil.toml": "--validate-n 10",
 }

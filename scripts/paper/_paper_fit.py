@@ -67,7 +67,8 @@ def random_start(rng, n: int, pixel_nm: float, theta=None, phi=None) -> dict:
 
 
 def paper_fit(table, rois, start: dict, background, params: str = "xyd", prefit: bool = True,
-              photons=None, max_iter: int = 100) -> PaperFitResult:
+              photons=None, max_iter: int = 100, ml: bool = True,
+              canonicalize: bool = True) -> PaperFitResult:
     """Fit ROIs the paper's way: least squares from ``start``, then Poisson ML.
 
     Parameters
@@ -87,6 +88,11 @@ def paper_fit(table, rois, start: dict, background, params: str = "xyd", prefit:
         N inside the ROI, known; default the background-corrected sum (the paper).
     max_iter : int
         Iterations of each stage at most.
+    ml : bool
+        Run the ML stage (False: the least-squares result alone).
+    canonicalize : bool
+        Report fitted angles canonically (θ in [0, π/2], φ in [0, 2π)); False keeps the
+        iterate's own values (to start another optimiser from them).
 
     Returns
     -------
@@ -108,14 +114,16 @@ def paper_fit(table, rois, start: dict, background, params: str = "xyd", prefit:
     pre_it = np.zeros(n, np.int64)
     if prefit:
         p, _, pre_it = _lm(table, z, n_roi, bg, p, free, lo, hi, "ls", max_iter, ok)
-    p, conv, it = _lm(table, z, n_roi, bg, p, free, lo, hi, "ml", max_iter, ok)
+    conv, it = np.ones(n, bool), np.zeros(n, np.int64)
+    if ml:
+        p, conv, it = _lm(table, z, n_roi, bg, p, free, lo, hi, "ml", max_iter, ok)
     status = np.where(conv, int(FitStatus.CONVERGED), int(FitStatus.MAX_ITERATIONS))
     at_bound = np.any(free[:3] & ((p[:, :3] <= lo[:3] + 1e-6) | (p[:, :3] >= hi[:3] - 1e-6)),
                       axis=1)
     status[at_bound] = FitStatus.HIT_BOUND
     status[~ok] = FitStatus.BAD_INPUT
     theta, phi = p[:, 3], p[:, 4]
-    if free[3]:
+    if free[3] and canonicalize:
         theta, phi = canonical(theta, phi)
     return PaperFitResult(x_nm=p[:, 0], y_nm=p[:, 1], d_nm=p[:, 2], theta=theta, phi=phi,
                           photons=n_roi, status=status, iterations=it,

@@ -60,7 +60,7 @@ def main(argv=None):
             row.update(error_stats(res, truth))
             # orientation error up to the μ ≡ −μ symmetry: the angle between the axes
             mu_t = _axis(truth.theta, truth.phi)
-            mu_f = _axis(res.theta, res.phi if panel == "a" else phi)
+            mu_f = _axis(res.theta, res.phi)  # canonical: φ may be the given one + π
             ang = np.degrees(np.arccos(np.clip(np.abs(np.sum(mu_t * mu_f, 1)), 0, 1)))
             row["median_axis_error_deg"] = float(np.median(ang))
             #: fits more than 10° off the true axis (a wrong orientation, mostly θ ↔ π − θ)
