@@ -231,7 +231,8 @@ def p95_interval(values: np.ndarray, boot: np.ndarray, level: float = CI_LEVEL):
 
 def bootstrap_indices(rng, strata: np.ndarray, n_boot: int) -> np.ndarray:
     """Stratified bootstrap resamples: (n_boot, n) row indices, each stratum resampled
-    with replacement to its own size (the design's equal numbers per orientation kept)."""
+    with replacement to its own size (the design's equal numbers per orientation kept).
+    A stratum of one row contributes no spread: the interval needs several per stratum."""
     strata = np.asarray(strata)
     out = np.empty((n_boot, strata.size), np.int64)
     for s in np.unique(strata):
@@ -679,7 +680,9 @@ CSV_FIELDS = ("axis", "value", "is_base", "layout", "nodes_per_px", "defocus_ste
 #: A quick sweep for smoke tests and a first look (``--quick``).
 QUICK_VALUES = {"nodes_per_px": (1, 2), "defocus_step_nm": (10.0, 50.0),
                 "subsamples_per_px": (6, 12), "theta_step_deg": (30.0,)}
-QUICK_SETTINGS = dict(n_configs=20, n_crb=4, n_fits=20, n_paired=4, n_boot=200)
+#: (Two paired ROIs per orientation: with one, every stratified resample is the same set
+#: and the interval has no width.)
+QUICK_SETTINGS = dict(n_configs=20, n_crb=4, n_fits=20, n_paired=8, n_boot=200)
 
 
 def table_resolution_study(recipe=None, axes=tuple(AXES), settings=None, quick=False,

@@ -142,6 +142,9 @@ def test_study_command_writes_csv_plot_and_report(tmp_path, capsys):
     rows = list(csv.DictReader((tmp_path / "out" / "table_resolution.csv").read_text()
                                .splitlines()))
     assert [float(r["value"]) for r in rows] == [10.0, 50.0]
+    # --quick keeps two paired ROIs per orientation, so its interval has a width
+    assert all(float(r["paired_p95_lo_over_crb"]) < float(r["paired_p95_hi_over_crb"])
+               for r in rows)
     assert (tmp_path / "out" / "table_resolution.png").stat().st_size > 20_000
     text = report.read_text()
     assert "## Recommendation" in text and "../out/table_resolution.png" in text
