@@ -26,6 +26,7 @@ memory: the pipeline's memory is bounded by the chunk, not by the movie.
 """
 
 import argparse
+import dataclasses
 import json
 import os
 import resource
@@ -41,7 +42,7 @@ from psflut.camera import Camera
 from psflut.io import read_localizations, write_movie_scene
 from psflut.localize import (LocalizeSettings, dask_executor, localize,
                              match_localizations, process_chunk)
-from psflut.simulate import scmos_camera, simulate_movie
+from psflut.simulate import MovieTruth, scmos_camera, simulate_movie
 from psflut.table import build_or_open
 
 ap = argparse.ArgumentParser(description=__doc__,
@@ -52,6 +53,9 @@ ap.add_argument("--angle-noise", type=float, default=2.0, help="degrees (default
 ap.add_argument("--workers", type=int, default=0, help="also time a local Dask cluster")
 ap.add_argument("--table", default="tables/paper-na07-astig75.h5")
 ap.add_argument("--seed", type=int, default=0)
+ap.add_argument("--scene-cache", metavar="DIR", help="keep the simulated movie in DIR and "
+                "reuse it in later runs with the same arguments (the camera maps are "
+                "re-drawn from the seed)")
 ap.add_argument("--skip-compile-time", action="store_true",
                 help="do not time the compilation (a minute in a fresh process)")
 ap.add_argument("--rss-frames", type=int, default=0,
@@ -168,9 +172,20 @@ def main():
     shape = (256, 256)
     maps = scmos_camera(shape, rng)
     t0 = time.perf_counter()
-    movie, truth = simulate_movie(table.optics, args.frames, shape, per_frame=args.per_frame,
-                                  camera=maps, angle_noise_deg=args.angle_noise,
-                                  rng=rng)
+    key = f"f{args.frames}-p{args.per_frame}-a{args.angle_noise}-s{args.seed}"
+    cached = Path(args.scene_cache) / f"scene-{key}.npz" if args.scene_cache else None
+    if cached is not None and cached.exists():
+        with np.load(cached) as z:
+            movie = z["movie"]
+            truth = MovieTruth(**{f.name: z[f.name] for f in dataclasses.fields(MovieTruth)})
+    else:
+        movie, truth = simulate_movie(table.optics, args.frames, shape,
+                                      per_frame=args.per_frame, camera=maps,
+                                      angle_noise_deg=args.angle_noise, rng=rng)
+        if cached is not None:
+            cached.parent.mkdir(parents=True, exist_ok=True)
+            np.savez(cached, movie=np.asarray(movie, np.float32),
+                     **dataclasses.asdict(truth))
     t_sim = time.perf_counter() - t0
     out = {"frames": args.frames, "emitters": int(truth.frame.size),
            "simulate_s": round(t_sim, 1)}
