@@ -28,7 +28,7 @@ import numpy as np
 from numba import njit, prange
 
 from ._flags import JIT, PARALLEL_JIT
-from .spline import CHUNK, OK, eval_scratch, roi_eval
+from .spline import CHUNK, OK, OUTSIDE, eval_scratch, roi_eval
 from .weights import basis_bank_weights
 
 X, Y, D, PHOTONS, BACKGROUND, THETA, PHI = range(7)
@@ -68,7 +68,8 @@ FitScratch = namedtuple("FitScratch", [
     "g", "fisher", "a", "work", "step", "rhs", "held",   # optimiser (k <= 7)
     "e", "col", "sd", "idx",                             # CRB, free-parameter indices
     "jac", "wpx", "rpx",                                 # per-pixel Jacobian, weights
-    "lscan", "nscan", "info2", "p", "trial"])            # start scan, state
+    "lscan", "nscan", "info2", "p", "trial",             # start scan, state
+    "comb", "comb_ok", "bank0", "wt1"])                  # the ROI's combined bank
 
 #: Convergence: every free parameter's last step below these (nm, nm, nm, relative N,
 #: relative bg, rad, rad); far below any CRB, so stopping never costs precision.
@@ -79,12 +80,14 @@ LOGLIK_TOL = 2e-6
 
 
 @njit(**JIT)
-def fit_scratch(roi, m, n_banks, n_comb, n_scan):
+def fit_scratch(roi, m, n_banks, n_comb, n_scan, comb_shape):
     """Per-thread scratch of :func:`fit_one` (a ``roi`` px ROI whose node map has ``m``
     nodes per axis, ``n_banks`` banks, ``n_comb`` weight combinations, ``n_scan`` scan
-    points): the one place its shapes are spelled."""
+    points; ``comb_shape`` (n_d, n_v, n_u) of the combined-bank cache, or ones when
+    unused): the one place its shapes are spelled."""
     k = N_PARAMS
     npx = roi * roi
+    nd, nv, nu = comb_shape
     return FitScratch(
         np.empty((roi, roi)), np.empty((roi, roi)),
         eval_scratch(m, roi, n_comb, n_banks), np.empty((3 + n_comb, roi, roi)),
@@ -94,14 +97,56 @@ def fit_scratch(roi, m, n_banks, n_comb, n_scan):
         np.empty(k), np.zeros(k, np.bool_),
         np.empty(k), np.empty(k), np.empty(k), np.empty(k, np.int64),
         np.empty((k, npx)), np.empty(npx), np.empty(npx),
-        np.empty(n_scan), np.empty(n_scan), np.empty(N_INFO), np.empty(k), np.empty(k))
+        np.empty(n_scan), np.empty(n_scan), np.empty(N_INFO), np.empty(k), np.empty(k),
+        np.empty((1, nd, nv, nu)), np.zeros(nd, np.bool_), np.zeros(1, np.int64),
+        np.ones((1, 1)))
 
 
 @njit(**JIT)
-def _evaluate(p, tab, banks, wts, opts, nodes, deriv, s, psf):
+def uses_combined_bank(orient_free, n_banks):
+    """A fixed orientation over several banks: the fit evaluates one bank combined per
+    ROI (:func:`_evaluate`), planes on first use."""
+    return (not orient_free) and n_banks > 1
+
+
+@njit(**JIT)
+def _combine_planes(coef, banks, wts, bd, comb, comb_ok):
+    """comb[0, q] = Σ_b wts[0, b] coef[banks[b], q] (float64, b in order) for the four
+    defocus planes q = bd … bd + 3 not yet combined for this ROI (those inside)."""
+    nd = coef.shape[1]
+    for q in range(max(bd, 0), min(bd + 4, nd)):
+        if comb_ok[q]:
+            continue
+        c = comb[0, q]
+        c[:, :] = 0.0
+        for b in range(banks.shape[0]):  # indices checked by the caller
+            w = wts[0, b]
+            src = coef[banks[b], q]
+            for i in range(c.shape[0]):
+                for j in range(c.shape[1]):
+                    c[i, j] += w * src[i, j]
+        comb_ok[q] = True
+
+
+@njit(**JIT)
+def _evaluate(p, tab, banks, wts, opts, nodes, deriv, s, psf, combined=True):
     """Model PSF at parameters ``p`` into ``psf`` (R, R; R from ``nodes``) and, if
     ``deriv``, its parameter derivatives into ``s.dpsf`` (7, R, R). Returns the status
-    of :func:`spline.roi_eval`."""
+    of :func:`spline.roi_eval`. ``combined``: with a fixed orientation over several
+    banks, evaluate the ROI's combined bank (:func:`uses_combined_bank`)."""
+    if combined and uses_combined_bank(opts.orient_free, banks.shape[0]):
+        # The bank sum of every stencil node is the same at every evaluation of this
+        # ROI: combine each defocus plane once (its whole lateral extent) and evaluate
+        # one bank, instead of summing k banks at every node of every evaluation.
+        for b in range(banks.shape[0]):
+            if banks[b] < 0 or banks[b] >= tab.coef.shape[0]:
+                return OUTSIDE
+        td = (p[D] - tab.geom[G_D0]) / tab.geom[G_DD]
+        if math.isfinite(td):
+            _combine_planes(tab.coef, banks, wts, math.floor(td) - 1, s.comb, s.comb_ok)
+        return _model(p, s.comb, tab.P, tab.geom, s.bank0, s.wt1,
+                      (opts.orient_free, opts.roi_norm), nodes, deriv, s.ev,
+                      (s.kout, psf, s.dpsf, s.wbuf))
     return _model(p, tab.coef, tab.P, tab.geom, banks, wts, (opts.orient_free, opts.roi_norm),
                   nodes, deriv, s.ev, (s.kout, psf, s.dpsf, s.wbuf))
 
@@ -472,8 +517,10 @@ def _scan_defocus(p, roi, tab, opts, s):
     lscan[:] = -math.inf
     for si in range(ns):
         trial[D] = scan_d[si]
+        # (the banks summed per node: the scan visits every defocus plane once, on a
+        # small sub-ROI, where combining whole planes would cost more than it saves)
         if _evaluate(trial, tab, roi.banks, roi.wts, opts, tab.scan_nodes, False, s,
-                     psf_s) != OK:
+                     psf_s, False) != OK:
             continue
         if opts.roi_norm:
             trial[PHOTONS] = max(sub, 1.0)
@@ -532,6 +579,7 @@ def fit_one(roi, tab, opts, s, out):
     trial = s.trial
     z = roi.z
     s.held[:] = False
+    s.comb_ok[:] = False  # the combined bank belongs to this ROI's weights
     p[:] = roi.start
     signal = _start_values(roi, opts, tab.geom[G_PIXEL], p)
     if not (signal > 0.0):  # no signal above the background: nothing to fit
@@ -651,6 +699,13 @@ def _fit_row(batch, i, tab, opts, s, row):
             tab, opts, s, row)
 
 
+@njit(**JIT)
+def _comb_shape(coef, orient_free, n_banks):
+    if uses_combined_bank(orient_free, n_banks):
+        return coef.shape[1], coef.shape[2], coef.shape[3]
+    return 1, 1, 1
+
+
 @njit(**PARALLEL_JIT)
 def fit_batch(batch, spline, nodes, scan_nodes, opts, out):
     """:func:`fit_one` for (n,) ROIs in parallel; ROI ``i`` writes only row ``i``.
@@ -675,7 +730,8 @@ def fit_batch(batch, spline, nodes, scan_nodes, opts, out):
     n_items = (n + CHUNK - 1) // CHUNK
     for item in prange(n_items):
         tab = TableView(spline.coef, spline.P, spline.geom, nodes, scan_nodes)
-        s = fit_scratch(roi, m, k, n_comb, opts.scan_d.shape[0])
+        s = fit_scratch(roi, m, k, n_comb, opts.scan_d.shape[0],
+                        _comb_shape(spline.coef, opts.orient_free, k))
         for i in range(item * CHUNK, min(n, (item + 1) * CHUNK)):
             _fit_row(batch, i, tab, opts, s, FitOutput(out.params[i], out.crb[i],
                                                        out.info[i]))
@@ -689,6 +745,7 @@ def fit_serial(batch, spline, nodes, scan_nodes, opts, out):
     k = batch.banks.shape[1]
     n_comb = 3 if opts.orient_free else batch.wts.shape[1]
     tab = TableView(spline.coef, spline.P, spline.geom, nodes, scan_nodes)
-    s = fit_scratch(roi, nodes.offs.shape[0], k, n_comb, opts.scan_d.shape[0])
+    s = fit_scratch(roi, nodes.offs.shape[0], k, n_comb, opts.scan_d.shape[0],
+                    _comb_shape(spline.coef, opts.orient_free, k))
     for i in range(n):
         _fit_row(batch, i, tab, opts, s, FitOutput(out.params[i], out.crb[i], out.info[i]))
