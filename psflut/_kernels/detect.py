@@ -68,41 +68,38 @@ def _correlate_columns(img, wt, out):
 
 
 @njit(**JIT)
-def _correlate_rows(img, wt, sign, pad, out):
-    """out (+)= sign · wt ∗ img along axis 1 (scipy ``reflect`` edges; symmetric weights):
-    ``sign`` 1 writes ``out``, −1 subtracts from it. pad : (w + 2 R,) work array."""
-    h, w = img.shape
-    r = wt.size // 2
-    for i in range(h):
-        src = img[i]
-        for j in range(w):
-            pad[r + j] = src[j]
-        for t in range(r):
-            pad[r - 1 - t] = src[_reflect(-1 - t, w)]
-            pad[r + w + t] = src[_reflect(w + t, w)]
-        o = out[i]
-        w0 = sign * wt[r]
-        if sign > 0:
-            for j in range(w):
-                o[j] = w0 * pad[r + j]
-        else:
-            for j in range(w):
-                o[j] += w0 * pad[r + j]
-        for t in range(1, r + 1):
-            wk = sign * wt[r + t]
-            for j in range(w):
-                o[j] += wk * (pad[r + j - t] + pad[r + j + t])
+def _transpose(a, out):
+    """out = a.T, in 32 x 32 tiles."""
+    h, w = a.shape
+    for i0 in range(0, h, 32):
+        for j0 in range(0, w, 32):
+            for i in range(i0, min(i0 + 32, h)):
+                for j in range(j0, min(j0 + 32, w)):
+                    out[j, i] = a[i, j]
 
 
 @njit(**JIT)
-def dog(img, w1, w2, tmp, out):
+def dog(img, w1, w2, tmp, tmp_t, out):
     """out = G(σ1) ∗ img − G(σ2) ∗ img, separable: columns first, then rows (scipy's
-    order). img, out : (h, w); w1, w2 : symmetric weights; tmp : (2, h, w)."""
-    pad = np.empty(img.shape[1] + max(w1.size, w2.size))
+    order), the row pass as a column pass of the transpose (whole contiguous rows in the
+    inner loop: faster than a row pass in place).
+
+    img, out : (h, w); w1, w2 : symmetric weights; tmp : (2, h, w); tmp_t : (3, w, h)
+    """
+    h, w = img.shape
     _correlate_columns(img, w1, tmp[0])
     _correlate_columns(img, w2, tmp[1])
-    _correlate_rows(tmp[0], w1, 1.0, pad, out)
-    _correlate_rows(tmp[1], w2, -1.0, pad, out)
+    _transpose(tmp[0], tmp_t[0])
+    _transpose(tmp[1], tmp_t[1])
+    _correlate_columns(tmp_t[0], w1, tmp_t[2])
+    _correlate_columns(tmp_t[1], w2, tmp_t[0])
+    d = tmp_t[2]
+    for j in range(w):
+        a = tmp_t[0][j]
+        b = d[j]
+        for i in range(h):
+            b[i] -= a[i]
+    _transpose(d, out)
 
 
 @njit(**JIT)
@@ -323,17 +320,17 @@ def net_gradient_at(img, rows, cols, box, out):
 
 @njit(**JIT)
 def detect_frame(photons, read_var, w1, w2, noise_scale, noise_floor, r, block, q,
-                 scratch, rows, cols):
+                 scratch, scratch_t, rows, cols):
     """DoG candidates of one frame (before re-centring); returns their count.
 
-    photons, read_var : (h, w); scratch : (5, h, w) work arrays, on return scratch[0]
-    holds the DoG score; noise_scale = threshold · √(DoG kernel energy); a pixel's limit
+    photons, read_var : (h, w); scratch : (5, h, w) and scratch_t : (3, w, h) work arrays,
+    on return scratch[0] holds the DoG score; noise_scale = threshold · √(DoG kernel energy); a pixel's limit
     is noise_scale · √(max(bg, 0) + read_var + noise_floor).
     """
     h, w = photons.shape
     score = scratch[0]
     limit = scratch[1]
-    dog(photons, w1, w2, scratch[2:4], score)
+    dog(photons, w1, w2, scratch[2:4], scratch_t, score)
     background_map(photons, block, q, scratch[4])
     bg = scratch[4]
     for i in range(h):
