@@ -780,7 +780,7 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
                    for i, a, b in todo}
         for fut in tqdm(_as_completed(futures), total=len(futures), desc="localize",
                         unit="chunk", disable=not progress):
-            i, a, b = futures[fut]
+            i, a, b = futures.pop(fut)  # a finished chunk leaves memory once written
             try:
                 cols, counts = fut.result()
             except InputError as exc:
