@@ -324,8 +324,8 @@ def detect_frame(photons, read_var, w1, w2, noise_scale, noise_floor, r, block, 
     """DoG candidates of one frame (before re-centring); returns their count.
 
     photons, read_var : (h, w); scratch : (5, h, w) and scratch_t : (3, w, h) work arrays,
-    on return scratch[0] holds the DoG score; noise_scale = threshold · √(DoG kernel energy); a pixel's limit
-    is noise_scale · √(max(bg, 0) + read_var + noise_floor).
+    on return scratch[0] holds the DoG score; noise_scale = threshold · √(DoG kernel
+    energy); a pixel's limit is noise_scale · √(max(bg, 0) + read_var + noise_floor).
     """
     h, w = photons.shape
     score = scratch[0]
