@@ -131,13 +131,24 @@ def peak_rss(files, n_frames, tmp):
                              "--table", args.table, "--camera", str(cam), "--theta", "1.0",
                              "--phi", "0.5", "-o", str(Path(tmp) / "long.h5")],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    _, status, usage = os.wait4(proc.pid, 0)
-    if status:
-        raise SystemExit(f"psflut localize on the long movie failed ({status})")
+    # The child's own high-water mark (VmHWM), read while it runs: getrusage would
+    # report this process's size at the fork when that is larger.
+    hwm_kb = 0
+    while proc.poll() is None:
+        try:
+            with open(f"/proc/{proc.pid}/status") as fh:
+                for line in fh:
+                    if line.startswith("VmHWM:"):
+                        hwm_kb = max(hwm_kb, int(line.split()[1]))
+        except OSError:
+            pass
+        time.sleep(0.1)
+    if proc.returncode:
+        raise SystemExit(f"psflut localize on the long movie failed ({proc.returncode})")
     return {"frames": n_frames, "frame_shape": [64, 64],
             "movie_mb": round(path.stat().st_size / 2 ** 20),
             "wall_s": round(time.perf_counter() - t0, 1),
-            "peak_rss_mb": round(usage.ru_maxrss / 1024)}
+            "peak_rss_mb": round(hwm_kb / 1024)}
 
 
 def predicted_lateral_rmse(table, truth, idx, background, sigma_deg):
