@@ -27,7 +27,7 @@ import numpy as np
 
 from ._files import atomic_hdf5, atomic_path
 from ._version import __version__
-from .camera import CameraMaps
+from .camera import MAP_KEYS, CameraMaps
 from .errors import InputError
 from .status import FitStatus
 
@@ -343,7 +343,7 @@ def picasso_info(meta: dict, n_frames: int, all_rows: bool = False) -> list[dict
            "Table sha256": meta.get("table_sha256", ""),
            "Rows": "all fits (status column; 0 = CONVERGED)" if all_rows
            else "CONVERGED fits only"}
-    for key in ("offset", "variance", "adu_per_electron"):
+    for key in MAP_KEYS:
         if cam.get(key):
             fit[f"Camera map {key}"] = str(cam[key])
     return [movie, identify, fit]

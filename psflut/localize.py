@@ -246,12 +246,13 @@ def detect_frames(photons, read_var, settings: LocalizeSettings, roi: int) -> Ca
     ng = np.empty(h * w)
     out = [], [], [], []
     border = close = 0
+    if settings.detector == "gradient":
+        limit = np.full((h, w), settings.min_net_gradient)
     for f in range(k):
         img = np.ascontiguousarray(stack[f])
         if settings.detector == "gradient":
             score = np.ascontiguousarray(net_gradient(img, box))
-            n = _detect.local_maxima(score, np.full((h, w), settings.min_net_gradient),
-                                     box // 2, rows, cols)
+            n = _detect.local_maxima(score, limit, box // 2, rows, cols)
         else:
             n = _detect.detect_frame(img, read_var, w1, w2, noise_scale, NOISE_FLOOR_PHOTONS,
                                      r, BACKGROUND_BLOCK_PX, BACKGROUND_PERCENTILE, scratch,
@@ -471,14 +472,14 @@ def process_chunk(movie_path, table_path, camera: Camera, settings: LocalizeSett
     pol = None
     if polarization is not None:
         pol = [open_movie(p).read(start, stop) for p in polarization]
-    median = None
-    if settings.background == "median":
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # a pixel missing in every frame
-            median = np.nan_to_num(np.nanmedian(maps.photons(frames), axis=0))
     photons = np.empty(frames.shape)
     n_missing = _detect.to_photons(frames, *(np.ascontiguousarray(np.broadcast_to(
         a, frames.shape[1:]), float) for a in maps.arrays()[:2]), photons)
+    median = None
+    if settings.background == "median":  # of the photons, before missing pixels are filled
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # a pixel missing in every frame
+            median = np.nan_to_num(np.nanmedian(photons, axis=0))
     if n_missing:  # missing data: local to the ROIs that contain them (BAD_INPUT)
         counts["missing_pixels"] = n_missing
         missing = ~np.isfinite(photons)
