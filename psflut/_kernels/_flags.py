@@ -22,3 +22,9 @@ JIT = dict(nogil=True, cache=CACHE, fastmath=FASTMATH, error_model="numpy")
 
 #: Options for the batch kernels that run ``prange`` over emitters.
 PARALLEL_JIT = dict(JIT, parallel=True)
+
+#: Helpers of the fitter's inner loop, compiled without numba's reference counting: they
+#: allocate nothing and take arrays their caller keeps alive, but every call would take
+#: and drop a reference to each array of each tuple argument (an atomic operation on a
+#: counter the threads share: hundreds per model evaluation, a sixth of the fit time).
+NO_REFCOUNT_JIT = dict(JIT, _nrt=False)

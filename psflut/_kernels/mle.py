@@ -27,12 +27,14 @@ from collections import namedtuple
 import numpy as np
 from numba import njit, prange
 
-from ._flags import JIT, PARALLEL_JIT
+from ._flags import JIT, NO_REFCOUNT_JIT, PARALLEL_JIT
 from .spline import CHUNK, OK, OUTSIDE, eval_scratch, roi_eval
 from .weights import basis_bank_weights
 
 X, Y, D, PHOTONS, BACKGROUND, THETA, PHI = range(7)
 N_PARAMS = 7
+#: Rows of :func:`_score_fisher`'s scratch: the Jacobian, residual weights, 1/μ, ones.
+JAC_ROWS = N_PARAMS + 3
 
 #: Status codes, equal to ``psflut.status.FitStatus``.
 CONVERGED, MAX_ITERATIONS, HIT_BOUND, BAD_INPUT, FAILED = range(5)
@@ -67,7 +69,7 @@ FitScratch = namedtuple("FitScratch", [
     "ev", "kout", "psf", "dpsf", "wbuf", "mu",           # model evaluation
     "g", "fisher", "a", "work", "step", "rhs", "held",   # optimiser (k <= 7)
     "e", "col", "sd", "idx",                             # CRB, free-parameter indices
-    "jac", "wpx", "rpx",                                 # per-pixel Jacobian, weights
+    "jac",                                               # per-pixel Jacobian, weights
     "lscan", "nscan", "info2", "p", "trial",             # start scan, state
     "comb", "comb_ok", "bank0", "wt1"])                  # the ROI's combined bank
 
@@ -96,20 +98,20 @@ def fit_scratch(roi, m, n_banks, n_comb, n_scan, comb_shape):
         np.empty(k), np.empty((k, k)), np.empty((k, k)), np.empty((k, k)), np.empty(k),
         np.empty(k), np.zeros(k, np.bool_),
         np.empty(k), np.empty(k), np.empty(k), np.empty(k, np.int64),
-        np.empty((k, npx)), np.empty(npx), np.empty(npx),
+        np.empty((JAC_ROWS, npx)),
         np.empty(n_scan), np.empty(n_scan), np.empty(N_INFO), np.empty(k), np.empty(k),
         np.empty((1, nd, nv, nu)), np.zeros(nd, np.bool_), np.zeros(1, np.int64),
         np.ones((1, 1)))
 
 
-@njit(**JIT)
+@njit(**NO_REFCOUNT_JIT)
 def uses_combined_bank(orient_free, n_banks):
     """A fixed orientation over several banks: the fit evaluates one bank combined per
     ROI (:func:`_evaluate`), planes on first use."""
     return (not orient_free) and n_banks > 1
 
 
-@njit(**JIT)
+@njit(**NO_REFCOUNT_JIT)
 def _combine_planes(coef, banks, wts, bd, comb, comb_ok):
     """comb[0, q] = Σ_b wts[0, b] coef[banks[b], q] (float64, b in order) for the four
     defocus planes q = bd … bd + 3 not yet combined for this ROI (those inside)."""
@@ -128,7 +130,7 @@ def _combine_planes(coef, banks, wts, bd, comb, comb_ok):
         comb_ok[q] = True
 
 
-@njit(**JIT)
+@njit(**NO_REFCOUNT_JIT)
 def _evaluate(p, tab, banks, wts, opts, nodes, deriv, s, psf, combined=True):
     """Model PSF at parameters ``p`` into ``psf`` (R, R; R from ``nodes``) and, if
     ``deriv``, its parameter derivatives into ``s.dpsf`` (7, R, R). Returns the status
@@ -151,7 +153,7 @@ def _evaluate(p, tab, banks, wts, opts, nodes, deriv, s, psf, combined=True):
                   nodes, deriv, s.ev, (s.kout, psf, s.dpsf, s.wbuf))
 
 
-@njit(**JIT)
+@njit(**NO_REFCOUNT_JIT)
 def _model(p, coef, P, geom, banks, wts, flags, nodes, deriv, ev, bufs):
     """:func:`_evaluate` on plain arrays (the hot path: calls that pass whole structures
     cost their every array). ``flags`` = (orientation free, ROI normalisation); ``bufs``
@@ -199,7 +201,7 @@ def _model(p, coef, P, geom, banks, wts, flags, nodes, deriv, ev, bufs):
     return OK
 
 
-@njit(**JIT)
+@njit(**NO_REFCOUNT_JIT)
 def _loglik(z, mu):
     """Σ z ln μ − μ (without the ln z! constant); −inf if some μ <= 0."""
     acc = 0.0
@@ -212,53 +214,73 @@ def _loglik(z, mu):
     return acc
 
 
-@njit(**JIT)
+@njit(**NO_REFCOUNT_JIT)
 def _expected(p, psf, v, mu):
     for i in range(psf.shape[0]):
         for j in range(psf.shape[1]):
             mu[i, j] = p[PHOTONS] * psf[i, j] + p[BACKGROUND] + v[i, j]
 
 
-@njit(**JIT)
-def _score_fisher(z, mu, psf, dpsf, p, idx, g, fisher, jac, w, r):
+@njit(**NO_REFCOUNT_JIT)
+def _score_fisher(z, mu, psf, dpsf, p, idx, g, fisher, jac):
     """Score g (k,) and Fisher information (k, k) of the free parameters ``idx``; ``jac``
-    (7, R·R), ``w`` and ``r`` (R·R,) are scratch. The pixel loops are innermost so that
-    they vectorise."""
+    (:data:`JAC_ROWS`, R·R) is scratch: the k Jacobian rows, then the residual weights
+    z/μ − 1, 1/μ and ones."""
     k = idx.shape[0]
     n = z.size
     zf = z.reshape(n)
     mf = mu.reshape(n)
     pf = psf.reshape(n)
+    res, inv, one = N_PARAMS, N_PARAMS + 1, N_PARAMS + 2
     for t in range(n):
-        w[t] = 1.0 / mf[t]
-        r[t] = zf[t] * w[t] - 1.0
+        wt = 1.0 / mf[t]
+        jac[inv, t] = wt
+        jac[res, t] = zf[t] * wt - 1.0
+        jac[one, t] = 1.0
     for a in range(k):
         q = idx[a]
-        row = jac[a]
         if q == PHOTONS:
-            row[:] = pf
+            for t in range(n):
+                jac[a, t] = pf[t]
         elif q == BACKGROUND:
-            row[:] = 1.0
+            for t in range(n):
+                jac[a, t] = 1.0
         else:
             dq = dpsf[q].reshape(n)
             for t in range(n):
-                row[t] = p[PHOTONS] * dq[t]
+                jac[a, t] = p[PHOTONS] * dq[t]
     for a in range(k):
-        ra = jac[a]
-        acc = 0.0
-        for t in range(n):
-            acc += r[t] * ra[t]
-        g[a] = acc
+        g[a] = _lane_dot(jac, res, a, one, n)
         for b in range(a + 1):
-            rb = jac[b]
-            acc = 0.0
-            for t in range(n):
-                acc += ra[t] * rb[t] * w[t]
+            acc = _lane_dot(jac, a, b, inv, n)
             fisher[a, b] = acc
             fisher[b, a] = acc
 
 
-@njit(**JIT)
+@njit(**NO_REFCOUNT_JIT)
+def _lane_dot(m, a, b, c, n):
+    """Σ_{t < n} m[a, t] · m[b, t] · m[c, t] as eight partial sums over t ≡ l (mod 8), each
+    in pixel order, then added lane by lane: a fixed order (the result does not depend on
+    the compiler) whose eight chains fill a vector register, where one running sum
+    waits on every addition (2.6x faster)."""
+    full = n // 8 * 8
+    s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = 0.0
+    for t in range(0, full, 8):
+        s0 += m[a, t] * m[b, t] * m[c, t]
+        s1 += m[a, t + 1] * m[b, t + 1] * m[c, t + 1]
+        s2 += m[a, t + 2] * m[b, t + 2] * m[c, t + 2]
+        s3 += m[a, t + 3] * m[b, t + 3] * m[c, t + 3]
+        s4 += m[a, t + 4] * m[b, t + 4] * m[c, t + 4]
+        s5 += m[a, t + 5] * m[b, t + 5] * m[c, t + 5]
+        s6 += m[a, t + 6] * m[b, t + 6] * m[c, t + 6]
+        s7 += m[a, t + 7] * m[b, t + 7] * m[c, t + 7]
+    tail = 0.0
+    for t in range(full, n):
+        tail += m[a, t] * m[b, t] * m[c, t]
+    return ((((((s0 + s1) + s2) + s3) + s4) + s5) + s6) + s7 + tail
+
+
+@njit(**NO_REFCOUNT_JIT)
 def _damped(fisher, held, lam, a):
     """Marquardt matrix: F with held parameters decoupled, diagonal F·(1 + λ)."""
     k = fisher.shape[0]
@@ -268,7 +290,7 @@ def _damped(fisher, held, lam, a):
         a[r, r] = 1.0 if held[r] else fisher[r, r] * (1.0 + lam)
 
 
-@njit(**JIT)
+@njit(**NO_REFCOUNT_JIT)
 def _cholesky_solve(a, rhs, out, work):
     """Solve a x = rhs for symmetric positive definite a (k, k); False if not SPD."""
     k = a.shape[0]
@@ -297,7 +319,7 @@ def _cholesky_solve(a, rhs, out, work):
     return True
 
 
-@njit(**JIT)
+@njit(**NO_REFCOUNT_JIT)
 def _crb(fisher, out, work, e, col):
     """sqrt(diag(fisher⁻¹)) into out (k,); False if the Fisher matrix is singular."""
     k = fisher.shape[0]
@@ -313,7 +335,7 @@ def _crb(fisher, out, work, e, col):
 
 
 
-@njit(**JIT)
+@njit(**NO_REFCOUNT_JIT)
 def _refresh(p, roi, tab, opts, s):
     """Model, derivatives and expected counts at ``p`` into the scratch; its status."""
     st = _evaluate(p, tab, roi.banks, roi.wts, opts, tab.nodes, True, s, s.psf)
@@ -322,7 +344,7 @@ def _refresh(p, roi, tab, opts, s):
     return st
 
 
-@njit(**JIT)
+@njit(**NO_REFCOUNT_JIT)
 def _lm(p, lcur, idx, max_iter, roi, tab, opts, s):
     """Levenberg-Marquardt over the parameters ``idx``, updating ``p`` in place.
 
@@ -345,14 +367,14 @@ def _lm(p, lcur, idx, max_iter, roi, tab, opts, s):
     lo = roi.bounds[LO]
     hi = roi.bounds[HI]
     z = roi.z
-    mu, psf, dpsf, jac, wpx, rpx = s.mu, s.psf, s.dpsf, s.jac, s.wpx, s.rpx
+    mu, psf, dpsf, jac = s.mu, s.psf, s.dpsf, s.jac
     lam = 1e-3
     status = MAX_ITERATIONS
     it = 0
     lnew = lcur
     at_p = True  # the scratch holds the model at p
     while True:
-        _score_fisher(z, mu, psf, dpsf, p, idx, g, fisher, jac, wpx, rpx)
+        _score_fisher(z, mu, psf, dpsf, p, idx, g, fisher, jac)
         # Active set: a parameter on its bound whose gradient points outwards stays put
         # (otherwise the projected step stalls, e.g. bg = 0 when there is no background).
         # A direction without information (φ at θ = 0, where dPSF/dφ = 0) is held too;
@@ -433,7 +455,7 @@ def _lm(p, lcur, idx, max_iter, roi, tab, opts, s):
     return at_p
 
 
-@njit(**JIT)
+@njit(**NO_REFCOUNT_JIT)
 def _deviance_moments(mu, log_mu, table, grid):
     """Mean and variance of one pixel's Poisson deviance at expected count ``mu``: the
     table of ``psflut.gof`` (linear in ln μ), its large-μ series above, its first node
@@ -451,7 +473,7 @@ def _deviance_moments(mu, log_mu, table, grid):
             (1.0 - f) * table[i, 1] + f * table[i + 1, 1])
 
 
-@njit(**JIT)
+@njit(**NO_REFCOUNT_JIT)
 def _start_values(roi, opts, pixel_nm, p):
     """Start values into ``p``: the rim background (unless given), the
     background-corrected sum (N, unless fixed) and centroid (x, y). Returns the
@@ -488,7 +510,7 @@ def _start_values(roi, opts, pixel_nm, p):
     return signal
 
 
-@njit(**JIT)
+@njit(**NO_REFCOUNT_JIT)
 def _scan_defocus(p, roi, tab, opts, s):
     """Defocus start: the best likelihood over ``opts.scan_d`` on the central sub-ROI
     (``tab.scan_nodes``' size), refined by a parabola; N follows the sub-ROI's
@@ -546,7 +568,15 @@ def _scan_defocus(p, roi, tab, opts, s):
     p[D] = max(lo[D], min(hi[D], p[D]))
 
 
-@njit(**JIT)
+@njit(**NO_REFCOUNT_JIT)
+def _copy(dst, src):
+    """dst[:] = src for 1-D arrays of one size (a slice copy would need reference
+    counting)."""
+    for t in range(dst.shape[0]):
+        dst[t] = src[t]
+
+
+@njit(**NO_REFCOUNT_JIT)
 def fit_one(roi, tab, opts, s, out):
     """Fit one ROI; results into the row views ``out`` (params (7,), crb (7,), info (3,)).
 
@@ -580,7 +610,7 @@ def fit_one(roi, tab, opts, s, out):
     z = roi.z
     s.held[:] = False
     s.comb_ok[:] = False  # the combined bank belongs to this ROI's weights
-    p[:] = roi.start
+    _copy(p, roi.start)
     signal = _start_values(roi, opts, tab.geom[G_PIXEL], p)
     if not (signal > 0.0):  # no signal above the background: nothing to fit
         out.params[:] = 0.0
@@ -589,32 +619,32 @@ def fit_one(roi, tab, opts, s, out):
         out.info[INFO_ITERATIONS] = 0.0
         out.info[INFO_STATUS] = BAD_INPUT
         return
-    trial[:] = p
+    _copy(trial, p)
     if ns > 0:
         _scan_defocus(p, roi, tab, opts, s)
-        trial[:] = p  # the scan changed N and d of the trial vector
+        _copy(trial, p)  # the scan changed N and d of the trial vector
 
     # A fit from the scan's start can fail on a stationary point without information
     # (d = 0 of a PSF symmetric in defocus: no astigmatism). It is retried once, half a
     # scan step away; out.params keeps the start meanwhile.
     p_out = out.params
     info = out.info
-    p_out[:] = p
+    _copy(p_out, p)
     it = 0
     status = FAILED
     for attempt in range(2):
         if attempt == 1:
-            p[:] = p_out
+            _copy(p, p_out)
             h = 0.5 * (opts.scan_d[1] - opts.scan_d[0])
             p[D] = p[D] + h if p[D] + h <= hi[D] else p[D] - h
         if _refresh(p, roi, tab, opts, s) != OK:
             info[INFO_STATUS] = HIT_BOUND
-            p_out[:] = p
+            _copy(p_out, p)
             return
         lcur = _loglik(z, s.mu)
         if not math.isfinite(lcur):
             info[INFO_STATUS] = FAILED
-            p_out[:] = p
+            _copy(p_out, p)
             return
         done = 0
         if opts.orient_free:
@@ -637,8 +667,7 @@ def fit_one(roi, tab, opts, s, out):
         # holds a rejected trial).
         if not at_p:
             _refresh(p, roi, tab, opts, s)
-        _score_fisher(z, s.mu, s.psf, s.dpsf, p, idx, s.g[:k], s.fisher[:k, :k], s.jac,
-                      s.wpx, s.rpx)
+        _score_fisher(z, s.mu, s.psf, s.dpsf, p, idx, s.g[:k], s.fisher[:k, :k], s.jac)
         out.crb[:] = 0.0
         if _crb(s.fisher[:k, :k], s.sd[:k], s.work[:k, :k], s.e[:k], s.col[:k]):
             for r in range(k):
@@ -670,7 +699,7 @@ def fit_one(roi, tab, opts, s, out):
                 status = HIT_BOUND
         if free[PHOTONS] and p[PHOTONS] <= lo[PHOTONS] * (1.0 + 1e-9):
             status = HIT_BOUND
-    p_out[:] = p
+    _copy(p_out, p)
     info[INFO_LOGLIK] = ll
     info[INFO_ITERATIONS] = it
     info[INFO_STATUS] = status
@@ -679,12 +708,12 @@ def fit_one(roi, tab, opts, s, out):
     info[INFO_DEV_VAR] = dev_var
 
 
-@njit(**JIT)
+@njit(**NO_REFCOUNT_JIT)
 def _fit_row(batch, i, tab, opts, s, row):
     """ROI ``i`` of ``batch`` into the row views ``row`` (slice assignments live here, not
     in the parallel loop's body, where numba 0.68 miscompiles them)."""
     if batch.bad[i]:
-        row.params[:] = batch.start[i]
+        _copy(row.params, batch.start[i])
         row.crb[:] = 0.0
         row.info[INFO_LOGLIK] = 0.0
         row.info[INFO_ITERATIONS] = 0.0
@@ -693,8 +722,9 @@ def _fit_row(batch, i, tab, opts, s, row):
     # The ROI is copied into the thread's own (aligned) arrays, so that vectorised loops
     # see the same alignment whatever the ROI's position in its batch (with the sums'
     # order fixed too, _flags.FASTMATH, a ROI's result depends on nothing else).
-    s.z[:, :] = batch.z[i]
-    s.v[:, :] = batch.v[i if batch.v.shape[0] > 1 else 0]
+    n = s.z.size
+    _copy(s.z.reshape(n), batch.z[i].reshape(n))
+    _copy(s.v.reshape(n), batch.v[i if batch.v.shape[0] > 1 else 0].reshape(n))
     fit_one(RoiData(s.z, s.v, batch.banks[i], batch.wts[i], batch.start[i], batch.bounds[i]),
             tab, opts, s, row)
 

@@ -19,7 +19,7 @@ from collections import namedtuple
 import numpy as np
 from numba import njit, prange
 
-from ._flags import JIT, PARALLEL_JIT
+from ._flags import JIT, NO_REFCOUNT_JIT, PARALLEL_JIT
 
 #: Nodes a ROI touches along one axis (see :func:`node_map`).
 NodeMap = namedtuple("NodeMap", ["offs", "loc"])
@@ -40,7 +40,7 @@ OK = 0
 OUTSIDE = 1
 
 
-@njit(**JIT)
+@njit(**NO_REFCOUNT_JIT)
 def bspline_weights(f, w, dw):
     """Cubic B-spline weights of nodes i-1 … i+2 at fraction ``f`` in [0, 1], and d/df."""
     g = 1.0 - f
@@ -78,18 +78,26 @@ def eval_scratch(m, roi, n_comb, k):
                        np.empty((2 + n_comb, m, roi)), np.empty((6, 4)))
 
 
-@njit(**JIT)
+@njit(**NO_REFCOUNT_JIT)
 def _accumulate(planes, n_planes, pw, coef, banks, bd, bv, bu, offs):
-    """``planes[p, rv, ru] = Σ_{b,z} pw[p, b, z] · coef[banks[b], bd+z, bv+offs[rv], bu+offs[ru]]``.
+    """``planes[p, rv, ru] = Σ_{b,z} pw[p, b, z] · coef[banks[b], bd+z, bv+offs[rv], bu+offs[ru]]``
+    (indices checked by the caller).
 
     Each coefficient row is read once from the table and applied to every plane while it
-    sits in L1; rows are taken as slices so that the inner loop vectorises.
+    sits in L1. Elements are indexed directly with unsigned offsets, never through row
+    views: a view's reference count is an atomic operation on the table, which every
+    thread shares (a sixth of the fit time, and the threads' scaling), and an unsigned
+    index needs no negative-index fix-up, so the inner loop vectorises.
     """
     m = offs.shape[0]
+    um = np.uint64(m)
     contiguous = offs[m - 1] == m - 1  # s <= 4: every node of the span is used
     for p in range(n_planes):
-        for rv in range(m):  # only the m x m corner: scratch may be sized for a larger ROI
-            planes[p, rv, :m] = 0.0
+        for rv in range(um):  # only the m x m corner: scratch may be sized for a larger ROI
+            for ru in range(um):
+                planes[p, rv, ru] = 0.0
+    ubu = np.uint64(bu)
+    ubv = np.uint64(bv)
     for b in range(banks.shape[0]):
         used = False  # in-plane dipoles have zero z weights: skip such banks entirely
         for p in range(n_planes):
@@ -97,52 +105,57 @@ def _accumulate(planes, n_planes, pw, coef, banks, bd, bv, bu, offs):
                 used = used or pw[p, b, z] != 0.0
         if not used:
             continue
+        bk = np.uint64(banks[b])
         for z in range(4):
             zused = False  # a defocus on a node has a zero weight for the fourth plane
             for p in range(n_planes):
                 zused = zused or pw[p, b, z] != 0.0
             if not zused:
                 continue
-            plane = coef[banks[b], bd + z]
-            for rv in range(m):
+            uz = np.uint64(bd + z)
+            for rv in range(um):
                 if contiguous:
-                    row = plane[bv + rv, bu:bu + m]
+                    for p in range(n_planes):
+                        w = pw[p, b, z]
+                        for ru in range(um):
+                            planes[p, rv, ru] += w * coef[bk, uz, ubv + rv, ubu + ru]
                 else:
-                    row = np.empty(m, coef.dtype)
-                    for ru in range(m):
-                        row[ru] = plane[bv + offs[rv], bu + offs[ru]]
-                for p in range(n_planes):
-                    w = pw[p, b, z]
-                    out = planes[p, rv]
-                    for ru in range(m):
-                        out[ru] += w * row[ru]
+                    cv = ubv + np.uint64(offs[rv])
+                    for p in range(n_planes):
+                        w = pw[p, b, z]
+                        for ru in range(um):
+                            planes[p, rv, ru] += w * coef[bk, uz, cv,
+                                                          ubu + np.uint64(offs[ru])]
 
 
-@njit(**JIT)
+@njit(**NO_REFCOUNT_JIT)
 def _contract_cols(src, w, first, dst):
-    """``dst[r, j] = Σ_a w[a] · src[r, first[j] + a]``: (m, m) -> (m, roi)."""
+    """``dst[r, j] = Σ_a w[a] · src[r, first[j] + a]``: (m, m) -> (m, roi). ``first`` is
+    an arithmetic progression (:func:`node_map`): its stride is known to the loop, so
+    the strided loads vectorise."""
     w0, w1, w2, w3 = w[0], w[1], w[2], w[3]
+    n = first.shape[0]
+    f0 = np.uint64(first[0])
+    step = np.uint64(first[1] - first[0] if n > 1 else 1)
     for r in range(src.shape[0]):
-        row = src[r]
-        out = dst[r]
-        for j in range(first.shape[0]):
-            i = first[j]
-            out[j] = w0 * row[i] + w1 * row[i + 1] + w2 * row[i + 2] + w3 * row[i + 3]
+        for j in range(np.uint64(n)):
+            i = f0 + step * j
+            dst[r, j] = (w0 * src[r, i] + w1 * src[r, i + np.uint64(1)]
+                         + w2 * src[r, i + np.uint64(2)] + w3 * src[r, i + np.uint64(3)])
 
 
-@njit(**JIT)
+@njit(**NO_REFCOUNT_JIT)
 def _contract_rows(src, w, first, dst):
     """``dst[i, j] = Σ_a w[a] · src[first[i] + a, j]``: (m, roi) -> (roi, roi)."""
     w0, w1, w2, w3 = w[0], w[1], w[2], w[3]
     for i in range(first.shape[0]):
-        r = first[i]
-        r0, r1, r2, r3 = src[r], src[r + 1], src[r + 2], src[r + 3]
-        out = dst[i]
-        for j in range(dst.shape[1]):
-            out[j] = w0 * r0[j] + w1 * r1[j] + w2 * r2[j] + w3 * r3[j]
+        r = np.uint64(first[i])
+        for j in range(np.uint64(dst.shape[1])):
+            dst[i, j] = (w0 * src[r, j] + w1 * src[r + np.uint64(1), j]
+                         + w2 * src[r + np.uint64(2), j] + w3 * src[r + np.uint64(3), j])
 
 
-@njit(**JIT)
+@njit(**NO_REFCOUNT_JIT)
 def roi_eval(coef, banks, wts, t, nodes, deriv, scratch, out):
     """One ROI: value, derivatives in tu, tv, td, and extra weight combinations.
 
