@@ -240,7 +240,7 @@ def detect_frames(photons, read_var, settings: LocalizeSettings, roi: int) -> Ca
     s1, s2 = settings.sigma_px
     w1, w2 = _gaussian_weights(s1), _gaussian_weights(s2)
     noise_scale = settings.threshold * math.sqrt(_dog_energy(s1, s2))
-    scratch, scratch_t = np.empty((5, h, w)), np.empty((3, w, h))
+    scratch, line = np.empty((4, h, w)), np.empty((3, w + max(w1.size, w2.size) - 1))
     rows = np.empty(h * w, np.int64)
     cols = np.empty(h * w, np.int64)
     ng = np.empty(h * w)
@@ -256,7 +256,7 @@ def detect_frames(photons, read_var, settings: LocalizeSettings, roi: int) -> Ca
         else:
             n = _detect.detect_frame(img, read_var, w1, w2, noise_scale, NOISE_FLOOR_PHOTONS,
                                      r, BACKGROUND_BLOCK_PX, BACKGROUND_PERCENTILE, scratch,
-                                     scratch_t, rows, cols)
+                                     line, rows, cols)
             score = scratch[0]
         m, nb, nc = _detect.finish_candidates(score, img, rows, cols, min(n, rows.size), r,
                                               half, sep, box, ng)

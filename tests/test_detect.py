@@ -62,3 +62,24 @@ def test_small_frames_reflect_beyond_their_size():
     frame, (rows, cols, _), border, close = _twin(img, np.ones((9, 12)), st, 5)
     assert rows.size == 1
     np.testing.assert_array_equal((cand.rows, cand.cols), (rows, cols))
+
+
+def test_block_percentile_is_numpys_exactly():
+    """The sampled-bracket selection of the background map equals np.percentile bit for
+    bit: random, tied (integer) and sorted values, sizes below and above the sampling
+    threshold, and a layout whose strided sample misses the wanted ranks (the full
+    quickselect fallback)."""
+    from psflut._kernels import detect as kernels
+
+    rng = np.random.default_rng(5)
+    cases = [rng.normal(100, 10, 1024), rng.poisson(3, 1024).astype(float),
+             np.sort(rng.random(700)), np.sort(rng.random(700))[::-1].copy(),
+             rng.random(255), np.full(512, 7.0), rng.random(1000)]
+    skewed = rng.random(1024)
+    skewed[::16] += 10.0  # every sampled value is far above the 30th percentile
+    cases.append(skewed)
+    work = np.empty(1024 + kernels.SAMPLE)
+    for values in cases:
+        for q in (0.0, 30.0, 50.0, 99.0, 100.0):
+            got = kernels._percentile(values.copy(), q, work)
+            assert got == np.percentile(values, q), (values.size, q)

@@ -15,10 +15,10 @@ import math
 import numpy as np
 from numba import njit
 
-from ._flags import JIT
+from ._flags import JIT, NO_REFCOUNT_JIT
 
-#: Per-pixel flag of :func:`detect_frame`'s mask: a local maximum above the threshold.
-PEAK = 1
+#: Sample size of :func:`_percentile`'s pivots.
+SAMPLE = 64
 
 
 @njit(**JIT)
@@ -37,7 +37,7 @@ def to_photons(raw, offset, adu_per_photon, out):
     return bad
 
 
-@njit(**JIT)
+@njit(**NO_REFCOUNT_JIT)
 def _reflect(i, n):
     """scipy's ``reflect`` edge (d c b a | a b c d | d c b a) for any index."""
     period = 2 * n
@@ -45,61 +45,89 @@ def _reflect(i, n):
     return i if i < n else period - 1 - i
 
 
-@njit(**JIT)
-def _correlate_columns(img, wt, out):
-    """out = wt ∗ img along axis 0 (scipy ``reflect`` edges; symmetric weights, 2 R + 1).
-
-    Whole rows at a time, so the inner loop runs over contiguous memory.
-    """
+@njit(**NO_REFCOUNT_JIT)
+def _columns2(img, w1, w2, o1, o2):
+    """o1 = w1 ∗ img and o2 = w2 ∗ img along axis 0 (scipy ``reflect`` edges; symmetric
+    weights): one sweep, each pair of mirrored rows added once for both. Whole rows in
+    the inner loop (contiguous row views, without reference counting: vectorised)."""
     h, w = img.shape
-    r = wt.size // 2
+    r1 = w1.size // 2
+    r2 = w2.size // 2
     for i in range(h):
-        o = out[i]
         c = img[i]
-        w0 = wt[r]
+        d1 = o1[i]
+        d2 = o2[i]
+        c1 = w1[r1]
+        c2 = w2[r2]
         for j in range(w):
-            o[j] = w0 * c[j]
-        for t in range(1, r + 1):
+            d1[j] = c1 * c[j]
+            d2[j] = c2 * c[j]
+        for t in range(1, max(r1, r2) + 1):
             a = img[_reflect(i - t, h)]
             b = img[_reflect(i + t, h)]
-            wk = wt[r + t]
-            for j in range(w):
-                o[j] += wk * (a[j] + b[j])
+            if t <= r1 and t <= r2:
+                k1 = w1[r1 + t]
+                k2 = w2[r2 + t]
+                for j in range(w):
+                    v = a[j] + b[j]
+                    d1[j] += k1 * v
+                    d2[j] += k2 * v
+            elif t <= r2:
+                k2 = w2[r2 + t]
+                for j in range(w):
+                    d2[j] += k2 * (a[j] + b[j])
+            else:
+                k1 = w1[r1 + t]
+                for j in range(w):
+                    d1[j] += k1 * (a[j] + b[j])
+
+
+@njit(**NO_REFCOUNT_JIT)
+def _rows(src, i, wt, pad, out):
+    """out (w,) = wt ∗ src[i] along the row (scipy ``reflect`` edges), through ``pad``
+    (w + 2 r): the row with its mirrored edges, so that every tap is a contiguous slice
+    (views without reference counting: they live only in this call)."""
+    w = src.shape[1]
+    r = wt.size // 2
+    row = src[i]
+    for j in range(w):
+        pad[j + r] = row[j]
+    for j in range(-r, 0):  # the mirrored edges only (_reflect divides)
+        pad[j + r] = row[_reflect(j, w)]
+    for j in range(w, w + r):
+        pad[j + r] = row[_reflect(j, w)]
+    c = wt[r]
+    mid = pad[r:r + w]
+    for j in range(w):
+        out[j] = c * mid[j]
+    for t in range(1, r + 1):
+        k = wt[r + t]
+        left = pad[r - t:r - t + w]
+        right = pad[r + t:r + t + w]
+        for j in range(w):
+            out[j] += k * (left[j] + right[j])
 
 
 @njit(**JIT)
-def _transpose(a, out):
-    """out = a.T, in 32 x 32 tiles."""
-    h, w = a.shape
-    for i0 in range(0, h, 32):
-        for j0 in range(0, w, 32):
-            for i in range(i0, min(i0 + 32, h)):
-                for j in range(j0, min(j0 + 32, w)):
-                    out[j, i] = a[i, j]
-
-
-@njit(**JIT)
-def dog(img, w1, w2, tmp, tmp_t, out):
+def dog(img, w1, w2, tmp, line, out):
     """out = G(σ1) ∗ img − G(σ2) ∗ img, separable: columns first, then rows (scipy's
-    order), the row pass as a column pass of the transpose (whole contiguous rows in the
-    inner loop: faster than a row pass in place).
+    order), both widths in one sweep per axis.
 
-    img, out : (h, w); w1, w2 : symmetric weights; tmp : (2, h, w); tmp_t : (3, w, h)
+    img, out : (h, w); w1, w2 : symmetric weights; tmp : (2, h, w); line : (3, w + 2 r)
+    work rows, r the larger radius
     """
     h, w = img.shape
-    _correlate_columns(img, w1, tmp[0])
-    _correlate_columns(img, w2, tmp[1])
-    _transpose(tmp[0], tmp_t[0])
-    _transpose(tmp[1], tmp_t[1])
-    _correlate_columns(tmp_t[0], w1, tmp_t[2])
-    _correlate_columns(tmp_t[1], w2, tmp_t[0])
-    d = tmp_t[2]
-    for j in range(w):
-        a = tmp_t[0][j]
-        b = d[j]
-        for i in range(h):
-            b[i] -= a[i]
-    _transpose(d, out)
+    _columns2(img, w1, w2, tmp[0], tmp[1])
+    a = line[0]
+    b = line[1]
+    pad = line[2]
+    uw = np.uint64(w)
+    for i in range(h):
+        _rows(tmp[0], i, w1, pad, a)
+        _rows(tmp[1], i, w2, pad, b)
+        ui = np.uint64(i)
+        for j in range(uw):
+            out[ui, j] = a[j] - b[j]
 
 
 @njit(**JIT)
@@ -138,14 +166,51 @@ def _select(a, k):
 
 
 @njit(**JIT)
-def _percentile(values, q):
-    """numpy's default (linear) ``percentile`` of a 1-D array, reordered in place."""
+def _percentile(values, q, work):
+    """numpy's default (linear) ``percentile`` of a 1-D array; ``values`` may be
+    reordered, ``work`` (values.size + SAMPLE,) is scratch.
+
+    Exact, and mostly without a quickselect over all values (whose data-dependent
+    branches cost ~15 ns a value): two pivots from a sample (its order statistics) bracket the wanted
+    ranks, one branch-free pass counts the values below and gathers those between, and
+    the quickselect runs on that bracket only. When the bracket misses a wanted rank
+    (rare), the full quickselect does it.
+    """
     n = values.size
     pos = q / 100.0 * (n - 1)
     lo = int(math.floor(pos))
     frac = pos - lo
+    need = lo + 1 if (frac != 0.0 and lo + 1 < n) else lo  # the highest rank needed
+    if n >= 4 * SAMPLE:
+        step = n // SAMPLE
+        smp = work[:SAMPLE]
+        for k in range(SAMPLE):
+            smp[k] = values[k * step]
+        c = int(SAMPLE * (lo + 0.5) / n)
+        k_lo = max(c - SAMPLE // 8, 0)
+        k_hi = min(c + SAMPLE // 8, SAMPLE - 1)
+        p_lo = _select(smp, k_lo)
+        p_hi = _select(smp[k_lo + 1:], k_hi - k_lo - 1) if k_hi > k_lo else p_lo
+        mid = work[SAMPLE:SAMPLE + n]
+        below = 0
+        k_mid = 0
+        for k in range(n):
+            v = values[k]
+            below += 1 if v < p_lo else 0
+            mid[k_mid] = v
+            k_mid += 1 if (v >= p_lo and v <= p_hi) else 0
+        if below <= lo and need < below + k_mid:
+            part = mid[:k_mid]
+            a = _select(part, lo - below)
+            if need == lo:
+                return a
+            b = part[lo - below + 1]
+            for k in range(lo - below + 2, k_mid):
+                if part[k] < b:
+                    b = part[k]
+            return a + (b - a) * frac
     a = _select(values, lo)
-    if frac == 0.0 or lo + 1 >= n:
+    if need == lo:
         return a
     b = values[lo + 1]
     for k in range(lo + 2, n):
@@ -180,6 +245,7 @@ def background_map(img, block, q, out):
     ec = _edges(w, nbc)
     grid = np.empty((nbr, nbc))
     buf = np.empty((er[1:] - er[:-1]).max() * (ec[1:] - ec[:-1]).max())
+    work = np.empty(buf.size + SAMPLE)
     for a in range(nbr):
         for b in range(nbc):
             m = 0
@@ -187,7 +253,7 @@ def background_map(img, block, q, out):
                 for j in range(ec[b], ec[b + 1]):
                     buf[m] = img[i, j]
                     m += 1
-            grid[a, b] = _percentile(buf[:m], q)
+            grid[a, b] = _percentile(buf[:m], q, work)
     c0 = np.empty(w, np.int64)
     c1 = np.empty(w, np.int64)
     fc = np.empty(w)
@@ -218,18 +284,7 @@ def local_maxima(score, limit, r, rows, cols):
     n = 0
     for i in range(h):
         for j in range(w):
-            s = score[i, j]
-            if not s > limit[i, j]:
-                continue
-            peak = True
-            for a in range(max(i - r, 0), min(i + r + 1, h)):
-                for b in range(max(j - r, 0), min(j + r + 1, w)):
-                    if score[a, b] > s:
-                        peak = False
-                        break
-                if not peak:
-                    break
-            if peak:
+            if score[i, j] > limit[i, j] and _is_peak(score, i, j, r):
                 if n < rows.size:
                     rows[n] = i
                     cols[n] = j
@@ -319,25 +374,55 @@ def net_gradient_at(img, rows, cols, box, out):
 
 
 @njit(**JIT)
-def detect_frame(photons, read_var, w1, w2, noise_scale, noise_floor, r, block, q,
-                 scratch, scratch_t, rows, cols):
-    """DoG candidates of one frame (before re-centring); returns their count.
+def _is_peak(score, i, j, r):
+    """No pixel of the (2r+1)² window around (i, j), clipped at the edges, exceeds it."""
+    h, w = score.shape
+    s = score[i, j]
+    for a in range(max(i - r, 0), min(i + r + 1, h)):
+        for b in range(max(j - r, 0), min(j + r + 1, w)):
+            if score[a, b] > s:
+                return False
+    return True
 
-    photons, read_var : (h, w); scratch : (5, h, w) and scratch_t : (3, w, h) work arrays,
-    on return scratch[0] holds the DoG score; noise_scale = threshold · √(DoG kernel
-    energy); a pixel's limit is noise_scale · √(max(bg, 0) + read_var + noise_floor).
-    """
-    h, w = photons.shape
-    score = scratch[0]
-    limit = scratch[1]
-    dog(photons, w1, w2, scratch[2:4], scratch_t, score)
-    background_map(photons, block, q, scratch[4])
-    bg = scratch[4]
+
+@njit(**JIT)
+def dog_maxima(score, bg, read_var, noise_scale, noise_floor, r, rows, cols):
+    """:func:`local_maxima` of the DoG ``score`` above the limit noise_scale ·
+    √(max(bg, 0) + read_var + noise_floor), compared squared (no square root per pixel;
+    the limit is positive, so ``s > limit`` is ``s > 0 and s² > limit²``)."""
+    h, w = score.shape
+    ns2 = noise_scale * noise_scale
+    n = 0
     for i in range(h):
         for j in range(w):
-            limit[i, j] = noise_scale * math.sqrt(max(bg[i, j], 0.0) + read_var[i, j]
-                                                  + noise_floor)
-    return local_maxima(score, limit, r, rows, cols)
+            s = score[i, j]
+            if not s > 0.0:
+                continue
+            if not s * s > ns2 * (max(bg[i, j], 0.0) + read_var[i, j] + noise_floor):
+                continue
+            if _is_peak(score, i, j, r):
+                if n < rows.size:
+                    rows[n] = i
+                    cols[n] = j
+                n += 1
+    return n
+
+
+@njit(**JIT)
+def detect_frame(photons, read_var, w1, w2, noise_scale, noise_floor, r, block, q,
+                 scratch, line, rows, cols):
+    """DoG candidates of one frame (before re-centring); returns their count.
+
+    photons, read_var : (h, w); scratch : (4, h, w) and line : (3, w + 2 r) work arrays
+    (r the larger radius of ``w1``, ``w2``); on return scratch[0] holds the DoG score; noise_scale =
+    threshold · √(DoG kernel energy); a pixel's limit is noise_scale · √(max(bg, 0) +
+    read_var + noise_floor).
+    """
+    score = scratch[0]
+    bg = scratch[1]
+    dog(photons, w1, w2, scratch[2:4], line, score)
+    background_map(photons, block, q, bg)
+    return dog_maxima(score, bg, read_var, noise_scale, noise_floor, r, rows, cols)
 
 
 @njit(**JIT)
