@@ -6,10 +6,11 @@ from __future__ import annotations
 import numpy as np
 
 from ._checks import check_choice, check_int, finite
+from ._kernels import detect as _kernels
 from .errors import InputError
 
 __all__ = ["NORMALIZATIONS", "DERIVATIVE_KEYS", "check_normalize", "check_oversampling",
-           "subsample_offsets", "broadcast_emitters", "finish_roi"]
+           "subsample_offsets", "broadcast_emitters", "finish_roi", "cut_out"]
 
 #: Normalisations of a ROI: the whole image plane (default) or the ROI (the paper's).
 NORMALIZATIONS = ("plane", "roi")
@@ -76,3 +77,27 @@ def finish_roi(img, grads, normalize, scalar):
         img = img[0]
         grads = {k: v[0] for k, v in grads.items()}
     return img, grads
+
+
+def cut_out(frames, rows, cols, roi: int, frame=None) -> np.ndarray:
+    """(k, roi, roi) float64 windows centred on pixels (``rows``, ``cols``) (k,): of the
+    (h, w) ``frames``, or of frames ``frame`` (k,) of a (n, h, w) stack; every window
+    must lie inside (ValueError otherwise). A numba kernel (numpy's fancy indexing cost
+    a few per cent of a movie's localization)."""
+    frames = np.asarray(frames)
+    if frames.dtype.kind not in "iuf":
+        frames = frames.astype(float)
+    stack = np.ascontiguousarray(frames[None] if frame is None else frames)
+    rows = np.ascontiguousarray(rows, np.int64)
+    cols = np.ascontiguousarray(cols, np.int64)
+    idx = (np.zeros(rows.size, np.int64) if frame is None
+           else np.ascontiguousarray(frame, np.int64))
+    half = roi // 2
+    h, w = stack.shape[1:]
+    if rows.size and not (rows.min() >= half and rows.max() < h - half and cols.min() >= half
+                          and cols.max() < w - half and idx.min() >= 0
+                          and idx.max() < stack.shape[0]):
+        raise ValueError("cut_out: a window reaches outside the frames")
+    out = np.empty((rows.size, roi, roi))
+    _kernels.cut_rois(stack, idx, rows, cols, half, out)
+    return out

@@ -30,6 +30,7 @@ from typing import Any, Mapping
 import h5py
 import numpy as np
 
+from ._roi import cut_out
 from ._toml import read_toml, reject_unknown
 from .errors import ConfigError, InputError
 
@@ -147,11 +148,7 @@ class CameraMaps:
 
     def cutouts(self, rows, cols, roi: int) -> "CameraMaps":
         """(k, roi, roi) maps of the ROIs centred on pixels ``rows``, ``cols`` of 2-D maps."""
-        half = roi // 2
-        idx = np.arange(-half, half + 1)
-        r = (np.asarray(rows)[:, None] + idx)[:, :, None]
-        c = (np.asarray(cols)[:, None] + idx)[:, None, :]
-        return CameraMaps(*(a[r, c] for a in self.arrays()))
+        return CameraMaps(*(cut_out(a, rows, cols, roi) for a in self.arrays()))
 
     def concatenate(self, others) -> "CameraMaps":
         """Stacks of ROI maps joined along the first axis (self first)."""

@@ -35,6 +35,7 @@ from . import _stop
 from ._kernels import detect as _detect
 from ._checks import check_choice, check_int, check_number, check_roi_size
 from ._files import atomic_path, check_outputs, fingerprint
+from ._roi import cut_out
 from .camera import Camera, CameraMaps
 from .errors import InputError
 from .fit import best_of, fit_orientation, fit_rois
@@ -206,19 +207,28 @@ class Candidates(NamedTuple):
     #: Candidates within roi/2 of the edge, and closer than the minimum separation.
     dropped_border: int
     dropped_close: int
+    #: Pixels whose photon count is not finite (only when converted here, see
+    #: :func:`detect_frames`); filled with their frame's median before detection.
+    missing_pixels: int = 0
 
 
-def detect_frames(photons, read_var, settings: LocalizeSettings, roi: int) -> Candidates:
+def detect_frames(photons, read_var, settings: LocalizeSettings, roi: int,
+                  camera=None) -> Candidates:
     """Candidates of a stack of photon-converted frames (numba, one pass per frame).
 
     Parameters
     ----------
     photons : (k, h, w) or (h, w) ndarray
-        Photon-converted frames (finite).
+        Photon-converted frames (finite); camera counts when ``camera`` is given.
     read_var : (h, w) ndarray
         Read-noise variance, photons².
     settings : LocalizeSettings
     roi : int
+    camera : (offset, adu_per_photon), optional
+        (h, w) maps, ADU and ADU per photon: ``photons`` are camera counts of any
+        numeric type, converted one frame at a time into one frame-sized buffer (no
+        chunk-sized copy); a non-finite result is a missing pixel, filled by
+        :func:`fill_missing` before detection and counted.
 
     Returns
     -------
@@ -229,10 +239,14 @@ def detect_frames(photons, read_var, settings: LocalizeSettings, roi: int) -> Ca
         other candidate is closer than ``min_separation_px``. Slow twin:
         ``tests/reference/detect_scipy.py``.
     """
-    photons = np.asarray(photons, float)
+    photons = np.asarray(photons) if camera is not None else np.asarray(photons, float)
     stack = photons[None] if photons.ndim == 2 else photons
     k, h, w = stack.shape
     read_var = np.ascontiguousarray(np.broadcast_to(np.asarray(read_var, float), (h, w)))
+    if camera is not None:
+        offset, gain = (np.ascontiguousarray(np.broadcast_to(a, (h, w)), float)
+                        for a in camera)
+        frame_buf = np.empty((1, h, w))
     r = settings.nms_radius_px
     half = roi // 2
     sep = float(settings.min_separation_px or (roi + 1) / 2)
@@ -245,11 +259,18 @@ def detect_frames(photons, read_var, settings: LocalizeSettings, roi: int) -> Ca
     cols = np.empty(h * w, np.int64)
     ng = np.empty(h * w)
     out = [], [], [], []
-    border = close = 0
+    border = close = missing = 0
     if settings.detector == "gradient":
         limit = np.full((h, w), settings.min_net_gradient)
     for f in range(k):
-        img = np.ascontiguousarray(stack[f])
+        if camera is not None:
+            bad = _detect.to_photons(stack[f:f + 1], offset, gain, frame_buf)
+            img = frame_buf[0]
+            if bad:
+                missing += bad
+                fill_missing(img)
+        else:
+            img = np.ascontiguousarray(stack[f])
         if settings.detector == "gradient":
             score = np.ascontiguousarray(net_gradient(img, box))
             n = _detect.local_maxima(score, limit, box // 2, rows, cols)
@@ -266,7 +287,14 @@ def detect_frames(photons, read_var, settings: LocalizeSettings, roi: int) -> Ca
             lst.append(v.copy())
     cat = [np.concatenate(v) if v else np.zeros(0, t)
            for v, t in zip(out, (np.int64, np.int64, np.int64, float))]
-    return Candidates(*cat, border, close)
+    return Candidates(*cat, border, close, missing)
+
+
+def fill_missing(img) -> None:
+    """Non-finite pixels of a frame set to the median of its finite ones (0 if none), in
+    place."""
+    bad = ~np.isfinite(img)
+    img[bad] = np.median(img[~bad]) if not bad.all() else 0.0
 
 
 def detect(photons, read_var, settings: LocalizeSettings, roi: int):
@@ -320,15 +348,10 @@ def _dog_energy(s1, s2):
 
 
 def extract_rois(frames, rows, cols, roi, frame=None):
-    """(k, roi, roi) cut-outs centred on the candidates (all inside): of the (h, w)
-    ``frames``, or of frames ``frame`` (k,) of a (n, h, w) stack."""
-    half = roi // 2
-    idx = np.arange(-half, half + 1)
-    r = (rows[:, None] + idx)[:, :, None]
-    c = (cols[:, None] + idx)[:, None, :]
-    if frame is None:
-        return frames[r, c]
-    return frames[np.asarray(frame)[:, None, None], r, c]
+    """(k, roi, roi) float64 cut-outs centred on the candidates (all inside): of the
+    (h, w) ``frames``, or of frames ``frame`` (k,) of a (n, h, w) stack
+    (:func:`psflut._roi.cut_out`)."""
+    return cut_out(frames, rows, cols, roi, frame)
 
 
 # -- orientation files -------------------------------------------------------------------
@@ -472,22 +495,26 @@ def process_chunk(movie_path, table_path, camera: Camera, settings: LocalizeSett
     pol = None
     if polarization is not None:
         pol = [open_movie(p).read(start, stop) for p in polarization]
-    photons = np.empty(frames.shape)
-    n_missing = _detect.to_photons(frames, *(np.ascontiguousarray(np.broadcast_to(
-        a, frames.shape[1:]), float) for a in maps.arrays()[:2]), photons)
-    median = None
+    offset_gain = maps.arrays()[:2]
     if settings.background == "median":  # of the photons, before missing pixels are filled
+        photons = np.empty(frames.shape)
+        n_missing = _detect.to_photons(frames, *(np.ascontiguousarray(np.broadcast_to(
+            a, frames.shape[1:]), float) for a in offset_gain), photons)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)  # a pixel missing in every frame
             median = np.nan_to_num(np.nanmedian(photons, axis=0))
-    if n_missing:  # missing data: local to the ROIs that contain them (BAD_INPUT)
-        counts["missing_pixels"] = n_missing
-        missing = ~np.isfinite(photons)
-        for k in np.flatnonzero(missing.any(axis=(1, 2))):
-            bad = missing[k]
-            photons[k][bad] = np.median(photons[k][~bad]) if not bad.all() else 0.0
-    cand = detect_frames(photons, maps.read_variance_photons2, settings, roi)
-    del photons
+        if n_missing:
+            for k in np.flatnonzero(~np.isfinite(photons).all(axis=(1, 2))):
+                fill_missing(photons[k])
+        cand = detect_frames(photons, maps.read_variance_photons2, settings, roi)
+        del photons
+    else:  # converted frame by frame inside the detection
+        median = None
+        cand = detect_frames(frames, maps.read_variance_photons2, settings, roi,
+                             camera=offset_gain)
+        n_missing = cand.missing_pixels
+    # missing data stays local to the ROIs that contain them (BAD_INPUT)
+    counts["missing_pixels"] = n_missing
     counts["candidates"] = cand.frame.size + cand.dropped_border + cand.dropped_close
     counts["dropped_border"] = cand.dropped_border
     counts["dropped_close"] = cand.dropped_close
@@ -507,7 +534,7 @@ def process_chunk(movie_path, table_path, camera: Camera, settings: LocalizeSett
     out = {c: np.zeros(0) for c in COLUMNS}
     if rows.size:
         frame_idx = start + local
-        rois = extract_rois(frames, rows, cols, roi, local).astype(float)
+        rois = extract_rois(frames, rows, cols, roi, local)
         if n_missing:
             counts["rois_with_missing_pixels"] = int(np.sum(
                 ~np.isfinite(rois).all(axis=(1, 2))))
@@ -545,7 +572,7 @@ def process_chunk(movie_path, table_path, camera: Camera, settings: LocalizeSett
                          h - half - 1)
             nc = np.clip(cols[redo] + np.rint(res.x_nm[redo] / pix).astype(int), half,
                          w - half - 1)
-            new_rois = extract_rois(frames, nr, nc, roi, local[redo]).astype(float)
+            new_rois = extract_rois(frames, nr, nc, roi, local[redo])
             new_cam = maps.cutouts(nr, nc, roi)
             init = (res.theta[redo], res.phi[redo]) if orient_free and settings.theta is None \
                 else _orientation_args(orient if pol is None else pol, settings, theta[redo],

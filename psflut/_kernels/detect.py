@@ -452,3 +452,18 @@ def finish_candidates(score, photons, rows, cols, n, r, half, sep, box, ng):
             m += 1
     net_gradient_at(photons, rows[:m], cols[:m], box, ng[:m])
     return m, n_border, n_close
+
+
+@njit(**JIT)
+def cut_rois(src, frame, rows, cols, half, out):
+    """out[k] = src[frame[k], rows[k] − half … + half, cols[k] − half … + half] as
+    float64, for a (n, h, w) stack of any numeric type; the windows lie inside (checked
+    by the caller)."""
+    r = 2 * half + 1
+    for k in range(rows.size):
+        f = frame[k]
+        a = rows[k] - half
+        b = cols[k] - half
+        for i in range(r):
+            for j in range(r):
+                out[k, i, j] = src[f, a + i, b + j]
