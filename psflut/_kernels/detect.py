@@ -171,10 +171,10 @@ def _percentile(values, q, work):
     reordered, ``work`` (values.size + SAMPLE,) is scratch.
 
     Exact, and mostly without a quickselect over all values (whose data-dependent
-    branches cost ~15 ns a value): two pivots from a sample (its order statistics) bracket the wanted
-    ranks, one branch-free pass counts the values below and gathers those between, and
-    the quickselect runs on that bracket only. When the bracket misses a wanted rank
-    (rare), the full quickselect does it.
+    branches cost ~10 ns a value): two order statistics of a strided sample bracket the
+    wanted ranks, one branch-free pass counts the values below and gathers those
+    between, and the quickselect runs on that bracket only. When the bracket misses a
+    wanted rank (6 % of the blocks of a simulated movie), the full quickselect does it.
     """
     n = values.size
     pos = q / 100.0 * (n - 1)
