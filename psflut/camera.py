@@ -21,6 +21,7 @@ EMCCD excess noise is not modelled). A new camera type is a new way to make a
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -140,10 +141,10 @@ class CameraMaps:
         """Photons → expected ADU (the inverse of :meth:`photons`, without read noise)."""
         return np.asarray(photons, float) * self.adu_per_photon + self.offset_adu
 
-    @property
+    @functools.cached_property
     def read_variance_photons2(self) -> np.ndarray:
         """Read-noise variance in photons², var / (ADU per photon)²: the term the fitter
-        adds to data and model."""
+        adds to data and model (computed once per maps)."""
         return self.variance_adu2 / self.adu_per_photon ** 2
 
     def cutouts(self, rows, cols, roi: int) -> "CameraMaps":

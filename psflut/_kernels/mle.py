@@ -114,19 +114,26 @@ def uses_combined_bank(orient_free, n_banks):
 @njit(**NO_REFCOUNT_JIT)
 def _combine_planes(coef, banks, wts, bd, comb, comb_ok):
     """comb[0, q] = Σ_b wts[0, b] coef[banks[b], q] (float64, b in order) for the four
-    defocus planes q = bd … bd + 3 not yet combined for this ROI (those inside)."""
+    defocus planes q = bd … bd + 3 not yet combined for this ROI (those inside), a row
+    at a time (it stays in L1 while every bank is added; the first assigns)."""
     nd = coef.shape[1]
+    nb = banks.shape[0]
+    nv = np.uint64(coef.shape[2])
+    nu = np.uint64(coef.shape[3])
     for q in range(max(bd, 0), min(bd + 4, nd)):
         if comb_ok[q]:
             continue
-        c = comb[0, q]
-        c[:, :] = 0.0
-        for b in range(banks.shape[0]):  # indices checked by the caller
-            w = wts[0, b]
-            src = coef[banks[b], q]
-            for i in range(c.shape[0]):
-                for j in range(c.shape[1]):
-                    c[i, j] += w * src[i, j]
+        uq = np.uint64(q)
+        b0 = np.uint64(banks[0])  # indices checked by the caller
+        w0 = wts[0, 0]
+        for i in range(nv):
+            for j in range(nu):
+                comb[0, uq, i, j] = w0 * coef[b0, uq, i, j]
+            for b in range(1, nb):
+                bb = np.uint64(banks[b])
+                w = wts[0, b]
+                for j in range(nu):
+                    comb[0, uq, i, j] += w * coef[bb, uq, i, j]
         comb_ok[q] = True
 
 
@@ -663,11 +670,11 @@ def fit_one(roi, tab, opts, s, out):
         at_p = _lm(p, lcur, idx, max(opts.max_iter - done, 1), roi, tab, opts, s)
         status = int(s.info2[INFO_STATUS])
         it += done + int(s.info2[INFO_ITERATIONS])
-        # Model, Fisher and CRB at the final estimate (re-evaluated only if the scratch
-        # holds a rejected trial).
+        # Model and CRB at the final estimate: the model re-evaluated only if the scratch
+        # holds a rejected trial; the Fisher matrix is the one _lm computed at p (every
+        # exit of its loop follows the score and Fisher at the current p).
         if not at_p:
             _refresh(p, roi, tab, opts, s)
-        _score_fisher(z, s.mu, s.psf, s.dpsf, p, idx, s.g[:k], s.fisher[:k, :k], s.jac)
         out.crb[:] = 0.0
         if _crb(s.fisher[:k, :k], s.sd[:k], s.work[:k, :k], s.e[:k], s.col[:k]):
             for r in range(k):

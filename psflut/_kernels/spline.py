@@ -83,21 +83,23 @@ def _accumulate(planes, n_planes, pw, coef, banks, bd, bv, bu, offs):
     """``planes[p, rv, ru] = Σ_{b,z} pw[p, b, z] · coef[banks[b], bd+z, bv+offs[rv], bu+offs[ru]]``
     (indices checked by the caller).
 
-    Each coefficient row is read once from the table and applied to every plane while it
-    sits in L1. Elements are indexed directly with unsigned offsets, never through row
-    views: a view's reference count is an atomic operation on the table, which every
-    thread shares (a sixth of the fit time, and the threads' scaling), and an unsigned
-    index needs no negative-index fix-up, so the inner loop vectorises.
+    Each output element takes its four defocus planes at once (the first bank assigns,
+    the others add), so the planes are written once per bank and never cleared.
+    Elements are indexed directly with unsigned offsets, never through row views: a
+    view's reference count is an atomic operation on the table, which every thread
+    shares, and an unsigned index needs no negative-index fix-up, so the inner loop
+    vectorises.
     """
     m = offs.shape[0]
     um = np.uint64(m)
     contiguous = offs[m - 1] == m - 1  # s <= 4: every node of the span is used
-    for p in range(n_planes):
-        for rv in range(um):  # only the m x m corner: scratch may be sized for a larger ROI
-            for ru in range(um):
-                planes[p, rv, ru] = 0.0
     ubu = np.uint64(bu)
     ubv = np.uint64(bv)
+    z0 = np.uint64(bd)
+    z1 = z0 + np.uint64(1)
+    z2 = z0 + np.uint64(2)
+    z3 = z0 + np.uint64(3)
+    first = True
     for b in range(banks.shape[0]):
         used = False  # in-plane dipoles have zero z weights: skip such banks entirely
         for p in range(n_planes):
@@ -106,26 +108,43 @@ def _accumulate(planes, n_planes, pw, coef, banks, bd, bv, bu, offs):
         if not used:
             continue
         bk = np.uint64(banks[b])
-        for z in range(4):
-            zused = False  # a defocus on a node has a zero weight for the fourth plane
+        for rv in range(um):
+            cv = ubv + (rv if contiguous else np.uint64(offs[rv]))
             for p in range(n_planes):
-                zused = zused or pw[p, b, z] != 0.0
-            if not zused:
-                continue
-            uz = np.uint64(bd + z)
-            for rv in range(um):
+                w0 = pw[p, b, 0]
+                w1 = pw[p, b, 1]
+                w2 = pw[p, b, 2]
+                w3 = pw[p, b, 3]
                 if contiguous:
-                    for p in range(n_planes):
-                        w = pw[p, b, z]
+                    if first:
                         for ru in range(um):
-                            planes[p, rv, ru] += w * coef[bk, uz, ubv + rv, ubu + ru]
+                            cu = ubu + ru
+                            planes[p, rv, ru] = (w0 * coef[bk, z0, cv, cu]
+                                                 + w1 * coef[bk, z1, cv, cu]
+                                                 + w2 * coef[bk, z2, cv, cu]
+                                                 + w3 * coef[bk, z3, cv, cu])
+                    else:
+                        for ru in range(um):
+                            cu = ubu + ru
+                            planes[p, rv, ru] += (w0 * coef[bk, z0, cv, cu]
+                                                  + w1 * coef[bk, z1, cv, cu]
+                                                  + w2 * coef[bk, z2, cv, cu]
+                                                  + w3 * coef[bk, z3, cv, cu])
                 else:
-                    cv = ubv + np.uint64(offs[rv])
-                    for p in range(n_planes):
-                        w = pw[p, b, z]
-                        for ru in range(um):
-                            planes[p, rv, ru] += w * coef[bk, uz, cv,
-                                                          ubu + np.uint64(offs[ru])]
+                    for ru in range(um):
+                        cu = ubu + np.uint64(offs[ru])
+                        v = (w0 * coef[bk, z0, cv, cu] + w1 * coef[bk, z1, cv, cu]
+                             + w2 * coef[bk, z2, cv, cu] + w3 * coef[bk, z3, cv, cu])
+                        if first:
+                            planes[p, rv, ru] = v
+                        else:
+                            planes[p, rv, ru] += v
+        first = False
+    if first:  # no bank with a weight: the planes are zero
+        for p in range(n_planes):
+            for rv in range(um):  # only the m x m corner: scratch may be larger
+                for ru in range(um):
+                    planes[p, rv, ru] = 0.0
 
 
 @njit(**NO_REFCOUNT_JIT)
