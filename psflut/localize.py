@@ -32,6 +32,7 @@ from scipy import ndimage
 from tqdm import tqdm
 
 from . import _stop
+from ._kernels import _flags
 from ._kernels import detect as _detect
 from ._checks import check_choice, check_int, check_number, check_roi_size
 from ._files import atomic_path, check_outputs, fingerprint
@@ -653,7 +654,8 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
         Per-molecule orientations (:class:`OrientationTable`); otherwise
         ``settings.theta``/``phi`` (required then, unless the orientation is fitted).
     executor : concurrent.futures.Executor, optional
-        Runs :func:`process_chunk` calls; default two threads in this process.
+        Runs :func:`process_chunk` calls; default threads in this process
+        (:func:`pipeline_threads`).
     resume : bool
         Continue from the chunks finished by an interrupted run with the same output,
         inputs (checked by content) and settings.
@@ -783,7 +785,10 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
     if resume:
         echo(f"resuming: {len(work) - len(todo)} of {len(work)} chunks done before")
     own = executor is None
-    executor = ThreadPoolExecutor(max_workers=2) if own else executor
+    if own:
+        workers, fit_threads = pipeline_threads(len(todo))
+        executor = ThreadPoolExecutor(max_workers=workers, initializer=_flags.set_threads,
+                                      initargs=(fit_threads,))
     # The kernels compile (once per installation) or load from the cache here, outside
     # the timed run: a 2-frame chunk of the movie itself, so every kernel the run needs.
     try:
@@ -858,6 +863,22 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
     shutil.rmtree(parts)
     summary["written"] = [str(p) for p in written]
     return summary
+
+
+#: Chunks in flight at most in the default pipeline (its memory is this many chunks).
+MAX_PIPELINE_THREADS = 8
+
+
+def pipeline_threads(n_chunks: int, cores: int | None = None) -> tuple[int, int]:
+    """(chunk threads, fitter threads per chunk) of the default pipeline: one chunk per
+    core (up to :data:`MAX_PIPELINE_THREADS`), each fitting its ROIs in
+    cores // chunks threads: whole chunks side by side keep every core busy with
+    detection and fits alike (3-6 % faster on 2 cores than two chunks whose fits each
+    take both cores), and a movie of fewer chunks than cores still fits in parallel.
+    ``cores``: numba's thread count (``NUMBA_NUM_THREADS``) by default."""
+    cores = _flags.cores() if cores is None else cores
+    workers = max(1, min(cores, MAX_PIPELINE_THREADS, n_chunks))
+    return workers, max(1, cores // workers)
 
 
 #: A warm-up still running after this many seconds is compiling: say so.

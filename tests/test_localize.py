@@ -449,3 +449,15 @@ def test_every_output_format_end_to_end(scene, tmp_path):
         localize(d / "movie.npy", table, d / "movie.npy", overwrite=True,
                  settings=LocalizeSettings(theta=1.0, phi=1.0), progress=False,
                  echo=lambda *_: None)
+
+
+def test_pipeline_threads_keep_every_core_busy():
+    """Whole chunks side by side, one per core (at most MAX_PIPELINE_THREADS in memory),
+    the cores left over fitting inside each; never zero threads."""
+    from psflut.localize import MAX_PIPELINE_THREADS, pipeline_threads
+
+    assert pipeline_threads(10, cores=2) == (2, 1)
+    assert pipeline_threads(1, cores=2) == (1, 2)  # one chunk: its fits take both cores
+    assert pipeline_threads(3, cores=16) == (3, 5)
+    assert pipeline_threads(100, cores=16) == (MAX_PIPELINE_THREADS, 16 // MAX_PIPELINE_THREADS)
+    assert pipeline_threads(0, cores=1) == (1, 1)

@@ -12,6 +12,8 @@ clone's Dask test). Without it every sum has one order and results are bit for b
 same in every process; it costs ~23 % of the fitter's speed (docs/performance.md).
 """
 
+import numba
+
 from ._cache import CACHE
 
 FASTMATH = {"nsz", "arcp", "contract", "afn"}
@@ -28,3 +30,14 @@ PARALLEL_JIT = dict(JIT, parallel=True)
 #: and drop a reference to each array of each tuple argument (an atomic operation on a
 #: counter the threads share: hundreds per model evaluation, a sixth of the fit time).
 NO_REFCOUNT_JIT = dict(JIT, _nrt=False)
+
+
+def cores() -> int:
+    """Threads numba's parallel kernels may use (``NUMBA_NUM_THREADS``)."""
+    return numba.config.NUMBA_NUM_THREADS
+
+
+def set_threads(n: int) -> None:
+    """Threads of the parallel kernels launched from the calling thread (numba's
+    setting is per thread)."""
+    numba.set_num_threads(n)
