@@ -79,7 +79,8 @@ def test_block_percentile_is_numpys_exactly():
     skewed[::16] += 10.0  # every sampled value is far above the 30th percentile
     cases.append(skewed)
     work = np.empty(1024 + kernels.SAMPLE)
+    hist = np.empty(kernels.SAMPLE, np.int64)
     for values in cases:
         for q in (0.0, 30.0, 50.0, 99.0, 100.0):
-            got = kernels._percentile(values.copy(), q, work)
+            got = kernels._percentile(values.copy(), q, work, hist)
             assert got == np.percentile(values, q), (values.size, q)

@@ -166,15 +166,63 @@ def _select(a, k):
 
 
 @njit(**JIT)
-def _percentile(values, q, work):
+def _two_ranks(part, r0, r1, v_lo, v_hi, hist, small):
+    """The r0-th and r1-th smallest of ``part`` (r0 <= r1 <= r0 + 1), whose values all
+    lie in [v_lo, v_hi]; ``hist`` (nb,) int64 and ``small`` (part.size,) are scratch.
+
+    A histogram of nb equal bins over [v_lo, v_hi] (the bin index is monotone in the
+    value, so lower bins hold only smaller or equal values) finds the bins of both
+    ranks in one pass; the quickselect runs on those bins' few values only."""
+    n = part.size
+    nb = hist.size
+    if n > 2 * nb and v_hi > v_lo:
+        scale = nb / (v_hi - v_lo)
+        for i in range(nb):
+            hist[i] = 0
+        for k in range(n):
+            hist[min(int((part[k] - v_lo) * scale), nb - 1)] += 1
+        cum = 0
+        b0 = -1
+        b1 = nb - 1
+        base = 0
+        for i in range(nb):
+            if b0 < 0 and cum + hist[i] > r0:
+                b0 = i
+                base = cum
+            if cum + hist[i] > r1:
+                b1 = i
+                break
+            cum += hist[i]
+        m = 0
+        for k in range(n):
+            i = min(int((part[k] - v_lo) * scale), nb - 1)
+            small[m] = part[k]
+            m += 1 if (i >= b0 and i <= b1) else 0
+        part = small[:m]
+        r0 -= base
+        r1 -= base
+    a = _select(part, r0)
+    if r1 == r0:
+        return a, a
+    b = part[r0 + 1]
+    for k in range(r0 + 2, part.size):
+        if part[k] < b:
+            b = part[k]
+    return a, b
+
+
+@njit(**JIT)
+def _percentile(values, q, work, hist):
     """numpy's default (linear) ``percentile`` of a 1-D array; ``values`` may be
-    reordered, ``work`` (values.size + SAMPLE,) is scratch.
+    overwritten, ``work`` (values.size + SAMPLE,) and ``hist`` (int64, a few dozen) are
+    scratch.
 
     Exact, and mostly without a quickselect over all values (whose data-dependent
     branches cost ~10 ns a value): two order statistics of a strided sample bracket the
     wanted ranks, one branch-free pass counts the values below and gathers those
-    between, and the quickselect runs on that bracket only. When the bracket misses a
-    wanted rank (6 % of the blocks of a simulated movie), the full quickselect does it.
+    between, and :func:`_two_ranks` finds the ranks in that bracket. When the bracket
+    misses a wanted rank (6 % of the blocks of a simulated movie), the full quickselect
+    does it.
     """
     n = values.size
     pos = q / 100.0 * (n - 1)
@@ -200,15 +248,9 @@ def _percentile(values, q, work):
             mid[k_mid] = v
             k_mid += 1 if (v >= p_lo and v <= p_hi) else 0
         if below <= lo and need < below + k_mid:
-            part = mid[:k_mid]
-            a = _select(part, lo - below)
-            if need == lo:
-                return a
-            b = part[lo - below + 1]
-            for k in range(lo - below + 2, k_mid):
-                if part[k] < b:
-                    b = part[k]
-            return a + (b - a) * frac
+            a, b = _two_ranks(mid[:k_mid], lo - below, need - below, p_lo, p_hi, hist,
+                              values)
+            return a if need == lo else a + (b - a) * frac
     a = _select(values, lo)
     if need == lo:
         return a
@@ -246,6 +288,7 @@ def background_map(img, block, q, out):
     grid = np.empty((nbr, nbc))
     buf = np.empty((er[1:] - er[:-1]).max() * (ec[1:] - ec[:-1]).max())
     work = np.empty(buf.size + SAMPLE)
+    hist = np.empty(SAMPLE, np.int64)
     for a in range(nbr):
         for b in range(nbc):
             m = 0
@@ -253,7 +296,7 @@ def background_map(img, block, q, out):
                 for j in range(ec[b], ec[b + 1]):
                     buf[m] = img[i, j]
                     m += 1
-            grid[a, b] = _percentile(buf[:m], q, work)
+            grid[a, b] = _percentile(buf[:m], q, work, hist)
     c0 = np.empty(w, np.int64)
     c1 = np.empty(w, np.int64)
     fc = np.empty(w)
