@@ -113,27 +113,34 @@ def uses_combined_bank(orient_free, n_banks):
 
 @njit(**NO_REFCOUNT_JIT)
 def _combine_planes(coef, banks, wts, bd, comb, comb_ok):
-    """comb[0, q] = Σ_b wts[0, b] coef[banks[b], q] (float64, b in order) for the four
-    defocus planes q = bd … bd + 3 not yet combined for this ROI (those inside), a row
-    at a time (it stays in L1 while every bank is added; the first assigns)."""
+    """comb[0, q] = Σ_b wts[0, b] coef[banks[b], q] (float64, b in order, two banks a
+    pass) for the four defocus planes q = bd … bd + 3 not yet combined for this ROI
+    (those inside); each plane as one flat run (views without reference counting)."""
     nd = coef.shape[1]
     nb = banks.shape[0]
-    nv = np.uint64(coef.shape[2])
-    nu = np.uint64(coef.shape[3])
     for q in range(max(bd, 0), min(bd + 4, nd)):
         if comb_ok[q]:
             continue
-        uq = np.uint64(q)
-        b0 = np.uint64(banks[0])  # indices checked by the caller
+        c = comb[0, q].reshape(-1)
+        n = c.size
+        s0 = coef[banks[0], q].reshape(-1)  # indices checked by the caller
         w0 = wts[0, 0]
-        for i in range(nv):
-            for j in range(nu):
-                comb[0, uq, i, j] = w0 * coef[b0, uq, i, j]
-            for b in range(1, nb):
-                bb = np.uint64(banks[b])
-                w = wts[0, b]
-                for j in range(nu):
-                    comb[0, uq, i, j] += w * coef[bb, uq, i, j]
+        for t in range(n):
+            c[t] = w0 * s0[t]
+        b = 1
+        while b + 1 < nb:
+            sa = coef[banks[b], q].reshape(-1)
+            sb = coef[banks[b + 1], q].reshape(-1)
+            wa = wts[0, b]
+            wb = wts[0, b + 1]
+            for t in range(n):
+                c[t] += wa * sa[t] + wb * sb[t]
+            b += 2
+        if b < nb:
+            s = coef[banks[b], q].reshape(-1)
+            w = wts[0, b]
+            for t in range(n):
+                c[t] += w * s[t]
         comb_ok[q] = True
 
 
