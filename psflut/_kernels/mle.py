@@ -265,7 +265,15 @@ def _score_fisher(z, mu, psf, dpsf, p, idx, g, fisher, jac):
                 jac[a, t] = p[PHOTONS] * dq[t]
     for a in range(k):
         g[a] = _lane_dot(jac, res, a, one, n)
-        for b in range(a + 1):
+        b = 0
+        while b + 1 <= a:  # two entries a pass: row a and 1/μ read once for both
+            fab, fac = _lane_dot2(jac, a, b, b + 1, inv, n)
+            fisher[a, b] = fab
+            fisher[b, a] = fab
+            fisher[a, b + 1] = fac
+            fisher[b + 1, a] = fac
+            b += 2
+        if b <= a:
             acc = _lane_dot(jac, a, b, inv, n)
             fisher[a, b] = acc
             fisher[b, a] = acc
@@ -292,6 +300,48 @@ def _lane_dot(m, a, b, c, n):
     for t in range(full, n):
         tail += m[a, t] * m[b, t] * m[c, t]
     return ((((((s0 + s1) + s2) + s3) + s4) + s5) + s6) + s7 + tail
+
+
+@njit(**NO_REFCOUNT_JIT)
+def _lane_dot2(m, a, b, b2, c, n):
+    """(Σ m[a]·m[c]·m[b], Σ m[a]·m[c]·m[b2]) over t < n, as :func:`_lane_dot` (eight
+    partial sums each, fixed order), sharing the loads of rows a and c."""
+    full = n // 8 * 8
+    s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = 0.0
+    u0 = u1 = u2 = u3 = u4 = u5 = u6 = u7 = 0.0
+    for t in range(0, full, 8):
+        x0 = m[a, t] * m[c, t]
+        x1 = m[a, t + 1] * m[c, t + 1]
+        x2 = m[a, t + 2] * m[c, t + 2]
+        x3 = m[a, t + 3] * m[c, t + 3]
+        x4 = m[a, t + 4] * m[c, t + 4]
+        x5 = m[a, t + 5] * m[c, t + 5]
+        x6 = m[a, t + 6] * m[c, t + 6]
+        x7 = m[a, t + 7] * m[c, t + 7]
+        s0 += x0 * m[b, t]
+        s1 += x1 * m[b, t + 1]
+        s2 += x2 * m[b, t + 2]
+        s3 += x3 * m[b, t + 3]
+        s4 += x4 * m[b, t + 4]
+        s5 += x5 * m[b, t + 5]
+        s6 += x6 * m[b, t + 6]
+        s7 += x7 * m[b, t + 7]
+        u0 += x0 * m[b2, t]
+        u1 += x1 * m[b2, t + 1]
+        u2 += x2 * m[b2, t + 2]
+        u3 += x3 * m[b2, t + 3]
+        u4 += x4 * m[b2, t + 4]
+        u5 += x5 * m[b2, t + 5]
+        u6 += x6 * m[b2, t + 6]
+        u7 += x7 * m[b2, t + 7]
+    ts = 0.0
+    tu = 0.0
+    for t in range(full, n):
+        x = m[a, t] * m[c, t]
+        ts += x * m[b, t]
+        tu += x * m[b2, t]
+    return (((((((s0 + s1) + s2) + s3) + s4) + s5) + s6) + s7 + ts,
+            ((((((u0 + u1) + u2) + u3) + u4) + u5) + u6) + u7 + tu)
 
 
 @njit(**NO_REFCOUNT_JIT)
