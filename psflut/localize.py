@@ -804,6 +804,7 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
             shutil.rmtree(parts, ignore_errors=True)
         raise InputError(f"frames 0..{min(2, movie.n_frames) - 1}: {exc}") from None
     t0 = time.perf_counter()
+    fresh = {}  # chunk -> (columns, counts) of the chunks this run wrote
     try:
         futures = {executor.submit(process_chunk, str(movie_path), str(table_path), camera,
                                    settings, a, b, None if orientation_path is None
@@ -826,13 +827,15 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
                 raise InputError(f"frames {a}..{b - 1}: {exc}") from None
             write_part(parts / f"chunk_{i:06d}.h5", cols, counts,
                        {"run": run_id, "chunk": i, "start": a, "stop": b})
+            fresh[i] = cols, {k: int(v) for k, v in counts.items()}
     finally:
         if own:
             executor.shutdown(wait=True, cancel_futures=True)
     seconds = time.perf_counter() - t0
     pieces, totals = [], {}
-    for i in range(len(work)):
-        cols, counts = read_part(parts / f"chunk_{i:06d}.h5", tuple(COLUMNS))
+    for i in range(len(work)):  # this run's chunks as written, earlier runs' from disk
+        cols, counts = fresh.pop(i) if i in fresh else read_part(
+            parts / f"chunk_{i:06d}.h5", tuple(COLUMNS))
         pieces.append(cols)
         for k, v in counts.items():
             totals[k] = totals.get(k, 0) + v
