@@ -786,7 +786,10 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
         echo(f"resuming: {len(work) - len(todo)} of {len(work)} chunks done before")
     own = executor is None
     if own:
-        workers, fit_threads = pipeline_threads(len(todo))
+        # a chunk's frames as read, and as float64 photons with the median background
+        per_px = 8 * (2 if settings.background == "median" else 1)
+        workers, fit_threads = pipeline_threads(
+            len(todo), chunk_bytes=settings.chunk_frames * int(np.prod(movie.shape)) * per_px)
         executor = ThreadPoolExecutor(max_workers=workers, initializer=_flags.set_threads,
                                       initargs=(fit_threads,))
     # The kernels compile (once per installation) or load from the cache here, outside
@@ -870,17 +873,24 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
 
 #: Chunks in flight at most in the default pipeline (its memory is this many chunks).
 MAX_PIPELINE_THREADS = 8
+#: ... and beyond two chunks, no more than this many bytes of chunks in flight.
+MAX_PIPELINE_BYTES = 2 << 30
 
 
-def pipeline_threads(n_chunks: int, cores: int | None = None) -> tuple[int, int]:
+def pipeline_threads(n_chunks: int, cores: int | None = None,
+                     chunk_bytes: int = 0) -> tuple[int, int]:
     """(chunk threads, fitter threads per chunk) of the default pipeline: one chunk per
-    core (up to :data:`MAX_PIPELINE_THREADS`), each fitting its ROIs in
-    cores // chunks threads: whole chunks side by side keep every core busy with
-    detection and fits alike (3-6 % faster on 2 cores than two chunks whose fits each
-    take both cores), and a movie of fewer chunks than cores still fits in parallel.
+    core, each fitting its ROIs in cores // chunks threads: whole chunks side by side
+    keep every core busy with detection and fits alike (3-6 % faster on 2 cores than two
+    chunks whose fits each take both cores), and a movie of fewer chunks than cores still
+    fits in parallel. At most :data:`MAX_PIPELINE_THREADS` chunks, and beyond two only
+    as many as :data:`MAX_PIPELINE_BYTES` holds at ``chunk_bytes`` each (large frames:
+    memory stays that of two chunks, as in a pipeline of two).
     ``cores``: numba's thread count (``NUMBA_NUM_THREADS``) by default."""
     cores = _flags.cores() if cores is None else cores
-    workers = max(1, min(cores, MAX_PIPELINE_THREADS, n_chunks))
+    fit_in_memory = MAX_PIPELINE_BYTES // chunk_bytes if chunk_bytes > 0 else cores
+    workers = min(cores, MAX_PIPELINE_THREADS, n_chunks, max(2, fit_in_memory))
+    workers = max(1, workers)
     return workers, max(1, cores // workers)
 
 

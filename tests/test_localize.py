@@ -461,3 +461,8 @@ def test_pipeline_threads_keep_every_core_busy():
     assert pipeline_threads(3, cores=16) == (3, 5)
     assert pipeline_threads(100, cores=16) == (MAX_PIPELINE_THREADS, 16 // MAX_PIPELINE_THREADS)
     assert pipeline_threads(0, cores=1) == (1, 1)
+    # large frames: beyond two chunks only what MAX_PIPELINE_BYTES holds
+    from psflut.localize import MAX_PIPELINE_BYTES
+    assert pipeline_threads(100, cores=16, chunk_bytes=MAX_PIPELINE_BYTES) == (2, 8)
+    assert pipeline_threads(100, cores=16, chunk_bytes=MAX_PIPELINE_BYTES // 5) == (5, 3)
+    assert pipeline_threads(100, cores=2, chunk_bytes=10 * MAX_PIPELINE_BYTES) == (2, 1)
