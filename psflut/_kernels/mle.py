@@ -90,6 +90,8 @@ def fit_scratch(roi, m, n_banks, n_comb, n_scan, comb_shape):
     k = N_PARAMS
     npx = roi * roi
     nd, nv, nu = comb_shape
+    jac = np.empty((JAC_ROWS, npx))
+    jac[JAC_ROWS - 1] = 1.0  # the ones row of _score_fisher
     return FitScratch(
         np.empty((roi, roi)), np.empty((roi, roi)),
         eval_scratch(m, roi, n_comb, n_banks), np.empty((3 + n_comb, roi, roi)),
@@ -98,7 +100,7 @@ def fit_scratch(roi, m, n_banks, n_comb, n_scan, comb_shape):
         np.empty(k), np.empty((k, k)), np.empty((k, k)), np.empty((k, k)), np.empty(k),
         np.empty(k), np.zeros(k, np.bool_),
         np.empty(k), np.empty(k), np.empty(k), np.empty(k, np.int64),
-        np.empty((JAC_ROWS, npx)),
+        jac,
         np.empty(n_scan), np.empty(n_scan), np.empty(N_INFO), np.empty(k), np.empty(k),
         np.empty((1, nd, nv, nu)), np.zeros(nd, np.bool_), np.zeros(1, np.int64),
         np.ones((1, 1)))
@@ -239,7 +241,7 @@ def _expected(p, psf, v, mu):
 def _score_fisher(z, mu, psf, dpsf, p, idx, g, fisher, jac):
     """Score g (k,) and Fisher information (k, k) of the free parameters ``idx``; ``jac``
     (:data:`JAC_ROWS`, R·R) is scratch: the k Jacobian rows, then the residual weights
-    z/μ − 1, 1/μ and ones."""
+    z/μ − 1, 1/μ and a row of ones (set once, by :func:`fit_scratch`)."""
     k = idx.shape[0]
     n = z.size
     zf = z.reshape(n)
@@ -250,7 +252,6 @@ def _score_fisher(z, mu, psf, dpsf, p, idx, g, fisher, jac):
         wt = 1.0 / mf[t]
         jac[inv, t] = wt
         jac[res, t] = zf[t] * wt - 1.0
-        jac[one, t] = 1.0
     for a in range(k):
         q = idx[a]
         if q == PHOTONS:
