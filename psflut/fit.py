@@ -568,7 +568,10 @@ def fit_rois(table, rois, theta, phi, params: str = "xydNb", background=None, ph
     geom[mle.G_PIXEL] = table.optics.pixel_size_nm
     geom[mle.G_D0] = g.d0_nm
     geom[mle.G_DD] = g.dd_nm
-    spline = mle.SplineTable(coef, table.P, geom)
+    scan_planes = (table.defocus_planes(scan, None if (orient_free or not shared)
+                                        else (float(theta[0]), float(phi[0])))
+                   if scan.size else np.zeros((coef.shape[0], 0, 1, 1)))
+    spline = mle.SplineTable(coef, table.P, geom, scan_planes)
     opts = mle.FitOptions(free, orient_free, paper_mode, PHOTONS in idx, background is None,
                           photons is not None, scan, max_iter, gof.moments_table(),
                           gof.kernel_grid())

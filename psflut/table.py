@@ -330,6 +330,7 @@ class PSFTable:
         self.path = None if path is None else Path(path)
         self._node_maps: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._combined: dict[tuple[float, float], np.ndarray] = {}
+        self._defocus_planes: dict[tuple, np.ndarray] = {}
 
     # -- description ------------------------------------------------------------------
     @property
@@ -434,6 +435,31 @@ class PSFTable:
             if len(cache) >= 4:
                 cache.pop(next(iter(cache)))
             cache[key] = acc.astype(np.float32)[None]
+        return cache[key]
+
+    def defocus_planes(self, d_nm, orientation=None) -> np.ndarray:
+        """The table at fixed defocus values, (n_banks, n, n_v, n_u) float64: each bank's
+        defocus B-spline summed at every ``d_nm`` (n,), a lateral spline per value (the
+        fitter's start scan evaluates these; ~1e-16 from summing the defocus weights
+        at every node). ``orientation`` (θ, φ), rad: of :meth:`combined`'s one bank
+        instead. The last few are kept.
+        """
+        d_nm = tuple(float(d) for d in np.atleast_1d(d_nm))
+        key = (d_nm, None if orientation is None else tuple(map(float, orientation)))
+        cache = self._defocus_planes
+        if key not in cache:
+            g = self.grid
+            td = (np.array(d_nm, float) - g.d0_nm) / g.dd_nm
+            nd = self.coefficients.shape[1]
+            if np.any(~np.isfinite(td) | (np.floor(td) < 1) | (np.floor(td) + 2 >= nd)):
+                raise InputError(f"defocus planes outside the table's grid: {d_nm} nm")
+            coef = self.coefficients if orientation is None else self.combined(*orientation)
+            out = np.empty((coef.shape[0], td.size) + coef.shape[2:])
+            _spline.defocus_planes(coef, td, out)
+            out.setflags(write=False)
+            if len(cache) >= 4:
+                cache.pop(next(iter(cache)))
+            cache[key] = out
         return cache[key]
 
     def node_map(self, roi: int):

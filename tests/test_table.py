@@ -66,6 +66,40 @@ def test_kernel_matches_explicit_basis_twin(s):
     np.testing.assert_allclose(out, ref, rtol=0, atol=TWIN_SPLINE_REL * np.abs(ref).max())
 
 
+@pytest.mark.parametrize("s", [1, 2, 3, 5])
+def test_stored_defocus_planes_equal_the_full_evaluation(s):
+    # The fitter's start scan evaluates a ROI at fixed defocus values from the defocus
+    # B-spline summed once per value (defocus_planes + plane_eval): the same spline as
+    # roi_eval and the explicit-basis twin, up to the order of the sums. Weights of
+    # every bank nonzero and one zero (skipped), at nodes and between them.
+    rng = np.random.default_rng(10 + s)
+    roi = 5
+    coef = rng.standard_normal((3, 9, s * roi + 8, s * roi + 8)).astype(np.float32)
+    banks = np.array([2, 0, 1])
+    wts = rng.standard_normal((1, 3))
+    wts[0, 1] = 0.0
+    nodes = K.node_map(s, roi)
+    td = np.array([1.0, 3.0, 4.37, 5.999])
+    planes = np.empty((3, td.size) + coef.shape[2:])
+    K.defocus_planes(coef, td, planes)
+    scratch = K.eval_scratch(nodes.offs.size, roi, 1, 3)
+    for i, d in enumerate(td):
+        tu, tv = 1.0 + rng.random(2) * 3
+        out = np.empty((4, roi, roi))
+        assert K.plane_eval(planes, i, banks, wts, tu, tv, nodes, scratch, out) == K.OK
+        ref = np.empty((4, roi, roi))
+        assert K.roi_eval(coef, banks, wts, (tu, tv, d), nodes, False, scratch, ref) == K.OK
+        twin = roi_twin(coef.astype(float), banks, wts, tu, tv, d, s, roi)[0]
+        scale = np.abs(ref[0]).max()
+        np.testing.assert_allclose(out[0], ref[0], rtol=0, atol=TWIN_SPLINE_REL * scale)
+        np.testing.assert_allclose(out[0], twin, rtol=0, atol=TWIN_SPLINE_REL * scale)
+    # a stencil beyond the stored grid, and a plane index beyond the table, are refused
+    last = coef.shape[3] - (nodes.offs[-1] + 1)
+    assert K.plane_eval(planes, 0, banks, wts, last + 1.5, 2.0, nodes, scratch, out) == K.OK
+    assert K.plane_eval(planes, 0, banks, wts, last + 2.5, 2.0, nodes, scratch, out) == K.OUTSIDE
+    assert K.plane_eval(planes, td.size, banks, wts, 2.0, 2.0, nodes, scratch, out) == K.OUTSIDE
+
+
 def _cubic(t, a):
     return a[0] + a[1] * t + a[2] * t ** 2 + a[3] * t ** 3
 

@@ -8,8 +8,9 @@ parameters, so one kernel serves every parameter set.
 
 The batch kernel takes four named structures, built by ``psflut.fit``:
 
-- :data:`SplineTable`: the spline coefficients, the pupil-power matrix P and the
-  geometry vector (indices ``G_*``), with the node maps of the ROI and of the start
+- :data:`SplineTable`: the spline coefficients, the pupil-power matrix P, the
+  geometry vector (indices ``G_*``) and the start scan's defocus planes
+  (``spline.defocus_planes`` at ``FitOptions.scan_d``), with the node maps of the ROI and of the start
   scan's sub-ROI beside it (numba's parallel loops do not take nested tuples; inside,
   the kernels see all of it as one :data:`TableView`);
 - :data:`FitOptions`: the free-parameter mask and the switches of the parameter set;
@@ -28,7 +29,7 @@ import numpy as np
 from numba import njit, prange
 
 from ._flags import JIT, NO_REFCOUNT_JIT, PARALLEL_JIT
-from .spline import CHUNK, OK, OUTSIDE, eval_scratch, roi_eval
+from .spline import CHUNK, OK, OUTSIDE, eval_scratch, plane_eval, roi_eval
 from .weights import basis_bank_weights
 
 X, Y, D, PHOTONS, BACKGROUND, THETA, PHI = range(7)
@@ -55,8 +56,9 @@ N_INFO = 6
 #: and the 1/μ² coefficient of the variance's large-μ series.
 GOF_START, GOF_STEP, GOF_N, GOF_C = range(4)
 
-SplineTable = namedtuple("SplineTable", ["coef", "P", "geom"])
-TableView = namedtuple("TableView", ["coef", "P", "geom", "nodes", "scan_nodes"])
+SplineTable = namedtuple("SplineTable", ["coef", "P", "geom", "scan_planes"])
+TableView = namedtuple("TableView", ["coef", "P", "geom", "scan_planes", "nodes",
+                                     "scan_nodes"])
 FitOptions = namedtuple("FitOptions", ["free", "orient_free", "roi_norm", "n_in_scan",
                                        "estimate_bg", "n_fixed", "scan_d", "max_iter",
                                        "gof_table", "gof_grid"])
@@ -115,44 +117,56 @@ def uses_combined_bank(orient_free, n_banks):
 
 @njit(**NO_REFCOUNT_JIT)
 def _combine_planes(coef, banks, wts, bd, comb, comb_ok):
-    """comb[0, q] = Σ_b wts[0, b] coef[banks[b], q] (float64, b in order, two banks a
-    pass) for the four defocus planes q = bd … bd + 3 not yet combined for this ROI
-    (those inside); each plane as one flat run (views without reference counting)."""
+    """comb[0, q] = Σ_b wts[0, b] coef[banks[b], q] (float64) for the four defocus planes
+    q = bd … bd + 3 not yet combined for this ROI (those inside); each plane as one flat
+    run, six banks a pass (:func:`_add_banks`)."""
     nd = coef.shape[1]
     nb = banks.shape[0]
     for q in range(max(bd, 0), min(bd + 4, nd)):
         if comb_ok[q]:
             continue
         c = comb[0, q].reshape(-1)
-        n = c.size
-        s0 = coef[banks[0], q].reshape(-1)  # indices checked by the caller
-        w0 = wts[0, 0]
-        for t in range(n):
-            c[t] = w0 * s0[t]
-        b = 1
-        while b + 1 < nb:
-            sa = coef[banks[b], q].reshape(-1)
-            sb = coef[banks[b + 1], q].reshape(-1)
-            wa = wts[0, b]
-            wb = wts[0, b + 1]
-            for t in range(n):
-                c[t] += wa * sa[t] + wb * sb[t]
-            b += 2
-        if b < nb:
-            s = coef[banks[b], q].reshape(-1)
-            w = wts[0, b]
-            for t in range(n):
-                c[t] += w * s[t]
+        for b in range(0, nb, 6):
+            _add_banks(coef, banks, wts, b, q, b > 0, c)
         comb_ok[q] = True
 
 
 @njit(**NO_REFCOUNT_JIT)
-def _evaluate(p, tab, banks, wts, opts, nodes, deriv, s, psf, combined=True):
+def _add_banks(coef, banks, wts, b, q, add, c):
+    """c (+)= Σ wts[0, b + i] · coef[banks[b + i], q] over the (up to) six banks from b,
+    flat, summed in bank order in registers (one load of c per six banks, not one per
+    bank: the plane is read from cache once). Missing banks repeat bank b with weight 0,
+    which adds an exact zero. Indices checked by the caller; views without reference
+    counting."""
+    nb = banks.shape[0]
+    w = (wts[0, b], wts[0, b + 1] if b + 1 < nb else 0.0,
+         wts[0, b + 2] if b + 2 < nb else 0.0, wts[0, b + 3] if b + 3 < nb else 0.0,
+         wts[0, b + 4] if b + 4 < nb else 0.0, wts[0, b + 5] if b + 5 < nb else 0.0)
+    s0 = coef[banks[b], q].reshape(-1)
+    s1 = coef[banks[b + 1 if b + 1 < nb else b], q].reshape(-1)
+    s2 = coef[banks[b + 2 if b + 2 < nb else b], q].reshape(-1)
+    s3 = coef[banks[b + 3 if b + 3 < nb else b], q].reshape(-1)
+    s4 = coef[banks[b + 4 if b + 4 < nb else b], q].reshape(-1)
+    s5 = coef[banks[b + 5 if b + 5 < nb else b], q].reshape(-1)
+    w0, w1, w2, w3, w4, w5 = w
+    n = np.uint64(c.size)  # unsigned: no negative-index fix-up, so the loop vectorises
+    if add:
+        for t in range(n):
+            c[t] += ((((((w0 * s0[t]) + w1 * s1[t]) + w2 * s2[t]) + w3 * s3[t])
+                      + w4 * s4[t]) + w5 * s5[t])
+    else:
+        for t in range(n):
+            c[t] = (((((w0 * s0[t]) + w1 * s1[t]) + w2 * s2[t]) + w3 * s3[t])
+                    + w4 * s4[t]) + w5 * s5[t]
+
+
+@njit(**NO_REFCOUNT_JIT)
+def _evaluate(p, tab, banks, wts, opts, nodes, deriv, s, psf):
     """Model PSF at parameters ``p`` into ``psf`` (R, R; R from ``nodes``) and, if
     ``deriv``, its parameter derivatives into ``s.dpsf`` (7, R, R). Returns the status
-    of :func:`spline.roi_eval`. ``combined``: with a fixed orientation over several
-    banks, evaluate the ROI's combined bank (:func:`uses_combined_bank`)."""
-    if combined and uses_combined_bank(opts.orient_free, banks.shape[0]):
+    of :func:`spline.roi_eval`. With a fixed orientation over several banks, the ROI's
+    combined bank is evaluated (:func:`uses_combined_bank`)."""
+    if uses_combined_bank(opts.orient_free, banks.shape[0]):
         # The bank sum of every stencil node is the same at every evaluation of this
         # ROI: combine each defocus plane once (its whole lateral extent) and evaluate
         # one bank, instead of summing k banks at every node of every evaluation.
@@ -177,10 +191,8 @@ def _model(p, coef, P, geom, banks, wts, flags, nodes, deriv, ev, bufs):
     orient_free, roi_norm = flags
     kout, psf, dpsf, wbuf = bufs
     roi = nodes.loc.shape[0]
-    c = 0.5 * (roi - 1)
     sn = geom[G_S]
-    tu = (-c - p[X] / geom[G_PIXEL]) * sn + geom[G_HALF]
-    tv = (-c - p[Y] / geom[G_PIXEL]) * sn + geom[G_HALF]
+    tu, tv = _lateral(p, geom, roi)
     td = (p[D] - geom[G_D0]) / geom[G_DD]
     if orient_free:
         basis_bank_weights(p[THETA], p[PHI], P, wbuf)
@@ -190,7 +202,7 @@ def _model(p, coef, P, geom, banks, wts, flags, nodes, deriv, ev, bufs):
     st = roi_eval(coef, banks, w, (tu, tv, td), nodes, deriv, ev, kout)
     if st != OK:
         return st
-    for i in range(roi):  # kout may be larger than this ROI (the scan's sub-ROI)
+    for i in range(roi):
         for j in range(roi):
             psf[i, j] = kout[0, i, j]
     if deriv:
@@ -214,6 +226,39 @@ def _model(p, coef, P, geom, banks, wts, flags, nodes, deriv, ev, bufs):
                 for i in range(roi):
                     for j in range(roi):
                         dpsf[k, i, j] = dpsf[k, i, j] / total - psf[i, j] * dsum / total
+    return OK
+
+
+@njit(**NO_REFCOUNT_JIT)
+def _lateral(p, geom, roi):
+    """Continuous node indices (tu, tv) of pixel 0 of a ``roi`` px ROI at p's x, y."""
+    c = 0.5 * (roi - 1)
+    sn = geom[G_S]
+    return ((-c - p[X] / geom[G_PIXEL]) * sn + geom[G_HALF],
+            (-c - p[Y] / geom[G_PIXEL]) * sn + geom[G_HALF])
+
+
+@njit(**NO_REFCOUNT_JIT)
+def _scan_model(p, i, banks, wts, tab, opts, s, psf):
+    """The model PSF of the scan's sub-ROI (``tab.scan_nodes``) at p's x, y and
+    orientation and the scan's i-th defocus, into ``psf``; values only, from the
+    precomputed defocus planes (:func:`spline.plane_eval`). Returns its status."""
+    roi = tab.scan_nodes.loc.shape[0]
+    tu, tv = _lateral(p, tab.geom, roi)
+    if opts.orient_free:
+        basis_bank_weights(p[THETA], p[PHI], tab.P, s.wbuf)
+        w = s.wbuf[:1]
+    else:
+        w = wts
+    st = plane_eval(tab.scan_planes, i, banks, w, tu, tv, tab.scan_nodes, s.ev, s.kout)
+    if st != OK:
+        return st
+    for a in range(roi):
+        for b in range(roi):
+            psf[a, b] = s.kout[0, a, b]
+    if opts.roi_norm:
+        total = psf.sum()
+        psf /= total
     return OK
 
 
@@ -604,10 +649,10 @@ def _scan_defocus(p, roi, tab, opts, s):
     lscan[:] = -math.inf
     for si in range(ns):
         trial[D] = scan_d[si]
-        # (the banks summed per node: the scan visits every defocus plane once, on a
-        # small sub-ROI, where combining whole planes would cost more than it saves)
-        if _evaluate(trial, tab, roi.banks, roi.wts, opts, tab.scan_nodes, False, s,
-                     psf_s, False) != OK:
+        # (the banks summed per node, on their defocus B-spline stored per scan point:
+        # the scan visits every defocus once, on a small sub-ROI, where combining whole
+        # planes per ROI would cost more than it saves)
+        if _scan_model(trial, si, roi.banks, roi.wts, tab, opts, s, psf_s) != OK:
             continue
         if opts.roi_norm:
             trial[PHOTONS] = max(sub, 1.0)
@@ -824,7 +869,8 @@ def fit_batch(batch, spline, nodes, scan_nodes, opts, out):
     m = nodes.offs.shape[0]
     n_items = (n + CHUNK - 1) // CHUNK
     for item in prange(n_items):
-        tab = TableView(spline.coef, spline.P, spline.geom, nodes, scan_nodes)
+        tab = TableView(spline.coef, spline.P, spline.geom, spline.scan_planes, nodes,
+                        scan_nodes)
         s = fit_scratch(roi, m, k, n_comb, opts.scan_d.shape[0],
                         _comb_shape(spline.coef, opts.orient_free, k))
         for i in range(item * CHUNK, min(n, (item + 1) * CHUNK)):
@@ -839,7 +885,8 @@ def fit_serial(batch, spline, nodes, scan_nodes, opts, out):
     roi = batch.z.shape[1]
     k = batch.banks.shape[1]
     n_comb = 3 if opts.orient_free else batch.wts.shape[1]
-    tab = TableView(spline.coef, spline.P, spline.geom, nodes, scan_nodes)
+    tab = TableView(spline.coef, spline.P, spline.geom, spline.scan_planes, nodes,
+                    scan_nodes)
     s = fit_scratch(roi, nodes.offs.shape[0], k, n_comb, opts.scan_d.shape[0],
                     _comb_shape(spline.coef, opts.orient_free, k))
     for i in range(n):

@@ -148,15 +148,15 @@ def _accumulate(planes, n_planes, pw, coef, banks, bd, bv, bu, offs):
 
 
 @njit(**NO_REFCOUNT_JIT)
-def _contract_cols(src, w, first, dst):
-    """``dst[r, j] = Σ_a w[a] · src[r, first[j] + a]``: (m, m) -> (m, roi). ``first`` is
-    an arithmetic progression (:func:`node_map`): its stride is known to the loop, so
-    the strided loads vectorise."""
+def _contract_cols(src, w, first, m, dst):
+    """``dst[r, j] = Σ_a w[a] · src[r, first[j] + a]`` for r < m: (m, m) -> (m, roi) (the
+    scratch may be larger). ``first`` is an arithmetic progression (:func:`node_map`):
+    its stride is known to the loop, so the strided loads vectorise."""
     w0, w1, w2, w3 = w[0], w[1], w[2], w[3]
     n = first.shape[0]
     f0 = np.uint64(first[0])
     step = np.uint64(first[1] - first[0] if n > 1 else 1)
-    for r in range(src.shape[0]):
+    for r in range(np.uint64(m)):
         for j in range(np.uint64(n)):
             i = f0 + step * j
             dst[r, j] = (w0 * src[r, i] + w1 * src[r, i + np.uint64(1)]
@@ -254,12 +254,12 @@ def roi_eval(coef, banks, wts, t, nodes, deriv, scratch, out):
     _accumulate(planes, n_planes, pw, coef, banks, bd, bv, bu, offs)
     # Columns, then rows (each pixel's four nodes are consecutive in the compressed map).
     first = loc[:, 0]
-    _contract_cols(planes[0], wu, first, lines[0])
+    _contract_cols(planes[0], wu, first, m, lines[0])
     if deriv:
-        _contract_cols(planes[0], dwu, first, lines[1])
-        _contract_cols(planes[1], wu, first, lines[2])
+        _contract_cols(planes[0], dwu, first, m, lines[1])
+        _contract_cols(planes[1], wu, first, m, lines[2])
     for c in range(1, n_comb):
-        _contract_cols(planes[1 + c], wu, first, lines[2 + c])
+        _contract_cols(planes[1 + c], wu, first, m, lines[2 + c])
     _contract_rows(lines[0], wv, first, out[0])
     if deriv:
         _contract_rows(lines[1], wv, first, out[1])
@@ -272,6 +272,98 @@ def roi_eval(coef, banks, wts, t, nodes, deriv, scratch, out):
                 out[c, i, :roi] = 0.0
     for c in range(1, n_comb):
         _contract_rows(lines[2 + c], wv, first, out[3 + c])
+    return OK
+
+
+@njit(**JIT)
+def defocus_planes(coef, td, out):
+    """out[b, i] = the defocus B-spline of bank b at the continuous defocus node index
+    ``td[i]``, a (n_v, n_u) plane: ``Σ_z w_z(td[i]) · coef[b, floor(td[i]) − 1 + z]``
+    (float64; the weights and the sum in :func:`_accumulate`'s order).
+
+    coef : (n_banks, n_d, n_v, n_u) float32; td : (n,) float64, each with its four planes
+    inside (checked by the caller); out : (n_banks, n, n_v, n_u) float64
+    """
+    w = np.empty(4)
+    dw = np.empty(4)
+    nb, _, nv, nu = coef.shape
+    for i in range(td.shape[0]):
+        idd = math.floor(td[i])
+        bd = idd - 1
+        bspline_weights(td[i] - idd, w, dw)
+        for b in range(nb):
+            for v in range(nv):
+                for u in range(nu):
+                    out[b, i, v, u] = (w[0] * coef[b, bd, v, u] + w[1] * coef[b, bd + 1, v, u]
+                                       + w[2] * coef[b, bd + 2, v, u]
+                                       + w[3] * coef[b, bd + 3, v, u])
+
+
+@njit(**NO_REFCOUNT_JIT)
+def plane_eval(planes_tab, i, banks, wts, tu, tv, nodes, scratch, out):
+    """Value of one ROI at a stored defocus: :func:`roi_eval` (no derivatives, one weight
+    combination) on plane ``i`` of a :func:`defocus_planes` table, whose defocus
+    B-spline is already summed, so each node is read once per bank instead of four
+    times. ``out[0]`` (roi, roi) receives the value; returns ``OK`` or ``OUTSIDE``.
+
+    planes_tab : (n_banks, n, n_v, n_u) float64; banks : (k,) int64; wts : (>= 1, k)
+    """
+    offs = nodes.offs
+    plane = scratch.planes[0]
+    wu = scratch.wgt[0]
+    wv = scratch.wgt[2]
+    nv = planes_tab.shape[2]
+    nu = planes_tab.shape[3]
+    m = offs.shape[0]
+    if not (math.isfinite(tu) and math.isfinite(tv)) or i < 0 or i >= planes_tab.shape[1]:
+        return OUTSIDE
+    iu = math.floor(tu)
+    iv = math.floor(tv)
+    bu = iu - 1
+    bv = iv - 1
+    last = offs[m - 1]
+    if bu < 0 or bv < 0 or bu + last >= nu or bv + last >= nv:
+        return OUTSIDE
+    for b in range(banks.shape[0]):
+        if banks[b] < 0 or banks[b] >= planes_tab.shape[0]:
+            return OUTSIDE
+    bspline_weights(tu - iu, wu, scratch.wgt[1])
+    bspline_weights(tv - iv, wv, scratch.wgt[3])
+    um = np.uint64(m)
+    ubu = np.uint64(bu)
+    ubv = np.uint64(bv)
+    ui = np.uint64(i)
+    contiguous = offs[m - 1] == m - 1  # s <= 4: every node of the span is used
+    first = True
+    for b in range(banks.shape[0]):
+        wb = wts[0, b]
+        if wb == 0.0:
+            continue
+        bk = np.uint64(banks[b])
+        for rv in range(um):
+            cv = ubv + (rv if contiguous else np.uint64(offs[rv]))
+            if contiguous:
+                if first:
+                    for ru in range(um):
+                        plane[rv, ru] = wb * planes_tab[bk, ui, cv, ubu + ru]
+                else:
+                    for ru in range(um):
+                        plane[rv, ru] += wb * planes_tab[bk, ui, cv, ubu + ru]
+            else:
+                for ru in range(um):
+                    v = wb * planes_tab[bk, ui, cv, ubu + np.uint64(offs[ru])]
+                    if first:
+                        plane[rv, ru] = v
+                    else:
+                        plane[rv, ru] += v
+        first = False
+    if first:
+        for rv in range(um):
+            for ru in range(um):
+                plane[rv, ru] = 0.0
+    fst = nodes.loc[:, 0]
+    _contract_cols(plane, wu, fst, m, scratch.lines[0])
+    _contract_rows(scratch.lines[0], wv, fst, out[0])
     return OK
 
 
