@@ -255,7 +255,7 @@ def detect_frames(photons, read_var, settings: LocalizeSettings, roi: int,
     s1, s2 = settings.sigma_px
     w1, w2 = _gaussian_weights(s1), _gaussian_weights(s2)
     noise_scale = settings.threshold * math.sqrt(_dog_energy(s1, s2))
-    scratch, line = np.empty((4, h, w)), np.empty((3, w + max(w1.size, w2.size) - 1))
+    scratch, line = np.empty((3, h, w)), np.empty((3, w + max(w1.size, w2.size) - 1))
     rows = np.empty(h * w, np.int64)
     cols = np.empty(h * w, np.int64)
     ng = np.empty(h * w)

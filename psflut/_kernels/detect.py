@@ -1,8 +1,9 @@
 """Candidate detection over a chunk of frames, one serial pass per frame.
 
 Difference of Gaussians (two separable correlations with scipy's ``reflect`` edges), a
-smooth background map (the 30th percentile of blocks, interpolated bilinearly as
-``scipy.ndimage.zoom(order=1, grid_mode=True, mode="nearest")`` does), the noise-unit
+smooth background (the 30th percentile of blocks, interpolated bilinearly as
+``scipy.ndimage.zoom(order=1, grid_mode=True, mode="nearest")`` does, at the pixels
+where the threshold needs it), the noise-unit
 threshold, local maxima (a pixel no other in its (2r+1)² window exceeds), centroid
 re-centring, and Picasso's net gradient at each candidate. The slow twin is
 ``tests/reference/detect_scipy.py``.
@@ -273,13 +274,11 @@ def _edges(n, nb):
 
 
 @njit(**JIT)
-def background_map(img, block, q, out):
-    """The ``q``-th percentile of ``block``-sized blocks, interpolated to every pixel.
-
-    img, out : (h, w). Blocks: max(1, h // block) x max(1, w // block), edges as
-    ``np.linspace``; interpolation as ``ndimage.zoom(..., order=1, mode="nearest",
-    grid_mode=True)``: block centres at (k + 0.5) h / nb − 0.5, constant beyond them.
-    """
+def background_grid(img, block, q):
+    """The ``q``-th percentile of ``block``-sized blocks of img (h, w): (nbr, nbc), with
+    max(1, h // block) x max(1, w // block) blocks, edges as ``np.linspace``; the
+    detection's background, interpolated to the pixels as ``ndimage.zoom(..., order=1,
+    mode="nearest", grid_mode=True)`` (:func:`_zoom_axis`)."""
     h, w = img.shape
     nbr = max(1, h // block)
     nbc = max(1, w // block)
@@ -297,25 +296,32 @@ def background_map(img, block, q, out):
                     buf[m] = img[i, j]
                     m += 1
             grid[a, b] = _percentile(buf[:m], q, work, hist)
-    c0 = np.empty(w, np.int64)
-    c1 = np.empty(w, np.int64)
-    fc = np.empty(w)
-    for j in range(w):
-        x = min(max((j + 0.5) * nbc / w - 0.5, 0.0), nbc - 1.0)
-        c0[j] = min(int(x), nbc - 1)
-        c1[j] = min(c0[j] + 1, nbc - 1)
-        fc[j] = x - c0[j]
-    line = np.empty(nbc)
-    for i in range(h):
-        y = min(max((i + 0.5) * nbr / h - 0.5, 0.0), nbr - 1.0)
-        i0 = min(int(y), nbr - 1)
-        i1 = min(i0 + 1, nbr - 1)
-        fy = y - i0
-        for b in range(nbc):
-            line[b] = grid[i0, b] * (1.0 - fy) + grid[i1, b] * fy
-        o = out[i]
-        for j in range(w):
-            o[j] = line[c0[j]] * (1.0 - fc[j]) + line[c1[j]] * fc[j]
+    return grid
+
+
+@njit(**JIT)
+def _zoom_axis(n, nb):
+    """Bilinear interpolation of ``nb`` block values to ``n`` pixels along one axis, as
+    ``ndimage.zoom(..., order=1, mode="nearest", grid_mode=True)``: block centres at
+    (k + 0.5) n / nb − 0.5, constant beyond them. Returns (lower block, upper block,
+    fraction), each (n,)."""
+    k0 = np.empty(n, np.int64)
+    k1 = np.empty(n, np.int64)
+    f = np.empty(n)
+    for j in range(n):
+        x = min(max((j + 0.5) * nb / n - 0.5, 0.0), nb - 1.0)
+        k0[j] = min(int(x), nb - 1)
+        k1[j] = min(k0[j] + 1, nb - 1)
+        f[j] = x - k0[j]
+    return k0, k1, f
+
+
+@njit(**JIT)
+def _grid_row(grid, r0, r1, fr, i, line):
+    """line (nbc,) = the grid interpolated to pixel row i (see :func:`_zoom_axis`)."""
+    fy = fr[i]
+    for b in range(grid.shape[1]):
+        line[b] = grid[r0[i], b] * (1.0 - fy) + grid[r1[i], b] * fy
 
 
 @njit(**JIT)
@@ -429,19 +435,31 @@ def _is_peak(score, i, j, r):
 
 
 @njit(**JIT)
-def dog_maxima(score, bg, read_var, noise_scale, noise_floor, r, rows, cols):
+def dog_maxima(score, grid, read_var, noise_scale, noise_floor, r, rows, cols):
     """:func:`local_maxima` of the DoG ``score`` above the limit noise_scale ·
-    √(max(bg, 0) + read_var + noise_floor), compared squared (no square root per pixel;
-    the limit is positive, so ``s > limit`` is ``s > 0 and s² > limit²``)."""
+    √(max(bg, 0) + read_var + noise_floor), bg the background ``grid`` interpolated to
+    the pixel (bilinear, :func:`_zoom_axis`), computed only where the score could pass:
+    max(bg, 0) >= 0, so a score that does not pass without it cannot pass with it.
+    Compared squared (no square root per pixel; the limit is positive, so ``s > limit``
+    is ``s > 0 and s² > limit²``)."""
     h, w = score.shape
     ns2 = noise_scale * noise_scale
+    r0, r1, fr = _zoom_axis(h, grid.shape[0])
+    c0, c1, fc = _zoom_axis(w, grid.shape[1])
+    line = np.empty(grid.shape[1])
     n = 0
     for i in range(h):
+        _grid_row(grid, r0, r1, fr, i, line)
         for j in range(w):
             s = score[i, j]
             if not s > 0.0:
                 continue
-            if not s * s > ns2 * (max(bg[i, j], 0.0) + read_var[i, j] + noise_floor):
+            s2 = s * s
+            base = read_var[i, j] + noise_floor
+            if not s2 > ns2 * base:
+                continue
+            bg = line[c0[j]] * (1.0 - fc[j]) + line[c1[j]] * fc[j]
+            if not s2 > ns2 * (max(bg, 0.0) + read_var[i, j] + noise_floor):
                 continue
             if _is_peak(score, i, j, r):
                 if n < rows.size:
@@ -456,16 +474,16 @@ def detect_frame(photons, read_var, w1, w2, noise_scale, noise_floor, r, block, 
                  scratch, line, rows, cols):
     """DoG candidates of one frame (before re-centring); returns their count.
 
-    photons, read_var : (h, w); scratch : (4, h, w) and line : (3, w + 2 r) work arrays
+    photons, read_var : (h, w); scratch : (3, h, w) and line : (3, w + 2 r) work arrays
     (r the larger radius of ``w1``, ``w2``); on return scratch[0] holds the DoG score; noise_scale =
     threshold · √(DoG kernel energy); a pixel's limit is noise_scale · √(max(bg, 0) +
-    read_var + noise_floor).
+    read_var + noise_floor), bg the ``q``-th percentile of ``block``-px blocks
+    (:func:`background_grid`) interpolated.
     """
     score = scratch[0]
-    bg = scratch[1]
-    dog(photons, w1, w2, scratch[2:4], line, score)
-    background_map(photons, block, q, bg)
-    return dog_maxima(score, bg, read_var, noise_scale, noise_floor, r, rows, cols)
+    dog(photons, w1, w2, scratch[1:3], line, score)
+    grid = background_grid(photons, block, q)
+    return dog_maxima(score, grid, read_var, noise_scale, noise_floor, r, rows, cols)
 
 
 @njit(**JIT)
