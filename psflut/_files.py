@@ -148,11 +148,13 @@ def check_outputs(outputs, inputs, overwrite: bool = False) -> None:
             raise InputError(f"{path}: exists (the {what}); use --overwrite to replace it")
 
 
-def fingerprint(path, full_below: int = 64 << 20, blocks: int = 64,
-                block: int = 1 << 20) -> dict:
+def fingerprint(path, full_below: int = 4 << 20, blocks: int = 64,
+                block: int = 64 << 10) -> dict:
     """A cheap content identity of a file: size, modification time and SHA-256 of the
     whole file when it is below ``full_below`` bytes, else of ``blocks`` blocks of
-    ``block`` bytes spread evenly over it (the first and the last included)."""
+    ``block`` bytes spread evenly over it (the first and the last included): 4 MB at
+    most, ~3 ms (a different movie of the same size and time differs in every block;
+    64 MB took 40 ms of every run)."""
     p = Path(path)
     st = p.stat()
     h = hashlib.sha256()

@@ -239,6 +239,32 @@ def test_temporal_median_background_start_reaches_the_same_fits(scene, tmp_path)
         LocalizeSettings(background="mode")
 
 
+def test_fingerprint_sees_a_changed_block_not_the_path(tmp_path):
+    """--resume's content identity of a large input: sampled blocks (first, last and
+    62 between), size and time; a copy with the same time is the same input."""
+    from psflut._files import fingerprint
+    data = np.random.default_rng(7).integers(0, 256, 6 << 20, np.uint8)
+    a, b = tmp_path / "a.bin", tmp_path / "b.bin"
+    data.tofile(a)
+    data.tofile(b)
+    st = a.stat()
+    os.utime(b, ns=(st.st_atime_ns, st.st_mtime_ns))
+    assert fingerprint(a) == fingerprint(b)
+    for pos in (0, data.size - 1, (data.size - (64 << 10)) * 31 // 63 + 5):  # in blocks
+        changed = data.copy()
+        changed[pos] ^= 1
+        changed.tofile(b)
+        os.utime(b, ns=(st.st_atime_ns, st.st_mtime_ns))
+        assert fingerprint(b)["sha256"] != fingerprint(a)["sha256"], pos
+    small = tmp_path / "small.bin"  # below 4 MB: every byte
+    data[:1 << 20].tofile(small)
+    before = fingerprint(small)["sha256"]
+    changed = data[:1 << 20].copy()
+    changed[12345] ^= 1
+    changed.tofile(small)
+    assert fingerprint(small)["sha256"] != before
+
+
 def test_kill_and_resume_loses_and_duplicates_nothing(scene, tmp_path):
     d, _, table = scene
     args = [sys.executable, "-m", "psflut.cli", "localize", str(d / "movie.npy"), "--table",
