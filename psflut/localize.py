@@ -211,6 +211,9 @@ class Candidates(NamedTuple):
     #: Pixels whose photon count is not finite (only when converted here, see
     #: :func:`detect_frames`); filled with their frame's median before detection.
     missing_pixels: int = 0
+    #: Frames whose float32 difference of Gaussians had a decision within its rounding,
+    #: redone in float64 (the candidates are the float64 ones either way).
+    float64_frames: int = 0
 
 
 def detect_frames(photons, read_var, settings: LocalizeSettings, roi: int,
@@ -256,11 +259,12 @@ def detect_frames(photons, read_var, settings: LocalizeSettings, roi: int,
     w1, w2 = _gaussian_weights(s1), _gaussian_weights(s2)
     noise_scale = settings.threshold * math.sqrt(_dog_energy(s1, s2))
     scratch, line = np.empty((3, h, w)), np.empty((3, w + max(w1.size, w2.size) - 1))
+    scratch32, line32 = np.empty((5, h, w), np.float32), np.empty(line.shape, np.float32)
     rows = np.empty(h * w, np.int64)
     cols = np.empty(h * w, np.int64)
     ng = np.empty(h * w)
     out = [], [], [], []
-    border = close = missing = 0
+    border = close = missing = float64_frames = 0
     if settings.detector == "gradient":
         limit = np.full((h, w), settings.min_net_gradient)
     for f in range(k):
@@ -275,20 +279,21 @@ def detect_frames(photons, read_var, settings: LocalizeSettings, roi: int,
         if settings.detector == "gradient":
             score = np.ascontiguousarray(net_gradient(img, box))
             n = _detect.local_maxima(score, limit, box // 2, rows, cols)
+            m, nb, nc = _detect.finish_candidates(score, img, rows, cols, min(n, rows.size),
+                                                  r, half, sep, box, ng)
         else:
-            n = _detect.detect_frame(img, read_var, w1, w2, noise_scale, NOISE_FLOOR_PHOTONS,
-                                     r, BACKGROUND_BLOCK_PX, BACKGROUND_PERCENTILE, scratch,
-                                     line, rows, cols)
-            score = scratch[0]
-        m, nb, nc = _detect.finish_candidates(score, img, rows, cols, min(n, rows.size), r,
-                                              half, sep, box, ng)
+            m, nb, nc, used32 = _detect.detect_frame(
+                img, read_var, w1, w2, noise_scale, NOISE_FLOOR_PHOTONS, r,
+                BACKGROUND_BLOCK_PX, BACKGROUND_PERCENTILE, scratch, line, scratch32, line32,
+                rows, cols, (half, sep, box), ng)
+            float64_frames += not used32
         border += nb
         close += nc
         for lst, v in zip(out, (np.full(m, f), rows[:m], cols[:m], ng[:m])):
             lst.append(v.copy())
     cat = [np.concatenate(v) if v else np.zeros(0, t)
            for v, t in zip(out, (np.int64, np.int64, np.int64, float))]
-    return Candidates(*cat, border, close, missing)
+    return Candidates(*cat, border, close, missing, float64_frames)
 
 
 def fill_missing(img) -> None:

@@ -84,3 +84,75 @@ def test_block_percentile_is_numpys_exactly():
         for q in (0.0, 30.0, 50.0, 99.0, 100.0):
             got = kernels._percentile(values.copy(), q, work, hist)
             assert got == np.percentile(values, q), (values.size, q)
+
+
+def _float64_candidates(img, read_var, st):
+    """The float64 path of the DoG detection, kernel by kernel: maxima, re-centred."""
+    from psflut import localize as L
+    from psflut._kernels import detect as kernels
+
+    h, w = img.shape
+    w1, w2 = L._gaussian_weights(st.sigma_px[0]), L._gaussian_weights(st.sigma_px[1])
+    score = np.empty((h, w))
+    kernels.dog(img, w1, w2, np.empty((2, h, w)), np.empty((3, w + w2.size - 1)), score)
+    grid = kernels.background_grid(img, L.BACKGROUND_BLOCK_PX, L.BACKGROUND_PERCENTILE)
+    rows, cols = np.empty(h * w, np.int64), np.empty(h * w, np.int64)
+    n = kernels.dog_maxima(score, grid, read_var, st.threshold * np.sqrt(
+        L._dog_energy(*st.sigma_px)), L.NOISE_FLOOR_PHOTONS, st.nms_radius_px, rows, cols)
+    rows, cols = rows[:n].copy(), cols[:n].copy()
+    kernels.recentre(score, rows, cols, st.nms_radius_px)
+    return rows, cols
+
+
+def test_float32_dog_decides_as_float64_or_is_redone():
+    """The float32 difference of Gaussians (DOG32_ERROR bounds its rounding) gives the
+    float64 path's candidates on every frame: bright and dim emitters, negative pixels,
+    and frames built to sit on a decision (an exact tie of two maxima, a score on the
+    threshold), which must be redone in float64. The bound itself holds with margin."""
+    from psflut import localize as L
+    from psflut._kernels import detect as kernels
+
+    movie, _ = simulate_movie(None, 8, (64, 72), per_frame=5, rng=11, angle_noise_deg=0.0)
+    rng = np.random.default_rng(12)
+    frames = [np.asarray(f, float) + rng.normal(0, 3, f.shape) for f in movie]  # < 0 too
+    tie = rng.poisson(20.0, (64, 72)).astype(float)
+    tie[30, 30] += 3000.0
+    tie[:, 31:62] = tie[:, 30::-1][:, :31]  # mirrored about x = 30.5: two equal maxima
+    frames.append(tie)
+    st = LocalizeSettings()
+    read_var = np.full((64, 72), 2.0)
+    # A dim spot scaled until its float64 score sits on the threshold (bisection).
+    base = rng.poisson(20.0, (64, 72)).astype(float)
+    spot = np.zeros((64, 72))
+    spot[40, 20] = 1.0
+    spot = ndimage_blur(spot)
+    lo, hi = 0.0, 2000.0
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if _float64_candidates(base + mid * spot, read_var, st)[0].size \
+            > _float64_candidates(base, read_var, st)[0].size else (mid, hi)
+    frames.append(base + hi * spot)
+    cand = [L.detect_frames(f, read_var, st, 13) for f in frames]
+    for f, c in zip(frames, cand):
+        rows, cols = _float64_candidates(f, read_var, st)
+        keep = (rows >= 6) & (rows < 58) & (cols >= 6) & (cols < 66)
+        assert set(zip(c.rows, c.cols)) <= set(zip(rows[keep], cols[keep]))
+        assert c.rows.size + c.dropped_close == keep.sum()
+    redone = [c.float64_frames for c in cand]
+    assert sum(redone[:8]) < 8 and redone[8] == 1 and redone[9] == 1, redone
+    w1, w2 = (L._gaussian_weights(s) for s in st.sigma_px)
+    worst = 0.0
+    for f in frames:
+        s64, s32, mag = np.empty(f.shape), *np.empty((2,) + f.shape, np.float32)
+        kernels.dog(f, w1, w2, np.empty((2,) + f.shape), np.empty((3, 72 + 32)), s64)
+        kernels.dog(f.astype(np.float32), w1.astype(np.float32), w2.astype(np.float32),
+                    np.empty((2,) + f.shape, np.float32), np.empty((3, 72 + 32), np.float32),
+                    s32, mag)
+        bound = kernels.DOG32_ERROR * 2.0 ** -24 * (np.maximum(mag, 0) + 4 * max(-f.min(), 0))
+        worst = max(worst, float(np.max(np.abs(s32 - s64) / bound)))
+    assert worst < 0.25, worst  # a rigorous bound (42 u) doubled: typical errors far below
+
+
+def ndimage_blur(img):
+    from scipy import ndimage
+    return ndimage.gaussian_filter(img, 1.5)

@@ -110,9 +110,10 @@ def _rows(src, i, wt, pad, out):
 
 
 @njit(**JIT)
-def dog(img, w1, w2, tmp, line, out):
+def dog(img, w1, w2, tmp, line, out, mag=None):
     """out = G(σ1) ∗ img − G(σ2) ∗ img, separable: columns first, then rows (scipy's
-    order), both widths in one sweep per axis.
+    order), both widths in one sweep per axis; float32 or float64 throughout. ``mag``
+    (optional, like out): G(σ1) ∗ img + G(σ2) ∗ img, the scale of the rounding errors.
 
     img, out : (h, w); w1, w2 : symmetric weights; tmp : (2, h, w); line : (3, w + 2 r)
     work rows, r the larger radius
@@ -129,6 +130,9 @@ def dog(img, w1, w2, tmp, line, out):
         ui = np.uint64(i)
         for j in range(uw):
             out[ui, j] = a[j] - b[j]
+        if mag is not None:
+            for j in range(uw):
+                mag[ui, j] = a[j] + b[j]
 
 
 @njit(**JIT)
@@ -469,21 +473,219 @@ def dog_maxima(score, grid, read_var, noise_scale, noise_floor, r, rows, cols):
     return n
 
 
+#: Rounding of the float32 difference of Gaussians: |float32 − float64 score| is below
+#: DOG32_ERROR · 2⁻²⁴ · (G1 ∗ |x| + G2 ∗ |x|) at every pixel. Each Gaussian is two passes
+#: of at most R + 1 products summed in turn (R = 16 px at σ = 4): the inputs and weights
+#: rounded to float32 (2 u), each pass γ_{R+2} of the sum of |terms|, the second also the
+#: first pass's error: ≤ 40 u · G ∗ |x|; the difference u more, the float64 reference's
+#: own rounding ~2⁻²⁹ of that: 42 u, doubled for margin (measured on simulated movies:
+#: the largest error is ~1/18 of this bound).
+DOG32_ERROR = 100.0
+_U32 = 2.0 ** -24
+
+
+@njit(**JIT)
+def _to_float32(img, out):
+    """out = img in float32; returns (max |img|, max(−min img, 0)) of a finite img
+    (eight running extremes a row, so the loops vectorise)."""
+    h, w = img.shape
+    uw = np.uint64(w)
+    full = np.uint64(w // 8 * 8)
+    hi = -math.inf
+    lo = math.inf
+    for i in range(h):
+        src = img[i]
+        dst = out[i]
+        for j in range(uw):
+            dst[j] = src[j]
+        h0 = h1 = h2 = h3 = h4 = h5 = h6 = h7 = -math.inf
+        l0 = l1 = l2 = l3 = l4 = l5 = l6 = l7 = math.inf
+        for j in range(np.uint64(0), full, np.uint64(8)):
+            v0, v1, v2, v3 = src[j], src[j + 1], src[j + 2], src[j + 3]
+            v4, v5, v6, v7 = src[j + 4], src[j + 5], src[j + 6], src[j + 7]
+            h0 = v0 if v0 > h0 else h0
+            h1 = v1 if v1 > h1 else h1
+            h2 = v2 if v2 > h2 else h2
+            h3 = v3 if v3 > h3 else h3
+            h4 = v4 if v4 > h4 else h4
+            h5 = v5 if v5 > h5 else h5
+            h6 = v6 if v6 > h6 else h6
+            h7 = v7 if v7 > h7 else h7
+            l0 = v0 if v0 < l0 else l0
+            l1 = v1 if v1 < l1 else l1
+            l2 = v2 if v2 < l2 else l2
+            l3 = v3 if v3 < l3 else l3
+            l4 = v4 if v4 < l4 else l4
+            l5 = v5 if v5 < l5 else l5
+            l6 = v6 if v6 < l6 else l6
+            l7 = v7 if v7 < l7 else l7
+        for j in range(full, uw):
+            h0 = max(h0, src[j])
+            l0 = min(l0, src[j])
+        hi = max(hi, h0, h1, h2, h3, h4, h5, h6, h7)
+        lo = min(lo, l0, l1, l2, l3, l4, l5, l6, l7)
+    return max(abs(hi), abs(lo)), max(-lo, 0.0)
+
+
+@njit(**JIT)
+def _err32(mag, i, j, neg4, s):
+    """The bound on |float32 − float64 score| at (i, j) (:data:`DOG32_ERROR`): G ∗ |x| <=
+    G ∗ x + 2 max(−x, 0) per Gaussian; ``s`` the pixel's score (a float64 rounding slack
+    for the comparisons the float64 path makes)."""
+    return DOG32_ERROR * _U32 * (max(float(mag[i, j]), 0.0) + neg4) + 1e-12 * abs(s)
+
+
+@njit(**JIT)
+def _peak_sure(score, mag, neg4, e_frame, i, j, r):
+    """:func:`_is_peak` on a float32 score whose float64 twin lies within :func:`_err32`
+    (at most ``e_frame`` anywhere): 1 (a peak of the float64 score too), 0 (not one), −1
+    (undecided at float32 rounding). The pixels' own bounds only for near ties."""
+    h, w = score.shape
+    s = float(score[i, j])
+    e0 = _err32(mag, i, j, neg4, s)
+    far = 2.0 * e_frame
+    unsure = False
+    for a in range(max(i - r, 0), min(i + r + 1, h)):
+        for b in range(max(j - r, 0), min(j + r + 1, w)):
+            d = float(score[a, b]) - s
+            if d > far:
+                return 0
+            if d > -far and not (a == i and b == j):
+                e = e0 + _err32(mag, a, b, neg4, float(score[a, b]))
+                if d > e:
+                    return 0
+                if d > -e:
+                    unsure = True
+    return -1 if unsure else 1
+
+
+@njit(**JIT)
+def dog_maxima_sure(score, mag, big, neg4, grid, read_var, noise_scale, noise_floor, r,
+                    rows, cols):
+    """:func:`dog_maxima` of a float32 ``score`` (``mag`` from :func:`dog`; ``big`` the
+    frame's largest |photons|, ``neg4`` four times its largest negative photon count)
+    when every decision is the one the
+    float64 score makes: (count, True); (0, False) at the first threshold or peak
+    decision within float32 rounding of changing."""
+    h, w = score.shape
+    ns2 = noise_scale * noise_scale
+    r0, r1, fr = _zoom_axis(h, grid.shape[0])
+    c0, c1, fc = _zoom_axis(w, grid.shape[1])
+    line = np.empty(grid.shape[1])
+    # A bound for the whole frame first (mag <= 2 max |x| + its rounding), so that most
+    # pixels are decided as cheaply as in dog_maxima; the pixel's own bound after.
+    e_frame = DOG32_ERROR * _U32 * (2.01 * big + neg4) + 1e-12 * 2.01 * big
+    n = 0
+    for i in range(h):
+        _grid_row(grid, r0, r1, fr, i, line)
+        for j in range(w):
+            s = float(score[i, j])
+            hi = s + e_frame
+            base = read_var[i, j] + noise_floor
+            if not (hi > 0.0 and hi * hi > ns2 * base):
+                continue
+            e = _err32(mag, i, j, neg4, s)
+            hi = s + e
+            if not (hi > 0.0 and hi * hi > ns2 * base):
+                continue
+            bg = line[c0[j]] * (1.0 - fc[j]) + line[c1[j]] * fc[j]
+            lsq = ns2 * (max(bg, 0.0) + read_var[i, j] + noise_floor)
+            if not hi * hi > lsq:
+                continue
+            lo = s - e
+            passes = lo > 0.0 and lo * lo > lsq
+            peak = _peak_sure(score, mag, neg4, e_frame, i, j, r)
+            if peak == 0:
+                continue
+            if peak < 0 or not passes:
+                return 0, False
+            if n < rows.size:
+                rows[n] = i
+                cols[n] = j
+            n += 1
+    return n, True
+
+
+@njit(**JIT)
+def centres_sure(score, mag, neg4, rows, cols, r):
+    """Whether :func:`recentre` of each maximum on the float32 ``score`` rounds to the
+    pixel it would on the float64 score: the centroid moves by at most Σ|i − c| e_k /
+    (Σ v − Σ e_k) when every v_k moves by e_k (:func:`_err32`), which must not reach a
+    half-pixel boundary."""
+    h, w = score.shape
+    for k in range(rows.size):
+        a, b = rows[k], cols[k]
+        s = 0.0
+        sy = 0.0
+        sx = 0.0
+        for i in range(max(a - r, 0), min(a + r + 1, h)):
+            for j in range(max(b - r, 0), min(b + r + 1, w)):
+                v = float(score[i, j])
+                if v > 0.0:
+                    s += v
+                    sy += i * v
+                    sx += j * v
+        if not s > 0.0:
+            return False
+        cy = sy / s
+        cx = sx / s
+        se = 0.0
+        ay = 0.0
+        ax = 0.0
+        for i in range(max(a - r, 0), min(a + r + 1, h)):
+            for j in range(max(b - r, 0), min(b + r + 1, w)):
+                e = _err32(mag, i, j, neg4, float(score[i, j]))
+                se += e
+                ay += abs(i - cy) * e
+                ax += abs(j - cx) * e
+        if not s > se:
+            return False
+        slack = 1e-9  # the float64 sums' own rounding, far below
+        if abs(cy - math.floor(cy) - 0.5) <= ay / (s - se) + slack:
+            return False
+        if abs(cx - math.floor(cx) - 0.5) <= ax / (s - se) + slack:
+            return False
+    return True
+
+
 @njit(**JIT)
 def detect_frame(photons, read_var, w1, w2, noise_scale, noise_floor, r, block, q,
-                 scratch, line, rows, cols):
-    """DoG candidates of one frame (before re-centring); returns their count.
+                 scratch, line, scratch32, line32, rows, cols, finish, ng):
+    """DoG candidates of one frame, finished (:func:`finish_candidates` with ``finish`` =
+    (half, sep, box) and ``ng``): (kept, border, close, float32 used).
 
-    photons, read_var : (h, w); scratch : (3, h, w) and line : (3, w + 2 r) work arrays
-    (r the larger radius of ``w1``, ``w2``); on return scratch[0] holds the DoG score; noise_scale =
-    threshold · √(DoG kernel energy); a pixel's limit is noise_scale · √(max(bg, 0) +
-    read_var + noise_floor), bg the ``q``-th percentile of ``block``-px blocks
-    (:func:`background_grid`) interpolated.
+    The difference of Gaussians runs in float32 (twice the speed) and every decision on
+    it is checked against its rounding bound (:data:`DOG32_ERROR`): when one could differ
+    from the float64 score's, the frame is redone in float64. The candidates are those of
+    the float64 score either way (and both paths compile together, on first use).
+
+    photons, read_var : (h, w) float64; w1, w2 : float64 weights; scratch : (3, h, w)
+    and line : (3, w + 2 r) float64 work arrays (r the larger radius); scratch32 :
+    (5, h, w) and line32 : (3, w + 2 r) float32. noise_scale = threshold · √(DoG kernel
+    energy); a pixel's limit is noise_scale · √(max(bg, 0) + read_var + noise_floor), bg
+    the ``q``-th percentile of ``block``-px blocks (:func:`background_grid`) interpolated.
     """
+    half, sep, box = finish
+    grid = background_grid(photons, block, q)
+    big, neg = _to_float32(photons, scratch32[0])
+    if 1e-30 < big < 1e30:  # float32 range, far from underflow
+        w1f = w1.astype(np.float32)
+        w2f = w2.astype(np.float32)
+        score32 = scratch32[3]
+        dog(scratch32[0], w1f, w2f, scratch32[1:3], line32, score32, scratch32[4])
+        n, sure = dog_maxima_sure(score32, scratch32[4], big, 4.0 * neg, grid, read_var,
+                                  noise_scale, noise_floor, r, rows, cols)
+        m = min(n, rows.size)
+        if sure and centres_sure(score32, scratch32[4], 4.0 * neg, rows[:m], cols[:m], r):
+            kept, n_border, n_close = finish_candidates(score32, photons, rows, cols, m, r,
+                                                        half, sep, box, ng)
+            return kept, n_border, n_close, True
     score = scratch[0]
     dog(photons, w1, w2, scratch[1:3], line, score)
-    grid = background_grid(photons, block, q)
-    return dog_maxima(score, grid, read_var, noise_scale, noise_floor, r, rows, cols)
+    n = dog_maxima(score, grid, read_var, noise_scale, noise_floor, r, rows, cols)
+    kept, n_border, n_close = finish_candidates(score, photons, rows, cols,
+                                                min(n, rows.size), r, half, sep, box, ng)
+    return kept, n_border, n_close, False
 
 
 @njit(**JIT)
