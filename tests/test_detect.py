@@ -80,10 +80,20 @@ def test_block_percentile_is_numpys_exactly():
     cases.append(skewed)
     work = np.empty(1024 + kernels.SAMPLE)
     hist = np.empty(kernels.SAMPLE, np.int64)
+    buf = np.empty(1024)
     for values in cases:
         for q in (0.0, 30.0, 50.0, 99.0, 100.0):
-            got = kernels._percentile(values.copy(), q, work, hist)
-            assert got == np.percentile(values, q), (values.size, q)
+            cols = 4 if values.size % 4 == 0 else 5
+            for shape in ((1, -1), (-1, 1), (-1, cols)):  # blocks of any layout
+                block = np.pad(values.reshape(shape), 1)[1:-1, 1:-1]  # a strided view
+                got = kernels._percentile(block, q, work, hist, buf)
+                assert got == np.percentile(values, q), (values.size, q, shape)
+            assert np.array_equal(block, values.reshape(shape))  # read only
+    img = rng.poisson(50, (70, 100)).astype(float)  # blocks of 35 x 33 and 35 x 34 px
+    grid = kernels.background_grid(img, 32, 30.0)
+    assert grid.tolist() == [[np.percentile(img[r:r + 35, c0:c1], 30.0)
+                              for c0, c1 in ((0, 33), (33, 66), (66, 100))]
+                             for r in (0, 35)]
 
 
 def _float64_candidates(img, read_var, st):

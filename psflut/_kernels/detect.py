@@ -217,19 +217,20 @@ def _two_ranks(part, r0, r1, v_lo, v_hi, hist, small):
 
 
 @njit(**JIT)
-def _percentile(values, q, work, hist):
-    """numpy's default (linear) ``percentile`` of a 1-D array; ``values`` may be
-    overwritten, ``work`` (values.size + SAMPLE,) and ``hist`` (int64, a few dozen) are
-    scratch.
+def _percentile(block, q, work, hist, buf):
+    """numpy's default (linear) ``percentile`` of a 2-D ``block`` (any layout, read
+    only); ``work`` (block.size + SAMPLE,), ``hist`` (int64, a few dozen) and ``buf``
+    (block.size,) are scratch.
 
     Exact, and mostly without a quickselect over all values (whose data-dependent
-    branches cost ~10 ns a value): two order statistics of a strided sample bracket the
-    wanted ranks, one branch-free pass counts the values below and gathers those
-    between, and :func:`_two_ranks` finds the ranks in that bracket. When the bracket
-    misses a wanted rank (6 % of the blocks of a simulated movie), the full quickselect
-    does it.
+    branches cost ~10 ns a value) or a copy of the block: two order statistics of a
+    strided sample bracket the wanted ranks, one branch-free pass counts the values below
+    and gathers those between, and :func:`_two_ranks` finds the ranks in that bracket.
+    When the bracket (±10 of the 64 sample ranks) misses a wanted rank (1 % of the
+    blocks of a simulated movie), the full quickselect does it on a copy.
     """
-    n = values.size
+    bh, bw = block.shape
+    n = bh * bw
     pos = q / 100.0 * (n - 1)
     lo = int(math.floor(pos))
     frac = pos - lo
@@ -238,24 +239,29 @@ def _percentile(values, q, work, hist):
         step = n // SAMPLE
         smp = work[:SAMPLE]
         for k in range(SAMPLE):
-            smp[k] = values[k * step]
+            f = k * step
+            smp[k] = block[f // bw, f % bw]
         c = int(SAMPLE * (lo + 0.5) / n)
-        k_lo = max(c - SAMPLE // 8, 0)
-        k_hi = min(c + SAMPLE // 8, SAMPLE - 1)
+        k_lo = max(c - SAMPLE // 6, 0)
+        k_hi = min(c + SAMPLE // 6, SAMPLE - 1)
         p_lo = _select(smp, k_lo)
         p_hi = _select(smp[k_lo + 1:], k_hi - k_lo - 1) if k_hi > k_lo else p_lo
         mid = work[SAMPLE:SAMPLE + n]
         below = 0
         k_mid = 0
-        for k in range(n):
-            v = values[k]
-            below += 1 if v < p_lo else 0
-            mid[k_mid] = v
-            k_mid += 1 if (v >= p_lo and v <= p_hi) else 0
+        for i in range(bh):
+            for j in range(bw):
+                v = block[i, j]
+                below += 1 if v < p_lo else 0
+                mid[k_mid] = v
+                k_mid += 1 if (v >= p_lo and v <= p_hi) else 0
         if below <= lo and need < below + k_mid:
-            a, b = _two_ranks(mid[:k_mid], lo - below, need - below, p_lo, p_hi, hist,
-                              values)
+            a, b = _two_ranks(mid[:k_mid], lo - below, need - below, p_lo, p_hi, hist, buf)
             return a if need == lo else a + (b - a) * frac
+    values = buf[:n]
+    for i in range(bh):
+        for j in range(bw):
+            values[i * bw + j] = block[i, j]
     a = _select(values, lo)
     if need == lo:
         return a
@@ -294,12 +300,8 @@ def background_grid(img, block, q):
     hist = np.empty(SAMPLE, np.int64)
     for a in range(nbr):
         for b in range(nbc):
-            m = 0
-            for i in range(er[a], er[a + 1]):
-                for j in range(ec[b], ec[b + 1]):
-                    buf[m] = img[i, j]
-                    m += 1
-            grid[a, b] = _percentile(buf[:m], q, work, hist)
+            grid[a, b] = _percentile(img[er[a]:er[a + 1], ec[b]:ec[b + 1]], q, work, hist,
+                                     buf)
     return grid
 
 
@@ -575,15 +577,24 @@ def dog_maxima_sure(score, mag, big, neg4, grid, read_var, noise_scale, noise_fl
     # A bound for the whole frame first (mag <= 2 max |x| + its rounding), so that most
     # pixels are decided as cheaply as in dog_maxima; the pixel's own bound after.
     e_frame = DOG32_ERROR * _U32 * (2.01 * big + neg4) + 1e-12 * 2.01 * big
+    # ... and the row's smallest background (interpolation is a convex combination of
+    # the row's grid values), in a pass without branches that vectorises.
+    maybe = np.empty(w, np.bool_)
+    uw = np.uint64(w)
     n = 0
     for i in range(h):
         _grid_row(grid, r0, r1, fr, i, line)
+        floor_i = max(line.min(), 0.0) + noise_floor
+        src = score[i]
+        rvi = read_var[i]
+        for j in range(uw):
+            t = float(src[j]) + e_frame
+            maybe[j] = (t > 0.0) & (t * t > ns2 * (rvi[j] + floor_i) * (1.0 - 1e-12))
         for j in range(w):
-            s = float(score[i, j])
-            hi = s + e_frame
-            base = read_var[i, j] + noise_floor
-            if not (hi > 0.0 and hi * hi > ns2 * base):
+            if not maybe[j]:
                 continue
+            s = float(score[i, j])
+            base = read_var[i, j] + noise_floor
             e = _err32(mag, i, j, neg4, s)
             hi = s + e
             if not (hi > 0.0 and hi * hi > ns2 * base):
