@@ -91,7 +91,19 @@ class CameraMaps:
         if np.any(arrays[1] <= 0) or np.any(arrays[2] < 0):
             raise InputError("camera adu_per_photon must be > 0 and variance_adu2 >= 0")
         for name, arr in zip(("offset_adu", "adu_per_photon", "variance_adu2"), arrays):
+            arr.flags.writeable = False  # views (broadcasts) of the caller's arrays
             object.__setattr__(self, name, arr)
+
+    @classmethod
+    def _checked(cls, offset_adu, adu_per_photon, variance_adu2, read_variance_photons2):
+        """Maps made from maps already checked (cut-outs, broadcasts), with their read
+        variance: no second pass of checks and divisions over every ROI pixel."""
+        maps = object.__new__(cls)
+        for name, arr in zip(("offset_adu", "adu_per_photon", "variance_adu2"),
+                             (offset_adu, adu_per_photon, variance_adu2)):
+            object.__setattr__(maps, name, arr)
+        maps.__dict__["read_variance_photons2"] = read_variance_photons2  # the cache
+        return maps
 
     @classmethod
     def uniform(cls, shape, offset_adu: float = 0.0, adu_per_photon: float = 1.0,
@@ -120,7 +132,8 @@ class CameraMaps:
         try:
             if maps.offset_adu.ndim == 1:  # a row would broadcast along columns silently
                 raise ValueError
-            return cls(*(np.broadcast_to(a, shape) for a in maps.arrays()))
+            return cls._checked(*(np.broadcast_to(a, shape) for a in (
+                *maps.arrays(), maps.read_variance_photons2)))
         except ValueError:
             raise InputError(f"camera maps of shape {maps.shape} do not fit data of shape "
                              f"{tuple(shape)}") from None
@@ -149,7 +162,8 @@ class CameraMaps:
 
     def cutouts(self, rows, cols, roi: int) -> "CameraMaps":
         """(k, roi, roi) maps of the ROIs centred on pixels ``rows``, ``cols`` of 2-D maps."""
-        return CameraMaps(*(cut_out(a, rows, cols, roi) for a in self.arrays()))
+        return CameraMaps._checked(*(cut_out(a, rows, cols, roi) for a in (
+            *self.arrays(), self.read_variance_photons2)))
 
     def concatenate(self, others) -> "CameraMaps":
         """Stacks of ROI maps joined along the first axis (self first)."""

@@ -25,6 +25,7 @@ from tqdm import tqdm
 
 from . import gof
 from ._checks import check_int, check_roi_size, per_roi
+from ._kernels import detect as _detect
 from ._kernels import mle
 from ._kernels import spline as _spline
 from ._kernels.weights import canonical_orientation
@@ -520,10 +521,10 @@ def fit_rois(table, rois, theta, phi, params: str = "xydNb", background=None, ph
         bad = ~np.isfinite(data).all(axis=(1, 2)) | (data < 0).any(axis=(1, 2))
     else:
         cam = CameraMaps.coerce(camera, rois.shape)
-        z = cam.photons(rois)
         v = np.ascontiguousarray(cam.read_variance_photons2)
-        bad = ~np.isfinite(z).all(axis=(1, 2))
-        data = np.ascontiguousarray(np.maximum(np.where(bad[:, None, None], 0.0, z) + v, 0.0))
+        data = np.empty(rois.shape)
+        bad = np.empty(n, bool)
+        _detect.rois_to_photons(rois, *cam.arrays()[:2], v, data, bad)
     start = np.zeros((n, mle.N_PARAMS))
     if background is not None:
         bg = per_roi("background", background, n)

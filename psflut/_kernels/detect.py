@@ -38,6 +38,26 @@ def to_photons(raw, offset, adu_per_photon, out):
     return bad
 
 
+@njit(**JIT)
+def rois_to_photons(adu, offset, adu_per_photon, read_var, out, bad):
+    """The fitter's data of (n, R, R) ROIs of camera counts: z = (adu − offset) /
+    adu_per_photon, bad[k] when some z of ROI k is not finite (its z taken as 0), and
+    out = max(z + read_var, 0). The maps are (n, R, R) of any layout (broadcasts too)."""
+    n, r, _ = adu.shape
+    for k in range(n):
+        ok = True
+        for i in range(r):
+            for j in range(r):
+                z = (adu[k, i, j] - offset[k, i, j]) / adu_per_photon[k, i, j]
+                out[k, i, j] = z
+                ok = ok and math.isfinite(z)
+        bad[k] = not ok
+        for i in range(r):
+            for j in range(r):
+                z = out[k, i, j] if ok else 0.0
+                out[k, i, j] = max(z + read_var[k, i, j], 0.0)
+
+
 @njit(**NO_REFCOUNT_JIT)
 def _reflect(i, n):
     """scipy's ``reflect`` edge (d c b a | a b c d | d c b a) for any index."""
