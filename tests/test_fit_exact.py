@@ -141,3 +141,27 @@ def test_direct_fitter_rim_background():
         estimate_background(mu[None])[0], rel=1e-12)
     assert a.x_nm[0] == b.x_nm[0]
     assert math.isfinite(a.p_value[0])
+
+
+def test_vectorised_log_is_within_one_ulp_of_numpys():
+    """The fitter's own logarithm (the likelihood's ln μ, the deviance's ln z): within 1
+    ulp of numpy's over the normal float64 range, exact at powers of two, and it refuses
+    (the caller then uses the library log) what it does not handle."""
+    from psflut._kernels import mle
+
+    rng = np.random.default_rng(3)
+    x = np.concatenate([np.exp(rng.uniform(-700, 700, 100_000)),
+                        rng.uniform(0.5, 2.0, 100_000), 1 + rng.normal(0, 1e-9, 20_000),
+                        rng.uniform(1, 1e6, 100_000), 2.0 ** np.arange(-1022, 1024),
+                        [np.sqrt(2), np.nextafter(np.sqrt(2), 2), np.finfo(float).tiny,
+                         np.finfo(float).max]])
+    out, work = np.empty_like(x), np.empty_like(x)
+    assert mle._log_many(x, out, work)
+    ref = np.log(x)
+    ulp = np.abs(out - ref) / np.spacing(np.maximum(np.abs(ref), np.finfo(float).tiny))
+    assert ulp.max() <= 1.0, ulp.max()
+    assert np.mean(out == ref) > 0.95  # mostly the correctly rounded value itself
+    assert mle.LN2_HI + mle.LN2_LO == math.log(2.0)
+    assert (mle.LN2_HI * 2 ** 32) % 1 == 0  # 32 bits: e · LN2_HI is exact for any exponent
+    for bad in (0.0, -1.0, np.inf, np.nan, 1e-310):
+        assert not mle._log_many(np.array([1.0, bad]), np.empty(2), np.empty(2)), bad

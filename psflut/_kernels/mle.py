@@ -73,7 +73,8 @@ FitScratch = namedtuple("FitScratch", [
     "e", "col", "sd", "idx",                             # CRB, free-parameter indices
     "jac",                                               # per-pixel Jacobian, weights
     "lscan", "nscan", "info2", "p", "trial",             # start scan, state
-    "comb", "comb_ok", "bank0", "wt1"])                  # the ROI's combined bank
+    "comb", "comb_ok", "bank0", "wt1",                   # the ROI's combined bank
+    "lx", "ly", "le"])                                   # logarithms (_log_many)
 
 #: Convergence: every free parameter's last step below these (nm, nm, nm, relative N,
 #: relative bg, rad, rad); far below any CRB, so stopping never costs precision.
@@ -105,7 +106,7 @@ def fit_scratch(roi, m, n_banks, n_comb, n_scan, comb_shape):
         jac,
         np.empty(n_scan), np.empty(n_scan), np.empty(N_INFO), np.empty(k), np.empty(k),
         np.empty((1, nd, nv, nu)), np.zeros(nd, np.bool_), np.zeros(1, np.int64),
-        np.ones((1, 1)))
+        np.ones((1, 1)), np.empty(npx), np.empty(npx), np.empty(npx))
 
 
 @njit(**NO_REFCOUNT_JIT)
@@ -262,12 +263,77 @@ def _scan_model(p, i, banks, wts, tab, opts, s, psf):
     return OK
 
 
+# -- logarithms of whole ROIs, vectorised ---------------------------------------------
+#: ln 2 to 36 digits, split so that e·ln2_hi is exact for every float64 exponent e.
+_LN2_E36 = 693147180559945309417232121458176568
+_LN2_HI_2P32 = _LN2_E36 * 2 ** 32 // 10 ** 36
+LN2_HI = _LN2_HI_2P32 / 2 ** 32
+LN2_LO = (_LN2_E36 * 2 ** 32 - _LN2_HI_2P32 * 10 ** 36) / (10 ** 36 * 2 ** 32)
+#: atanh series: ln((1 + s) / (1 − s)) = 2s + 2s Σ_k s^(2k) / (2k + 1), |s| <= 0.1716.
+_ATANH = tuple(1.0 / (2 * k + 1) for k in range(1, 12))
+_MANTISSA = np.int64(0x000FFFFFFFFFFFFF)
+_ONE_BITS = np.int64(0x3FF0000000000000)
+_MIN_NORMAL_BITS = np.int64(0x0010000000000000)
+_INF_BITS = np.int64(0x7FF0000000000000)
+
+
 @njit(**NO_REFCOUNT_JIT)
-def _loglik(z, mu):
-    """Σ z ln μ − μ (without the ln z! constant); −inf if some μ <= 0."""
+def _log_many(x, out, ebuf):
+    """out = ln x for 1-D contiguous x (n,) (out, ebuf: (n,) scratch), in loops that
+    vectorise (the library log is one call a value, 9 % of a fit's time). Returns False,
+    with out undefined, if some x is not a positive normal finite number.
+
+    x = 2^e · m, m in [1/√2, √2); f = m − 1 (exact), s = f / (2 + f) and
+    ln m = f − s (f − 2 T(s²)), T the atanh series to s^22 (truncation < 1e-18 of ln m);
+    e ln 2 in two parts. Within 1 ulp of the correctly rounded logarithm over the
+    float64 range (tested against numpy's).
+    """
+    n = x.shape[0]
+    un = np.uint64(n)
+    xi = x.view(np.int64)
+    mi = out.view(np.int64)
+    ok = True
+    for t in range(un):
+        b = xi[t]
+        ok = ok & (b >= _MIN_NORMAL_BITS) & (b < _INF_BITS)
+        ebuf[t] = float((b >> 52) - 1023)
+        mi[t] = (b & _MANTISSA) | _ONE_BITS
+    if not ok:
+        return False
+    c1, c2, c3, c4, c5, c6, c7, c8, c9, c10, c11 = _ATANH
+    for t in range(un):
+        m = out[t]
+        e = ebuf[t]
+        big = m > 1.4142135623730951
+        m = m * 0.5 if big else m
+        e = e + 1.0 if big else e
+        f = m - 1.0
+        q = f / (2.0 + f)
+        z = q * q
+        tz = z * (c1 + z * (c2 + z * (c3 + z * (c4 + z * (c5 + z * (c6 + z * (
+            c7 + z * (c8 + z * (c9 + z * (c10 + z * c11))))))))))
+        out[t] = e * LN2_HI + (f - (q * (f - 2.0 * tz) - e * LN2_LO))
+    return True
+
+
+@njit(**NO_REFCOUNT_JIT)
+def _loglik(z, mu, lx, ly, le):
+    """Σ z ln μ − μ (without the ln z! constant) over (R, R) arrays of any layout; −inf
+    if some μ <= 0. ``lx``, ``ly``, ``le`` (>= R², contiguous) are scratch."""
+    r, c = mu.shape
+    n = r * c
+    for i in range(r):
+        for j in range(c):
+            lx[i * c + j] = mu[i, j]
+    if _log_many(lx[:n], ly[:n], le[:n]):
+        acc = 0.0
+        for i in range(r):
+            for j in range(c):
+                acc += z[i, j] * ly[i * c + j] - mu[i, j]
+        return acc
     acc = 0.0
-    for i in range(z.shape[0]):
-        for j in range(z.shape[1]):
+    for i in range(r):
+        for j in range(c):
             m = mu[i, j]
             if m <= 0.0:
                 return -math.inf
@@ -537,7 +603,7 @@ def _lm(p, lcur, idx, max_iter, roi, tab, opts, s):
                     pred -= 0.5 * step[r] * fisher[r, c] * step[c]
             at_p = False
             if _refresh(trial, roi, tab, opts, s) == OK:
-                lnew = _loglik(z, mu)
+                lnew = _loglik(z, mu, s.lx, s.ly, s.le)
                 if lnew >= lcur - 1e-12 * abs(lcur):
                     accepted = True
                     # Marquardt-Nielsen: damp more when the quadratic model overshot
@@ -660,7 +726,7 @@ def _scan_defocus(p, roi, tab, opts, s):
             trial[PHOTONS] = max(sub, 1.0) / max(psf_s.sum(), 1e-12)
         nscan[si] = trial[PHOTONS]
         _expected(trial, psf_s, vs, mu_s)
-        lscan[si] = _loglik(zs, mu_s)
+        lscan[si] = _loglik(zs, mu_s, s.lx, s.ly, s.le)
         if lscan[si] > lbest:
             lbest = lscan[si]
             best = si
@@ -751,7 +817,7 @@ def fit_one(roi, tab, opts, s, out):
             info[INFO_STATUS] = HIT_BOUND
             _copy(p_out, p)
             return
-        lcur = _loglik(z, s.mu)
+        lcur = _loglik(z, s.mu, s.lx, s.ly, s.le)
         if not math.isfinite(lcur):
             info[INFO_STATUS] = FAILED
             _copy(p_out, p)
@@ -769,7 +835,7 @@ def fit_one(roi, tab, opts, s, out):
             done = int(s.info2[INFO_ITERATIONS])
             if not at_p:
                 _refresh(p, roi, tab, opts, s)
-            lcur = _loglik(z, s.mu)
+            lcur = _loglik(z, s.mu, s.lx, s.ly, s.le)
         at_p = _lm(p, lcur, idx, max(opts.max_iter - done, 1), roi, tab, opts, s)
         status = int(s.info2[INFO_STATUS])
         it += done + int(s.info2[INFO_ITERATIONS])
@@ -792,13 +858,24 @@ def fit_one(roi, tab, opts, s, out):
     dev_var = 0.0
     mu = s.mu
     r = z.shape[0]
+    n = r * r
+    lx, ly, le = s.lx[:n], s.ly[:n], s.le[:n]
+    for i in range(r):
+        for j in range(r):
+            lx[i * r + j] = mu[i, j]
+    mu_logs = _log_many(lx, ly, le)  # ln μ into ly
+    for i in range(r):
+        for j in range(r):
+            lx[i * r + j] = z[i, j] if z[i, j] > 0.0 else 1.0
+    z_logs = _log_many(lx, lx, le)  # ln z (0 where z = 0, unused there) in place
     for i in range(r):
         for j in range(r):
             m = mu[i, j]
             zij = z[i, j]
-            lm = math.log(m)
+            lm = ly[i * r + j] if mu_logs else math.log(m)
+            lz = lx[i * r + j] if z_logs else (math.log(zij) if zij > 0.0 else 0.0)
             ll += zij * lm - m - math.lgamma(zij + 1.0)
-            dev += 2.0 * ((zij * (math.log(zij) - lm) if zij > 0.0 else 0.0) - (zij - m))
+            dev += 2.0 * ((zij * (lz - lm) if zij > 0.0 else 0.0) - (zij - m))
             mean, var = _deviance_moments(m, lm, opts.gof_table, opts.gof_grid)
             dev_mean += mean
             dev_var += var
