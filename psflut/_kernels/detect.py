@@ -155,7 +155,7 @@ def dog(img, w1, w2, tmp, line, out, mag=None):
                 mag[ui, j] = a[j] + b[j]
 
 
-@njit(**JIT)
+@njit(**NO_REFCOUNT_JIT)
 def _select(a, k):
     """Reorder ``a`` in place so that a[k] is its k-th smallest value, a[:k] ≤ a[k] ≤
     a[k + 1:] (quickselect, median-of-three pivots); returns a[k]."""
@@ -190,7 +190,7 @@ def _select(a, k):
     return a[k]
 
 
-@njit(**JIT)
+@njit(**NO_REFCOUNT_JIT)
 def _two_ranks(part, r0, r1, v_lo, v_hi, hist, small):
     """The r0-th and r1-th smallest of ``part`` (r0 <= r1 <= r0 + 1), whose values all
     lie in [v_lo, v_hi]; ``hist`` (nb,) int64 and ``small`` (part.size,) are scratch.
@@ -236,7 +236,7 @@ def _two_ranks(part, r0, r1, v_lo, v_hi, hist, small):
     return a, b
 
 
-@njit(**JIT)
+@njit(**NO_REFCOUNT_JIT)
 def _percentile(block, q, work, hist, buf):
     """numpy's default (linear) ``percentile`` of a 2-D ``block`` (any layout, read
     only); ``work`` (block.size + SAMPLE,), ``hist`` (int64, a few dozen) and ``buf``
@@ -342,7 +342,7 @@ def _zoom_axis(n, nb):
     return k0, k1, f
 
 
-@njit(**JIT)
+@njit(**NO_REFCOUNT_JIT)
 def _grid_row(grid, r0, r1, fr, i, line):
     """line (nbc,) = the grid interpolated to pixel row i (see :func:`_zoom_axis`)."""
     fy = fr[i]
@@ -408,7 +408,7 @@ def close_pairs(rows, cols, sep, close):
                 close[j] = True
 
 
-@njit(**JIT)
+@njit(**NO_REFCOUNT_JIT)
 def _gradient(img, i, j, h, w):
     """np.gradient of img at (i, j): central differences, one-sided at the edges."""
     if i == 0:
@@ -448,7 +448,7 @@ def net_gradient_at(img, rows, cols, box, out):
         out[k] = acc
 
 
-@njit(**JIT)
+@njit(**NO_REFCOUNT_JIT)
 def _is_peak(score, i, j, r):
     """No pixel of the (2r+1)² window around (i, j), clipped at the edges, exceeds it."""
     h, w = score.shape
@@ -506,7 +506,7 @@ DOG32_ERROR = 100.0
 _U32 = 2.0 ** -24
 
 
-@njit(**JIT)
+@njit(**NO_REFCOUNT_JIT)
 def _to_float32(img, out):
     """out = img in float32; returns (max |img|, max(−min img, 0)) of a finite img
     (eight running extremes a row, so the loops vectorise)."""
@@ -549,7 +549,7 @@ def _to_float32(img, out):
     return max(abs(hi), abs(lo)), max(-lo, 0.0)
 
 
-@njit(**JIT)
+@njit(**NO_REFCOUNT_JIT)
 def _err32(mag, i, j, neg4, s):
     """The bound on |float32 − float64 score| at (i, j) (:data:`DOG32_ERROR`): G ∗ |x| <=
     G ∗ x + 2 max(−x, 0) per Gaussian; ``s`` the pixel's score (a float64 rounding slack
@@ -557,7 +557,7 @@ def _err32(mag, i, j, neg4, s):
     return DOG32_ERROR * _U32 * (max(float(mag[i, j]), 0.0) + neg4) + 1e-12 * abs(s)
 
 
-@njit(**JIT)
+@njit(**NO_REFCOUNT_JIT)
 def _peak_sure(score, mag, neg4, e_frame, i, j, r):
     """:func:`_is_peak` on a float32 score whose float64 twin lies within :func:`_err32`
     (at most ``e_frame`` anywhere): 1 (a peak of the float64 score too), 0 (not one), −1
