@@ -263,24 +263,43 @@ LOCS_FORMAT = "psflut-localizations"
 
 
 def write_part(path, cols: dict, counts: dict, ident: dict) -> None:
-    """One finished chunk: its columns, counts and identity (run, chunk, frame range),
-    written atomically."""
+    """One finished chunk: its columns (as two 2-D datasets, float64 and int64: one
+    HDF5 object a column cost ~1.5 ms a part, with the GIL held), counts and identity
+    (run, chunk, frame range), written atomically."""
+    groups = {_PART_FLOATS: [k for k, v in cols.items() if np.asarray(v).dtype.kind == "f"],
+              _PART_INTS: [k for k, v in cols.items() if np.asarray(v).dtype.kind != "f"]}
+    n = len(next(iter(cols.values()))) if cols else 0
     with atomic_hdf5(path) as f:
-        for k, v in cols.items():
-            f.create_dataset(k, data=v)
+        for name, keys in groups.items():
+            dtype = float if name == _PART_FLOATS else np.int64
+            data = (np.stack([np.asarray(cols[k], dtype) for k in keys]) if keys
+                    else np.zeros((0, n), dtype))
+            f.create_dataset(name, data=data).attrs["names"] = json.dumps(keys)
         for k, v in counts.items():
             f.attrs[k] = int(v)
         f.attrs[_PART_IDENT] = json.dumps(ident, sort_keys=True)
 
 
 _PART_IDENT = "part"
+_PART_FLOATS, _PART_INTS = "float_columns", "int_columns"
+
+
+def _part_columns(f) -> dict:
+    """The columns of an open part file: name -> (dataset, row)."""
+    out = {}
+    for name in (_PART_FLOATS, _PART_INTS):
+        for row, k in enumerate(json.loads(f[name].attrs["names"])):
+            out[k] = (f[name], row)
+    return out
 
 
 def read_part(path, names) -> tuple[dict, dict]:
     """Columns ``names`` and counts of a part written by :func:`write_part`."""
     with h5py.File(path, "r") as f:
-        return ({k: f[k][()] for k in names},
-                {k: int(v) for k, v in f.attrs.items() if k != _PART_IDENT})
+        data = {name: f[name][()] for name in (_PART_FLOATS, _PART_INTS)}
+        where = {k: (ds.name.lstrip("/"), row) for k, (ds, row) in _part_columns(f).items()}
+        counts = {k: int(v) for k, v in f.attrs.items() if k != _PART_IDENT}
+    return {k: data[where[k][0]][where[k][1]] for k in names}, counts
 
 
 def check_part(path, names, run: str, chunk: int, start: int, stop: int) -> str | None:
@@ -291,16 +310,15 @@ def check_part(path, names, run: str, chunk: int, start: int, stop: int) -> str 
             ident = json.loads(f.attrs[_PART_IDENT])
             if ident != {"run": run, "chunk": chunk, "start": start, "stop": stop}:
                 return "written by another run or for other frames"
-            lengths = set()
+            where = _part_columns(f)
             for k in names:
-                if k not in f or f[k].ndim != 1:
+                if k not in where or where[k][0].ndim != 2:
                     return f"column {k!r} missing"
-                lengths.add(f[k].shape[0])
-            if len(lengths) > 1:
-                return "columns of different lengths"
-            for k in names:
-                if not np.all(np.isfinite(f[k][()])):
-                    return f"column {k!r} has NaN or inf"
+            for name in (_PART_FLOATS, _PART_INTS):
+                finite = np.isfinite(f[name][()]).all(axis=1)
+                if not finite.all():
+                    bad = json.loads(f[name].attrs["names"])[int(np.argmin(finite))]
+                    return f"column {bad!r} has NaN or inf"
     except (OSError, RuntimeError, KeyError, ValueError, TypeError) as exc:
         return f"unreadable ({type(exc).__name__})"
     return None
