@@ -164,6 +164,42 @@ def _contract_cols(src, w, first, m, dst):
 
 
 @njit(**NO_REFCOUNT_JIT)
+def _contract_cols2(src, w, dw, first, m, dst, ddst):
+    """:func:`_contract_cols` with two weight sets on one source (the value and its
+    derivative): each source element loaded once for both."""
+    w0, w1, w2, w3 = w[0], w[1], w[2], w[3]
+    d0, d1, d2, d3 = dw[0], dw[1], dw[2], dw[3]
+    n = first.shape[0]
+    f0 = np.uint64(first[0])
+    step = np.uint64(first[1] - first[0] if n > 1 else 1)
+    for r in range(np.uint64(m)):
+        for j in range(np.uint64(n)):
+            i = f0 + step * j
+            a = src[r, i]
+            b = src[r, i + np.uint64(1)]
+            c = src[r, i + np.uint64(2)]
+            d = src[r, i + np.uint64(3)]
+            dst[r, j] = w0 * a + w1 * b + w2 * c + w3 * d
+            ddst[r, j] = d0 * a + d1 * b + d2 * c + d3 * d
+
+
+@njit(**NO_REFCOUNT_JIT)
+def _contract_rows2(src, w, dw, first, dst, ddst):
+    """:func:`_contract_rows` with two weight sets on one source."""
+    w0, w1, w2, w3 = w[0], w[1], w[2], w[3]
+    d0, d1, d2, d3 = dw[0], dw[1], dw[2], dw[3]
+    for i in range(first.shape[0]):
+        r = np.uint64(first[i])
+        for j in range(np.uint64(dst.shape[1])):
+            a = src[r, j]
+            b = src[r + np.uint64(1), j]
+            c = src[r + np.uint64(2), j]
+            d = src[r + np.uint64(3), j]
+            dst[i, j] = w0 * a + w1 * b + w2 * c + w3 * d
+            ddst[i, j] = d0 * a + d1 * b + d2 * c + d3 * d
+
+
+@njit(**NO_REFCOUNT_JIT)
 def _contract_rows(src, w, first, dst):
     """``dst[i, j] = Σ_a w[a] · src[first[i] + a, j]``: (m, roi) -> (roi, roi)."""
     w0, w1, w2, w3 = w[0], w[1], w[2], w[3]
@@ -254,18 +290,19 @@ def roi_eval(coef, banks, wts, t, nodes, deriv, scratch, out):
     _accumulate(planes, n_planes, pw, coef, banks, bd, bv, bu, offs)
     # Columns, then rows (each pixel's four nodes are consecutive in the compressed map).
     first = loc[:, 0]
-    _contract_cols(planes[0], wu, first, m, lines[0])
     if deriv:
-        _contract_cols(planes[0], dwu, first, m, lines[1])
+        _contract_cols2(planes[0], wu, dwu, first, m, lines[0], lines[1])
         _contract_cols(planes[1], wu, first, m, lines[2])
+    else:
+        _contract_cols(planes[0], wu, first, m, lines[0])
     for c in range(1, n_comb):
         _contract_cols(planes[1 + c], wu, first, m, lines[2 + c])
-    _contract_rows(lines[0], wv, first, out[0])
     if deriv:
+        _contract_rows2(lines[0], wv, dwv, first, out[0], out[2])
         _contract_rows(lines[1], wv, first, out[1])
-        _contract_rows(lines[0], dwv, first, out[2])
         _contract_rows(lines[2], wv, first, out[3])
     else:
+        _contract_rows(lines[0], wv, first, out[0])
         roi = first.shape[0]
         for c in range(1, 4):
             for i in range(roi):
