@@ -431,9 +431,33 @@ class OrientationTable:
 
 
 # -- one chunk -----------------------------------------------------------------------------
-@functools.lru_cache(maxsize=4)
+def _file_stamp(path) -> tuple:
+    """(resolved path, modification time, size): an input file as the caches know it."""
+    p = Path(path).resolve()
+    st = p.stat()
+    return str(p), st.st_mtime_ns, st.st_size
+
+
+#: Tables and orientation files opened in this process, by file stamp (the last few): a
+#: run's own check of its inputs and every chunk share one open (a table's open checks
+#: its pupil-power matrix against the optics, ~15 ms).
+_OPENED: dict = {}
+
+
+def _opened(kind, path, open_, *args):
+    try:
+        key = (kind, _file_stamp(path), args)
+    except OSError:  # missing or unreadable: the opener says so in its own words
+        return open_(path, *args)
+    if key not in _OPENED:
+        if len(_OPENED) >= 8:
+            _OPENED.pop(next(iter(_OPENED)))
+        _OPENED[key] = open_(path, *args)
+    return _OPENED[key]
+
+
 def _open_table(path):
-    return PSFTable.open(path)
+    return _opened("table", path, PSFTable.open)
 
 
 @functools.lru_cache(maxsize=4)
@@ -447,9 +471,8 @@ def _map_stamp(camera):
     return tuple((str(p), p.stat().st_mtime_ns) for p in camera.map_paths() if p.exists())
 
 
-@functools.lru_cache(maxsize=4)
 def _open_orientations(path, radius):
-    return OrientationTable(path, radius)
+    return _opened("orientations", path, OrientationTable, radius)
 
 
 def polarization_orientations(i_a, i_b, i_max):
@@ -695,7 +718,7 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
         check_number(radius_px, "radius_px (--match-radius, px)", 0.0, low_open=True)
     formats = check_formats(formats)
     movie = open_movie(movie_path)            # one-line errors before any work
-    table = PSFTable.open(table_path)
+    table = _open_table(table_path)
     if radius_px is None:
         radius_px = default_match_radius_px(table.optics)
     roi = settings.roi or table.config.roi_max_px
@@ -720,7 +743,7 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
                 raise InputError(f"{p}: {m.n_frames} frames of {m.shape}, the movie has "
                                  f"{movie.n_frames} of {movie.shape}")
     elif orientation_path is not None:
-        OrientationTable(orientation_path, radius_px)  # missing columns fail here
+        _open_orientations(orientation_path, radius_px)  # missing columns fail here
     elif not orient_free and (settings.theta is None or settings.phi is None):
         raise InputError("give --theta and --phi, an orientation file, or fit the orientation")
     if not camera_given:
