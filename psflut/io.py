@@ -565,8 +565,10 @@ def write_formats(native_path, formats, picasso_all_rows: bool = False) -> list[
     ``native`` is the file itself) beside it; returns every path, the native file first.
     ``picasso_all_rows``: the Picasso file keeps every fit (default CONVERGED only)."""
     check_formats(formats)
-    cols, meta = read_localizations(native_path)
     written = [Path(native_path)]
+    if not any(name in formats for name in OUTPUT_FORMATS):
+        return written
+    cols, meta = read_localizations(native_path)
     for name in OUTPUT_FORMATS:
         if name in formats:
             written += OUTPUT_FORMATS[name].write(native_path, cols, meta,
