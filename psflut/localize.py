@@ -260,6 +260,8 @@ def detect_frames(photons, read_var, settings: LocalizeSettings, roi: int,
     noise_scale = settings.threshold * math.sqrt(_dog_energy(s1, s2))
     scratch, line = np.empty((3, h, w)), np.empty((3, w + max(w1.size, w2.size) - 1))
     scratch32, line32 = np.empty((5, h, w), np.float32), np.empty(line.shape, np.float32)
+    bg_memory = np.full((max(1, h // BACKGROUND_BLOCK_PX), max(1, w // BACKGROUND_BLOCK_PX), 2),
+                        np.nan)  # the background blocks' values, a guess for the next frame
     rows = np.empty(h * w, np.int64)
     cols = np.empty(h * w, np.int64)
     ng = np.empty(h * w)
@@ -285,7 +287,7 @@ def detect_frames(photons, read_var, settings: LocalizeSettings, roi: int,
             m, nb, nc, used32 = _detect.detect_frame(
                 img, read_var, w1, w2, noise_scale, NOISE_FLOOR_PHOTONS, r,
                 BACKGROUND_BLOCK_PX, BACKGROUND_PERCENTILE, scratch, line, scratch32, line32,
-                rows, cols, (half, sep, box), ng)
+                rows, cols, (half, sep, box), ng, bg_memory)
             float64_frames += not used32
         border += nb
         close += nc

@@ -86,14 +86,23 @@ def test_block_percentile_is_numpys_exactly():
             cols = 4 if values.size % 4 == 0 else 5
             for shape in ((1, -1), (-1, 1), (-1, cols)):  # blocks of any layout
                 block = np.pad(values.reshape(shape), 1)[1:-1, 1:-1]  # a strided view
-                got = kernels._percentile(block, q, work, hist, buf)
-                assert got == np.percentile(values, q), (values.size, q, shape)
+                want = np.percentile(values, q)
+                got, width = kernels._percentile(block, q, work, hist, buf)
+                assert got == want, (values.size, q, shape)
+                for guess in (want, want + 10 * width, want - 1e-9, np.nan):  # remembered
+                    for w in (width, 1e-12, 0.0, 1e6):
+                        value, _ = kernels._percentile(block, q, work, hist, buf, guess, w)
+                        assert value == want, (values.size, q, shape, guess, w)
             assert np.array_equal(block, values.reshape(shape))  # read only
     img = rng.poisson(50, (70, 100)).astype(float)  # blocks of 35 x 33 and 35 x 34 px
-    grid = kernels.background_grid(img, 32, 30.0)
-    assert grid.tolist() == [[np.percentile(img[r:r + 35, c0:c1], 30.0)
-                              for c0, c1 in ((0, 33), (33, 66), (66, 100))]
-                             for r in (0, 35)]
+    want = [[np.percentile(img[r:r + 35, c0:c1], 30.0)
+             for c0, c1 in ((0, 33), (33, 66), (66, 100))] for r in (0, 35)]
+    assert kernels.background_grid(img, 32, 30.0).tolist() == want
+    memory = np.full((2, 3, 2), np.nan)
+    for frame in (img, img + 0.5, img[::-1].copy(), img):  # guesses right, off, wrong
+        assert kernels.background_grid(frame, 32, 30.0, memory).tolist() == [
+            [np.percentile(frame[r:r + 35, c0:c1], 30.0)
+             for c0, c1 in ((0, 33), (33, 66), (66, 100))] for r in (0, 35)]
 
 
 def _float64_candidates(img, read_var, st):

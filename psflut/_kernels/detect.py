@@ -237,17 +237,41 @@ def _two_ranks(part, r0, r1, v_lo, v_hi, hist, small):
 
 
 @njit(**NO_REFCOUNT_JIT)
-def _percentile(block, q, work, hist, buf):
+def _bracketed(block, p_lo, p_hi, lo, need, frac, mid, hist, buf):
+    """The percentile (ranks lo, need, fraction frac) of ``block`` if every wanted rank
+    lies in [p_lo, p_hi]: (True, value), else (False, 0): one branch-free pass counts the
+    values below and gathers those between into ``mid``; :func:`_two_ranks` does the
+    rest."""
+    bh, bw = block.shape
+    below = 0
+    k_mid = 0
+    for i in range(bh):
+        for j in range(bw):
+            v = block[i, j]
+            below += 1 if v < p_lo else 0
+            mid[k_mid] = v
+            k_mid += 1 if (v >= p_lo and v <= p_hi) else 0
+    if below <= lo and need < below + k_mid:
+        a, b = _two_ranks(mid[:k_mid], lo - below, need - below, p_lo, p_hi, hist, buf)
+        return True, (a if need == lo else a + (b - a) * frac)
+    return False, 0.0
+
+
+@njit(**NO_REFCOUNT_JIT)
+def _percentile(block, q, work, hist, buf, guess=math.nan, width=math.nan):
     """numpy's default (linear) ``percentile`` of a 2-D ``block`` (any layout, read
-    only); ``work`` (block.size + SAMPLE,), ``hist`` (int64, a few dozen) and ``buf``
-    (block.size,) are scratch.
+    only), and the half-width of the bracket that found it: (value, width). ``work``
+    (block.size + SAMPLE,), ``hist`` (int64, a few dozen) and ``buf`` (block.size,) are
+    scratch.
 
     Exact, and mostly without a quickselect over all values (whose data-dependent
-    branches cost ~10 ns a value) or a copy of the block: two order statistics of a
-    strided sample bracket the wanted ranks, one branch-free pass counts the values below
-    and gathers those between, and :func:`_two_ranks` finds the ranks in that bracket.
-    When the bracket (±10 of the 64 sample ranks) misses a wanted rank (1 % of the
-    blocks of a simulated movie), the full quickselect does it on a copy.
+    branches cost ~10 ns a value) or a copy of the block: a bracket of the wanted ranks,
+    one branch-free pass that counts the values below and gathers those between, and
+    :func:`_two_ranks` in that bracket. The bracket is ``guess`` ± ``width`` when given
+    (the same block's value and width in the previous frame: 87 % of the blocks of a
+    simulated movie), else, or when it misses, two order statistics of a strided sample
+    (±10 of 64 sample ranks); when that misses too (1 %), the full quickselect on a
+    copy. The value never depends on the guess.
     """
     bh, bw = block.shape
     n = bh * bw
@@ -255,7 +279,13 @@ def _percentile(block, q, work, hist, buf):
     lo = int(math.floor(pos))
     frac = pos - lo
     need = lo + 1 if (frac != 0.0 and lo + 1 < n) else lo  # the highest rank needed
+    mid = work[SAMPLE:SAMPLE + n]
     if n >= 4 * SAMPLE:
+        if width > 0.0 and math.isfinite(guess + width):
+            ok, value = _bracketed(block, guess - width, guess + width, lo, need, frac, mid,
+                                   hist, buf)
+            if ok:
+                return value, width
         step = n // SAMPLE
         smp = work[:SAMPLE]
         for k in range(SAMPLE):
@@ -266,30 +296,22 @@ def _percentile(block, q, work, hist, buf):
         k_hi = min(c + SAMPLE // 6, SAMPLE - 1)
         p_lo = _select(smp, k_lo)
         p_hi = _select(smp[k_lo + 1:], k_hi - k_lo - 1) if k_hi > k_lo else p_lo
-        mid = work[SAMPLE:SAMPLE + n]
-        below = 0
-        k_mid = 0
-        for i in range(bh):
-            for j in range(bw):
-                v = block[i, j]
-                below += 1 if v < p_lo else 0
-                mid[k_mid] = v
-                k_mid += 1 if (v >= p_lo and v <= p_hi) else 0
-        if below <= lo and need < below + k_mid:
-            a, b = _two_ranks(mid[:k_mid], lo - below, need - below, p_lo, p_hi, hist, buf)
-            return a if need == lo else a + (b - a) * frac
+        width = 0.5 * (p_hi - p_lo)
+        ok, value = _bracketed(block, p_lo, p_hi, lo, need, frac, mid, hist, buf)
+        if ok:
+            return value, width
     values = buf[:n]
     for i in range(bh):
         for j in range(bw):
             values[i * bw + j] = block[i, j]
     a = _select(values, lo)
     if need == lo:
-        return a
+        return a, width
     b = values[lo + 1]
     for k in range(lo + 2, n):
         if values[k] < b:
             b = values[k]
-    return a + (b - a) * frac
+    return a + (b - a) * frac, width
 
 
 @njit(**JIT)
@@ -304,11 +326,13 @@ def _edges(n, nb):
 
 
 @njit(**JIT)
-def background_grid(img, block, q):
+def background_grid(img, block, q, memory=None):
     """The ``q``-th percentile of ``block``-sized blocks of img (h, w): (nbr, nbc), with
     max(1, h // block) x max(1, w // block) blocks, edges as ``np.linspace``; the
     detection's background, interpolated to the pixels as ``ndimage.zoom(..., order=1,
-    mode="nearest", grid_mode=True)`` (:func:`_zoom_axis`)."""
+    mode="nearest", grid_mode=True)`` (:func:`_zoom_axis`). ``memory`` (nbr, nbc, 2),
+    optional: each block's value and bracket width, read as the guess of
+    :func:`_percentile` (NaN: none) and updated (the previous frame's, in a movie)."""
     h, w = img.shape
     nbr = max(1, h // block)
     nbc = max(1, w // block)
@@ -320,8 +344,13 @@ def background_grid(img, block, q):
     hist = np.empty(SAMPLE, np.int64)
     for a in range(nbr):
         for b in range(nbc):
-            grid[a, b] = _percentile(img[er[a]:er[a + 1], ec[b]:ec[b + 1]], q, work, hist,
-                                     buf)
+            blk = img[er[a]:er[a + 1], ec[b]:ec[b + 1]]
+            if memory is None:
+                grid[a, b], _ = _percentile(blk, q, work, hist, buf)
+            else:
+                grid[a, b], memory[a, b, 1] = _percentile(blk, q, work, hist, buf,
+                                                          memory[a, b, 0], memory[a, b, 1])
+                memory[a, b, 0] = grid[a, b]
     return grid
 
 
@@ -681,7 +710,7 @@ def centres_sure(score, mag, neg4, rows, cols, r):
 
 @njit(**JIT)
 def detect_frame(photons, read_var, w1, w2, noise_scale, noise_floor, r, block, q,
-                 scratch, line, scratch32, line32, rows, cols, finish, ng):
+                 scratch, line, scratch32, line32, rows, cols, finish, ng, bg_memory):
     """DoG candidates of one frame, finished (:func:`finish_candidates` with ``finish`` =
     (half, sep, box) and ``ng``): (kept, border, close, float32 used).
 
@@ -694,10 +723,11 @@ def detect_frame(photons, read_var, w1, w2, noise_scale, noise_floor, r, block, 
     and line : (3, w + 2 r) float64 work arrays (r the larger radius); scratch32 :
     (5, h, w) and line32 : (3, w + 2 r) float32. noise_scale = threshold · √(DoG kernel
     energy); a pixel's limit is noise_scale · √(max(bg, 0) + read_var + noise_floor), bg
-    the ``q``-th percentile of ``block``-px blocks (:func:`background_grid`) interpolated.
+    the ``q``-th percentile of ``block``-px blocks (:func:`background_grid`, with
+    ``bg_memory`` its memory from frame to frame) interpolated.
     """
     half, sep, box = finish
-    grid = background_grid(photons, block, q)
+    grid = background_grid(photons, block, q, bg_memory)
     big, neg = _to_float32(photons, scratch32[0])
     if 1e-30 < big < 1e30:  # float32 range, far from underflow
         w1f = w1.astype(np.float32)
