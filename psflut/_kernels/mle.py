@@ -10,9 +10,9 @@ The batch kernel takes four named structures, built by ``psflut.fit``:
 
 - :data:`SplineTable`: the spline coefficients, the pupil-power matrix P, the
   geometry vector (indices ``G_*``) and the start scan's defocus planes
-  (``spline.defocus_planes`` at ``FitOptions.scan_d``), with the node maps of the ROI and of the start
-  scan's sub-ROI beside it (numba's parallel loops do not take nested tuples; inside,
-  the kernels see all of it as one :data:`TableView`);
+  (``spline.defocus_planes`` at ``FitOptions.scan_d``), with the node maps of the ROI
+  and of the start scan's sub-ROI beside it (numba's parallel loops do not take nested
+  tuples; inside, the kernels see all of it as one :data:`TableView`);
 - :data:`FitOptions`: the free-parameter mask and the switches of the parameter set;
 - :data:`FitBatch`: per-ROI data, camera term, banks and weights, start values and
   bounds (``bounds[i, LO]``, ``bounds[i, HI]``), and the ROIs not to fit;
