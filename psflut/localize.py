@@ -453,7 +453,7 @@ def _opened(kind, path, open_, *args):
         return open_(path, *args)
     if key not in _OPENED:
         if len(_OPENED) >= 8:
-            _OPENED.pop(next(iter(_OPENED)))
+            _OPENED.pop(next(iter(_OPENED)), None)
         _OPENED[key] = open_(path, *args)
     return _OPENED[key]
 

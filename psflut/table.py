@@ -433,7 +433,7 @@ class PSFTable:
                 if wb != 0.0:
                     acc += wb * self.coefficients[b]
             if len(cache) >= 4:
-                cache.pop(next(iter(cache)))
+                cache.pop(next(iter(cache)), None)  # (threads share tables)
             cache[key] = acc.astype(np.float32)[None]
         return cache[key]
 
@@ -458,7 +458,7 @@ class PSFTable:
             _spline.defocus_planes(coef, td, out)
             out.setflags(write=False)
             if len(cache) >= 4:
-                cache.pop(next(iter(cache)))
+                cache.pop(next(iter(cache)), None)  # (threads share tables)
             cache[key] = out
         return cache[key]
 
