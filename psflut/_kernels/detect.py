@@ -396,23 +396,30 @@ def local_maxima(score, limit, r, rows, cols):
     return n
 
 
+@njit(**NO_REFCOUNT_JIT)
+def _window_moments(score, a, b, r):
+    """(Σ v, Σ i v, Σ j v) of v = max(score, 0) over the (2r+1)² window around (a, b),
+    clipped at the edges, summed in float64 whatever the score's type."""
+    h, w = score.shape
+    s = 0.0
+    sy = 0.0
+    sx = 0.0
+    for i in range(max(a - r, 0), min(a + r + 1, h)):
+        for j in range(max(b - r, 0), min(b + r + 1, w)):
+            v = float(score[i, j])
+            if v > 0.0:
+                s += v
+                sy += i * v
+                sx += j * v
+    return s, sy, sx
+
+
 @njit(**JIT)
 def recentre(score, rows, cols, r):
     """Move each maximum to the rounded (half to even) centroid of max(score, 0) in its
     (2r+1)² window clipped at the edges; in place."""
-    h, w = score.shape
     for k in range(rows.size):
-        a, b = rows[k], cols[k]
-        s = 0.0
-        sy = 0.0
-        sx = 0.0
-        for i in range(max(a - r, 0), min(a + r + 1, h)):
-            for j in range(max(b - r, 0), min(b + r + 1, w)):
-                v = score[i, j]
-                if v > 0.0:
-                    s += v
-                    sy += i * v
-                    sx += j * v
+        s, sy, sx = _window_moments(score, rows[k], cols[k], r)
         if s > 0.0:
             rows[k] = int(np.rint(sy / s))
             cols[k] = int(np.rint(sx / s))
@@ -675,16 +682,7 @@ def centres_sure(score, mag, neg4, rows, cols, r):
     h, w = score.shape
     for k in range(rows.size):
         a, b = rows[k], cols[k]
-        s = 0.0
-        sy = 0.0
-        sx = 0.0
-        for i in range(max(a - r, 0), min(a + r + 1, h)):
-            for j in range(max(b - r, 0), min(b + r + 1, w)):
-                v = float(score[i, j])
-                if v > 0.0:
-                    s += v
-                    sy += i * v
-                    sx += j * v
+        s, sy, sx = _window_moments(score, a, b, r)  # what recentre computes
         if not s > 0.0:
             return False
         cy = sy / s

@@ -211,6 +211,24 @@ def _contract_rows(src, w, first, dst):
 
 
 @njit(**NO_REFCOUNT_JIT)
+def _lateral_stencil(tu, tv, offs, nv, nu, banks, n_banks):
+    """(bu, bv): the first node of a ROI's stencil along u and v (pixel 0 at continuous
+    node indices tu, tv; ``offs`` its node offsets), or (−1, −1) when an index is not
+    finite, the stencil leaves the (nv, nu) grid or a bank is not one of ``n_banks``."""
+    if not (math.isfinite(tu) and math.isfinite(tv)):
+        return -1, -1
+    bu = math.floor(tu) - 1
+    bv = math.floor(tv) - 1
+    last = offs[offs.shape[0] - 1]
+    if bu < 0 or bv < 0 or bu + last >= nu or bv + last >= nv:
+        return -1, -1
+    for b in range(banks.shape[0]):
+        if banks[b] < 0 or banks[b] >= n_banks:
+            return -1, -1
+    return bu, bv
+
+
+@njit(**NO_REFCOUNT_JIT)
 def roi_eval(coef, banks, wts, t, nodes, deriv, scratch, out):
     """One ROI: value, derivatives in tu, tv, td, and extra weight combinations.
 
@@ -251,23 +269,14 @@ def roi_eval(coef, banks, wts, t, nodes, deriv, scratch, out):
     m = offs.shape[0]
     n_comb = wts.shape[0]
     k = banks.shape[0]
-    if not (math.isfinite(tu) and math.isfinite(tv) and math.isfinite(td)):
-        out[:] = 0.0
-        return OUTSIDE
-    iu = math.floor(tu)
-    iv = math.floor(tv)
-    idd = math.floor(td)
-    bu = iu - 1
-    bv = iv - 1
+    bu, bv = _lateral_stencil(tu, tv, offs, nv, nu, banks, coef.shape[0])
+    idd = math.floor(td) if math.isfinite(td) else -1
     bd = idd - 1
-    last = offs[m - 1]
-    if bu < 0 or bv < 0 or bd < 0 or bu + last >= nu or bv + last >= nv or bd + 3 >= nd:
+    if bu < 0 or bd < 0 or bd + 3 >= nd:
         out[:] = 0.0
         return OUTSIDE
-    for b in range(k):
-        if banks[b] < 0 or banks[b] >= coef.shape[0]:
-            out[:] = 0.0
-            return OUTSIDE
+    iu = bu + 1
+    iv = bv + 1
     wu = wgt[0]
     dwu = wgt[1]
     wv = wgt[2]
@@ -352,20 +361,11 @@ def plane_eval(planes_tab, i, banks, wts, tu, tv, nodes, scratch, out):
     nv = planes_tab.shape[2]
     nu = planes_tab.shape[3]
     m = offs.shape[0]
-    if not (math.isfinite(tu) and math.isfinite(tv)) or i < 0 or i >= planes_tab.shape[1]:
+    bu, bv = _lateral_stencil(tu, tv, offs, nv, nu, banks, planes_tab.shape[0])
+    if bu < 0 or i < 0 or i >= planes_tab.shape[1]:
         return OUTSIDE
-    iu = math.floor(tu)
-    iv = math.floor(tv)
-    bu = iu - 1
-    bv = iv - 1
-    last = offs[m - 1]
-    if bu < 0 or bv < 0 or bu + last >= nu or bv + last >= nv:
-        return OUTSIDE
-    for b in range(banks.shape[0]):
-        if banks[b] < 0 or banks[b] >= planes_tab.shape[0]:
-            return OUTSIDE
-    bspline_weights(tu - iu, wu, scratch.wgt[1])
-    bspline_weights(tv - iv, wv, scratch.wgt[3])
+    bspline_weights(tu - (bu + 1), wu, scratch.wgt[1])
+    bspline_weights(tv - (bv + 1), wv, scratch.wgt[3])
     um = np.uint64(m)
     ubu = np.uint64(bu)
     ubv = np.uint64(bv)
