@@ -285,8 +285,8 @@ def _log_many(x, out, ebuf):
 
     x = 2^e · m, m in [1/√2, √2); f = m − 1 (exact), s = f / (2 + f) and
     ln m = f − s (f − 2 T(s²)), T the atanh series to s^22 (truncation < 1e-18 of ln m);
-    e ln 2 in two parts. Within 1 ulp of the correctly rounded logarithm over the
-    float64 range (tested against numpy's).
+    e ln 2 in two parts. Within 1 ulp of numpy's logarithm over the normal float64
+    range, and equal to it for > 95 % of the values (tested).
     """
     n = x.shape[0]
     un = np.uint64(n)
