@@ -569,9 +569,12 @@ def fit_rois(table, rois, theta, phi, params: str = "xydNb", background=None, ph
     geom[mle.G_PIXEL] = table.optics.pixel_size_nm
     geom[mle.G_D0] = g.d0_nm
     geom[mle.G_DD] = g.dd_nm
-    scan_planes = (table.defocus_planes(scan, None if (orient_free or not shared)
-                                        else (float(theta[0]), float(phi[0])))
-                   if scan.size else np.zeros((coef.shape[0], 0, 1, 1)))
+    if scan.size:
+        scan_planes = table.defocus_planes(scan, None if (orient_free or not shared)
+                                           else (float(theta[0]), float(phi[0])))
+    else:  # read-only like the planes: one kernel type (each compiles for ~15 s)
+        scan_planes = np.zeros((coef.shape[0], 0, 1, 1))
+        scan_planes.setflags(write=False)
     spline = mle.SplineTable(coef, table.P, geom, scan_planes)
     opts = mle.FitOptions(free, orient_free, paper_mode, PHOTONS in idx, background is None,
                           photons is not None, scan, max_iter, gof.moments_table(),

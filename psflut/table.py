@@ -434,7 +434,9 @@ class PSFTable:
                     acc += wb * self.coefficients[b]
             if len(cache) >= 4:
                 cache.pop(next(iter(cache)), None)  # (threads share tables)
-            cache[key] = acc.astype(np.float32)[None]
+            one = acc.astype(np.float32)[None]
+            one.setflags(write=False)  # like the table: one kernel type for both
+            cache[key] = one
         return cache[key]
 
     def defocus_planes(self, d_nm, orientation=None) -> np.ndarray:
