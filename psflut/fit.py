@@ -32,7 +32,8 @@ from ._kernels.weights import canonical_orientation
 from .camera import CameraMaps
 from .crb import crb_from_fisher, expected_counts, poisson_fisher
 from .errors import InputError
-from .params import BACKGROUND, PARAM_NAMES, PHI, PHOTONS, THETA, D, X, Y, param_indices
+from .params import (BACKGROUND, GAMMA, PARAM_NAMES, PHI, PHOTONS, THETA, D, X, Y,
+                     param_indices)
 from .status import FitStatus
 from .table import PSFTable
 
@@ -61,6 +62,10 @@ class FitResult:
         Mean background per pixel, photons.
     theta, phi : ndarray
         Orientation used or fitted, rad.
+    gamma : ndarray
+        Rotational constraint γ used or fitted (1: a fixed dipole; 0: freely rotating);
+        with a known moment tensor (``fit_rois(..., moments=M)``), its γ-like anisotropy
+        is not reported and this is 1.
     crb : dict of str to ndarray
         Cramér-Rao bound of each fitted parameter at the estimate (same units).
     loglik : ndarray
@@ -73,6 +78,13 @@ class FitResult:
     p_value : ndarray
         Goodness of fit: the probability, under the fitted model, of a deviance at least
         as large (:func:`psflut.gof.p_value`); 0 where nothing was fitted (BAD_INPUT).
+    ambiguous : ndarray of bool
+        The fitted dipole axis is not determined by the data (orientation fits only;
+        False otherwise): a second start reached a likelihood within
+        :data:`AMBIGUOUS_LOGLIK` of the best with an axis more than
+        :data:`AMBIGUOUS_ANGLE_DEG` away, or the axis's CRB
+        sqrt(crb_θ² + sin²θ crb_φ²) exceeds :data:`UNDETERMINED_AXIS_RAD` (γ near 0,
+        too few photons).
     """
 
     params: str
@@ -83,12 +95,14 @@ class FitResult:
     background: np.ndarray
     theta: np.ndarray
     phi: np.ndarray
+    gamma: np.ndarray
     crb: dict
     loglik: np.ndarray
     iterations: np.ndarray
     status: np.ndarray
     deviance: np.ndarray
     p_value: np.ndarray
+    ambiguous: np.ndarray
 
     def __len__(self) -> int:
         return self.x_nm.size
@@ -146,40 +160,64 @@ def best_of(results) -> tuple[FitResult, np.ndarray, np.ndarray]:
     return FitResult(**best), choice, margin
 
 
-#: Starts of an orientation fit without a given orientation: θ = π/4 and four azimuths.
-#: One start leaves ~0.5 % of fits in a wrong orientation, 20 nm or more off in x, y
-#: (N = 5·10⁴…5·10⁵, 100 background photons per pixel); four remove them.
+#: Starts of the older multi-start orientation fit (``fit_orientation(...,
+#: starts=ORIENTATION_STARTS)``): θ = π/4 and four azimuths. The default start needs no
+#: search over orientations (the moment start of :func:`fit_orientation`).
 ORIENTATION_STARTS = tuple((math.pi / 4, math.pi / 4 + k * math.pi / 2) for k in range(4))
+#: ``ambiguous``: another start within this log-likelihood of the best ...
+AMBIGUOUS_LOGLIK = 1.0
+#: ... with a dipole axis more than this many degrees away (μ ≡ −μ);
+AMBIGUOUS_ANGLE_DEG = 10.0
+#: or the axis's own CRB, sqrt(crb_θ² + sin²θ crb_φ²), above this (rad; ~29°).
+UNDETERMINED_AXIS_RAD = 0.5
 
 
-def fit_orientation(table, rois, starts=ORIENTATION_STARTS, params="xydNb+thetaphi",
+def fit_orientation(table, rois, starts=None, params="xydNb+thetaphi",
                     **kwargs) -> tuple[FitResult, np.ndarray]:
-    """Fit with the orientation free from several starts; the best likelihood wins.
+    """Fit with the orientation free (and γ, with ``params="xydNb+thetaphi+gamma"``).
+
+    The default start needs no search over orientations: at each defocus of the start
+    scan the ROI's image is linear in the dipole's six second moments, so a weighted
+    linear solve gives the moment tensor M, whose principal axis starts θ, φ (and whose
+    eigenvalues start γ and N); where the second eigenvalue exceeds
+    ``mle.ALT_RATIO`` of the first, the second axis is tried as well and the better
+    likelihood kept. Position, defocus, N and bg are then fitted with the orientation
+    held, then everything together.
 
     Parameters
     ----------
     table, rois, params, **kwargs
         As :func:`fit_rois` (``params`` must fit the orientation).
-    starts : sequence of (θ, φ), rad
+    starts : sequence of (θ, φ), rad, optional
+        Instead of the moment start: fit from each of these orientations (with the
+        defocus scan at that orientation) and keep the best likelihood
+        (:data:`ORIENTATION_STARTS` is the older default; also used when ``d_start_nm``
+        is given, since the moment start needs the scan).
 
     Returns
     -------
     result : FitResult
     ambiguous : (n,) bool ndarray
-        Another start reached a likelihood within 1 of the best in an orientation more
-        than 10° away: the data do not pin the orientation down.
+        ``result.ambiguous``: the data do not pin the dipole axis down.
     """
-    if "theta" not in params:
+    if not isinstance(params, str) or "theta" not in params:
         raise InputError(f"fit_orientation needs a parameter set that fits θ, got {params!r}")
+    if starts is None and kwargs.get("d_start_nm") is None:
+        res = _fit(table, rois, math.pi / 4, math.pi / 4, params=params, moment_start=True,
+                   **kwargs)
+        return res, res.ambiguous
+    if starts is None:
+        starts = ORIENTATION_STARTS
     fits = [fit_rois(table, rois, t, p, params=params, **kwargs) for t, p in starts]
     best, choice, _ = best_of(fits)
     axis = [_axis(f.theta, f.phi) for f in fits]
     chosen = np.stack(axis)[choice, np.arange(choice.size)]
-    ambiguous = np.zeros(choice.size, bool)
+    ambiguous = best.ambiguous.copy()
     for f, a in zip(fits, axis):
-        close = (f.loglik > best.loglik - 1.0) & (f.status < FitStatus.BAD_INPUT)
-        far = np.abs(np.sum(a * chosen, axis=1)) < math.cos(math.radians(10.0))
+        close = (f.loglik > best.loglik - AMBIGUOUS_LOGLIK) & (f.status < FitStatus.BAD_INPUT)
+        far = np.abs(np.sum(a * chosen, axis=1)) < math.cos(math.radians(AMBIGUOUS_ANGLE_DEG))
         ambiguous |= close & far
+    best.ambiguous = ambiguous
     return best, ambiguous
 
 
@@ -293,6 +331,8 @@ def fit_direct(model, rois, theta, phi, params: str = "xyd", background=None, ph
     """
     idx = param_indices(params)
     names = [PARAM_NAMES[i] for i in idx]
+    if GAMMA in idx:
+        raise InputError("fit_direct fits fixed dipoles; fit γ with a table (fit_orientation)")
     if start not in ("scan", "paper"):
         raise InputError(f"start must be 'scan' or 'paper', got {start!r}")
     rois = np.asarray(rois, float)
@@ -346,7 +386,7 @@ def fit_direct(model, rois, theta, phi, params: str = "xyd", background=None, ph
         best = None
         for sx, sy, sd, sn in starts:
             fixed = {"x": sx, "y": sy, "d": sd, "photons": sn, "background": bg,
-                     "theta": theta[i], "phi": phi[i]}
+                     "theta": theta[i], "phi": phi[i], "gamma": 1.0}
             scales = [_SCALES.get(k) or max(0.05 * fixed[k], 1.0) for k in names]
             prob = _Problem(model, z, fixed, params, scales, roi, oversampling, paper_mode)
             u0 = np.array([fixed[k] / s for k, s in zip(names, scales)])
@@ -394,8 +434,9 @@ def fit_direct(model, rois, theta, phi, params: str = "xyd", background=None, ph
                                      len(idx) + paper_mode), 0.0)
     return FitResult(params=params, x_nm=out["x"], y_nm=out["y"], d_nm=out["d"],
                      photons=out["photons"], background=out["background"],
-                     theta=out["theta"], phi=out["phi"], crb=crb, loglik=loglik,
-                     iterations=iterations, status=status, deviance=dev, p_value=p)
+                     theta=out["theta"], phi=out["phi"], gamma=np.ones(n), crb=crb,
+                     loglik=loglik, iterations=iterations, status=status, deviance=dev,
+                     p_value=p, ambiguous=np.zeros(n, bool))
 
 
 def _least_squares(prob: _Problem, u0: np.ndarray) -> np.ndarray:
@@ -422,7 +463,7 @@ _PHOTONS_FLOOR = 1.0
 
 def fit_rois(table, rois, theta, phi, params: str = "xydNb", background=None, photons=None,
              camera=None, max_iter: int = 50, d_start_nm=None,
-             scan_step_nm: float = SCAN_STEP_NM) -> FitResult:
+             scan_step_nm: float = SCAN_STEP_NM, moments=None) -> FitResult:
     """Maximum-likelihood fit of ROIs with a PSF table (numba, parallel over ROIs).
 
     Parameters
@@ -440,7 +481,10 @@ def fit_rois(table, rois, theta, phi, params: str = "xydNb", background=None, ph
     params : str
         ``"xydNb"`` (default), ``"xyd"`` (the paper: background given or from the ROI
         rim, N = sum(ROI − bg) with the ROI-normalised model unless ``photons`` is
-        given), ``"xydNb+theta"``, ``"xydNb+thetaphi"`` (dipole-basis tables only).
+        given), ``"xydNb+theta"``, ``"xydNb+thetaphi"``, ``"xydNb+thetaphi+gamma"``
+        (dipole-basis tables only; γ the rotational constraint of a wobbling dipole,
+        docs/fitting.md). From a poor start an orientation fit may end in a wrong
+        orientation: :func:`fit_orientation` starts it from the data.
     background : float or (n,) array_like, optional
         Mean background per pixel, photons: fixed for ``xyd``, the start value
         otherwise. Default: the mean of the ROI's one-pixel rim.
@@ -460,6 +504,12 @@ def fit_rois(table, rois, theta, phi, params: str = "xydNb", background=None, ph
         start, for example).
     scan_step_nm : float
         Step of the defocus scan over the table's usable range, nm.
+    moments : (3, 3) or (n, 3, 3) array_like, optional
+        A known second-moment tensor of the emission dipole instead of θ, φ (which must
+        then be None): symmetric, positive semidefinite, any scale (a fixed dipole's is
+        μμᵀ, a partially mobile one's γ μμᵀ + (1 − γ) I/3). Dipole-basis tables only;
+        the result reports its principal axis as θ, φ and
+        (λ1 − (λ2 + λ3)/2) / tr M as γ.
 
     Returns
     -------
@@ -483,6 +533,15 @@ def fit_rois(table, rois, theta, phi, params: str = "xydNb", background=None, ph
     >>> bool(abs(np.median(res.d_nm - truth.d_nm)) < 20)
     True
     """
+    return _fit(table, rois, theta, phi, params, background, photons, camera, max_iter,
+                d_start_nm, scan_step_nm, moments, moment_start=False)
+
+
+def _fit(table, rois, theta, phi, params="xydNb", background=None, photons=None, camera=None,
+         max_iter=50, d_start_nm=None, scan_step_nm=SCAN_STEP_NM, moments=None,
+         moment_start=False) -> FitResult:
+    """:func:`fit_rois`; ``moment_start`` starts an orientation fit from the moment
+    solve of the defocus scan (:func:`fit_orientation`) instead of ``theta``, ``phi``."""
     if not isinstance(table, PSFTable):
         raise InputError(f"table must be a PSFTable, got {type(table).__name__}")
     if not isinstance(params, str):
@@ -510,9 +569,19 @@ def fit_rois(table, rois, theta, phi, params: str = "xydNb", background=None, ph
     n = rois.shape[0]
     if n == 0:
         raise InputError("rois is empty")
-    shared = np.ndim(theta) == 0 and np.ndim(phi) == 0
-    theta = per_roi("theta", theta, n)
-    phi = per_roi("phi", phi, n)
+    if moments is not None:
+        if theta is not None or phi is not None:
+            raise InputError("give either theta and phi or moments, not both")
+        if orient_free:
+            raise InputError(f"params {params!r} fit the orientation; moments fixes it")
+        shared = np.ndim(moments) == 2
+        moments = table.check_moments(moments, n)
+        theta, phi, gamma = _moment_axes(moments)
+    else:
+        shared = np.ndim(theta) == 0 and np.ndim(phi) == 0
+        theta = per_roi("theta", theta, n)
+        phi = per_roi("phi", phi, n)
+        gamma = np.ones(n)
     # Start values (rim background, sum, centroid) and the no-signal check happen in the
     # kernel, per ROI and in parallel; here only what needs the whole array: bad rows.
     if camera is None:
@@ -546,13 +615,14 @@ def fit_rois(table, rois, theta, phi, params: str = "xydNb", background=None, ph
             raise InputError("photons must be > 0")
     start[:, THETA] = theta
     start[:, PHI] = phi
+    start[:, GAMMA] = 1.0
     bounds = np.empty((n, 2, mle.N_PARAMS))
-    bounds[:, mle.LO] = (-lim, -lim, g.usable_d_min_nm, _PHOTONS_FLOOR, 0.0, -1e3, -1e3)
-    bounds[:, mle.HI] = (lim, lim, g.usable_d_max_nm, np.inf, np.inf, 1e3, 1e3)
+    bounds[:, mle.LO] = (-lim, -lim, g.usable_d_min_nm, _PHOTONS_FLOOR, 0.0, -1e3, -1e3, 0.0)
+    bounds[:, mle.HI] = (lim, lim, g.usable_d_max_nm, np.inf, np.inf, 1e3, 1e3, 1.0)
     free = np.zeros(mle.N_PARAMS, bool)
     free[list(idx)] = True
 
-    coef, banks, wts = _fit_banks(table, theta, phi, orient_free, shared)
+    coef, banks, wts = _fit_banks(table, theta, phi, orient_free, shared, moments)
     if d_start_nm is None:
         if not (isinstance(scan_step_nm, (int, float, np.number))
                 and scan_step_nm >= g.dd_nm):
@@ -570,15 +640,19 @@ def fit_rois(table, rois, theta, phi, params: str = "xydNb", background=None, ph
     geom[mle.G_D0] = g.d0_nm
     geom[mle.G_DD] = g.dd_nm
     if scan.size:
-        scan_planes = table.defocus_planes(scan, None if (orient_free or not shared)
-                                           else (float(theta[0]), float(phi[0])))
+        if orient_free or not shared:
+            scan_planes = table.defocus_planes(scan)
+        elif moments is not None:
+            scan_planes = table.defocus_planes(scan, moments=moments[0])
+        else:
+            scan_planes = table.defocus_planes(scan, (float(theta[0]), float(phi[0])))
     else:  # read-only like the planes: one kernel type (each compiles for ~15 s)
         scan_planes = np.zeros((coef.shape[0], 0, 1, 1))
         scan_planes.setflags(write=False)
     spline = mle.SplineTable(coef, table.P, geom, scan_planes)
     opts = mle.FitOptions(free, orient_free, paper_mode, PHOTONS in idx, background is None,
                           photons is not None, scan, max_iter, gof.moments_table(),
-                          gof.kernel_grid())
+                          gof.kernel_grid(), bool(moment_start and orient_free and scan.size))
     out = mle.FitOutput(np.zeros((n, mle.N_PARAMS)), np.zeros((n, mle.N_PARAMS)),
                         np.zeros((n, mle.N_INFO)))
     kernel = mle.fit_serial if n <= _spline.SERIAL_MAX else mle.fit_batch
@@ -588,13 +662,19 @@ def fit_rois(table, rois, theta, phi, params: str = "xydNb", background=None, ph
     status = info[:, mle.INFO_STATUS].astype(np.int64)
     bad = status == FitStatus.BAD_INPUT
     p_out[bad] = 0.0
+    ambiguous = np.zeros(n, bool)
     if orient_free:
         for i in np.flatnonzero(~bad):
             p_out[i, THETA], p_out[i, PHI], _ = canonical_orientation(float(p_out[i, THETA]),
                                                                      float(p_out[i, PHI]))
+        ambiguous = _ambiguous(p_out[:, THETA], out.crb[:, THETA], out.crb[:, PHI],
+                               info[:, mle.INFO_ALT_MARGIN], info[:, mle.INFO_ALT_ANGLE]) & ~bad
+    else:
+        p_out[:, GAMMA] = gamma
     return FitResult(params=params, x_nm=p_out[:, X], y_nm=p_out[:, Y], d_nm=p_out[:, D],
                      photons=p_out[:, PHOTONS], background=p_out[:, BACKGROUND],
-                     theta=p_out[:, THETA], phi=p_out[:, PHI],
+                     theta=p_out[:, THETA], phi=p_out[:, PHI], gamma=p_out[:, GAMMA],
+                     ambiguous=ambiguous,
                      crb={k: out.crb[:, i] for k, i in zip(names, idx)},
                      loglik=np.where(bad, 0.0, info[:, mle.INFO_LOGLIK]),
                      iterations=info[:, mle.INFO_ITERATIONS].astype(np.int64),
@@ -604,7 +684,25 @@ def fit_rois(table, rois, theta, phi, params: str = "xydNb", background=None, ph
                          info[:, mle.INFO_DEV_VAR], len(idx) + paper_mode)))
 
 
-def _fit_banks(table, theta, phi, orient_free, shared):
+def _ambiguous(theta, crb_theta, crb_phi, alt_margin, alt_angle):
+    """Per fit: the dipole axis is not determined (see :attr:`FitResult.ambiguous`)."""
+    axis_sd = np.hypot(crb_theta, np.sin(theta) * crb_phi)
+    two_modes = (alt_margin < AMBIGUOUS_LOGLIK) & (alt_angle > math.radians(AMBIGUOUS_ANGLE_DEG))
+    return two_modes | ~(axis_sd <= UNDETERMINED_AXIS_RAD)
+
+
+def _moment_axes(moments):
+    """θ, φ of the principal axis (μz >= 0) and γ = (λ1 − (λ2 + λ3)/2) / tr M of (n, 3, 3)
+    moment tensors."""
+    vals, vecs = np.linalg.eigh(moments)  # ascending
+    mu = vecs[:, :, 2] * np.where(vecs[:, 2:3, 2] < 0, -1.0, 1.0)
+    theta = np.arccos(np.clip(mu[:, 2], -1.0, 1.0))
+    phi = np.mod(np.arctan2(mu[:, 1], mu[:, 0]), 2 * math.pi)
+    gamma = (vals[:, 2] - 0.5 * (vals[:, 0] + vals[:, 1])) / vals.sum(axis=1)
+    return theta, phi, np.clip(gamma, 0.0, 1.0)
+
+
+def _fit_banks(table, theta, phi, orient_free, shared, moments=None):
     """Coefficients, per-ROI banks (n, k) and weights (n, 1, k) for the fit kernel.
 
     One orientation given for all ROIs (scalars, the common case) precombines the table
@@ -618,7 +716,9 @@ def _fit_banks(table, theta, phi, orient_free, shared):
         banks, _ = table.bank_weights(theta, phi)
         return table.coefficients, banks, np.ones((n, 1, banks.shape[1]))
     if shared:
-        coef = table.combined(float(theta[0]), float(phi[0]))
+        coef = (table.combined(float(theta[0]), float(phi[0])) if moments is None
+                else table.combined(moments=moments[0]))
         return coef, np.zeros((n, 1), np.int64), np.ones((n, 1, 1))
-    banks, w = table.bank_weights(theta, phi)
+    banks, w = (table.bank_weights(theta, phi) if moments is None
+                else table.moment_weights(moments))
     return table.coefficients, banks, w

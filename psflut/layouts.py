@@ -109,7 +109,7 @@ class DipoleBasis(Layout):
     def bank_weights(self, theta, phi, P, cfg):
         n = theta.size
         w = np.empty((n, 3, 6))
-        _weights.basis_bank_weights_batch(theta, phi, P, w)
+        _weights.basis_bank_weights_batch(theta, phi, np.ones(n), P, w)
         return np.ascontiguousarray(np.broadcast_to(np.arange(6, dtype=np.int64), (n, 6))), w
 
     def write_extras(self, f, table) -> None:
@@ -155,7 +155,7 @@ class OrientationGrid(Layout):
     def banks_from_basis(self, basis, P, cfg, progress=False):
         tt, pp = self._flat_nodes(cfg)
         w = np.empty((tt.size, 3, 6))
-        _weights.basis_bank_weights_batch(tt, pp, P, w)
+        _weights.basis_bank_weights_batch(tt, pp, np.ones(tt.size), P, w)
         coef = np.empty((tt.size,) + basis.shape[1:], np.float32)
         flat = basis.reshape(6, -1)
         for i in tqdm(range(tt.size), desc="orientations", unit="bank", disable=not progress,

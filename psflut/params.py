@@ -9,14 +9,15 @@ from __future__ import annotations
 from .errors import InputError
 
 __all__ = ["PARAM_NAMES", "PARAM_UNITS", "PARAM_SETS", "X", "Y", "D", "PHOTONS",
-           "BACKGROUND", "THETA", "PHI", "param_indices"]
+           "BACKGROUND", "THETA", "PHI", "GAMMA", "param_indices"]
 
 #: The full parameter layout, in this order.
-PARAM_NAMES = ("x", "y", "d", "photons", "background", "theta", "phi")
-X, Y, D, PHOTONS, BACKGROUND, THETA, PHI = range(len(PARAM_NAMES))
+PARAM_NAMES = ("x", "y", "d", "photons", "background", "theta", "phi", "gamma")
+X, Y, D, PHOTONS, BACKGROUND, THETA, PHI, GAMMA = range(len(PARAM_NAMES))
 #: Units of each parameter (background is the mean per pixel, b² in the paper's terms).
 PARAM_UNITS = {"x": "nm", "y": "nm", "d": "nm", "photons": "photons",
-               "background": "photons/pixel", "theta": "rad", "phi": "rad"}
+               "background": "photons/pixel", "theta": "rad", "phi": "rad",
+               "gamma": "1 (rotational constraint: 1 fixed, 0 freely rotating)"}
 
 #: Parameter sets: ``xyd`` is the paper's (photons and background known or fixed).
 PARAM_SETS = {
@@ -24,6 +25,7 @@ PARAM_SETS = {
     "xydNb": (X, Y, D, PHOTONS, BACKGROUND),
     "xydNb+theta": (X, Y, D, PHOTONS, BACKGROUND, THETA),
     "xydNb+thetaphi": (X, Y, D, PHOTONS, BACKGROUND, THETA, PHI),
+    "xydNb+thetaphi+gamma": (X, Y, D, PHOTONS, BACKGROUND, THETA, PHI, GAMMA),
 }
 
 

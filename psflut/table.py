@@ -41,6 +41,7 @@ from .direct import DirectPSF
 from .errors import InputError, TableError
 from .layouts import get_layout
 from .optics import OpticalSystem
+from .orientation import BASIS_PAIRS
 from .recipe import Recipe, TableConfig
 
 __all__ = ["PSFTable", "TableGrid", "build_table", "build_or_open", "update_manifest",
@@ -416,18 +417,62 @@ class PSFTable:
             w = w[:, :1]
         return np.ascontiguousarray(banks), np.ascontiguousarray(w)
 
-    def combined(self, theta: float, phi: float) -> np.ndarray:
-        """The table collapsed to one bank for one orientation, (1, n_d, n_v, n_u) float32.
+    def check_moments(self, moments, n: int) -> np.ndarray:
+        """Validated second-moment tensors, (n, 3, 3) float64: one (3, 3) for all ROIs or
+        one per ROI; symmetric, positive semidefinite, finite, with tr(PM) > 0 (a
+        dipole-basis table only)."""
+        if not self.layout_rule.fits_orientation:
+            raise InputError(f"moments need a dipole-basis table, not a {self.layout} table")
+        m = np.asarray(moments, float)
+        if m.shape == (3, 3):
+            m = np.broadcast_to(m, (n, 3, 3))
+        if m.shape != (n, 3, 3):
+            raise InputError(f"moments must have shape (3, 3) or ({n}, 3, 3), got {m.shape}")
+        if not np.all(np.isfinite(m)):
+            raise InputError("moments must be finite")
+        scale = np.abs(m).max(axis=(1, 2))
+        if np.any(np.abs(m - m.transpose(0, 2, 1)).max(axis=(1, 2)) > 1e-9 * scale):
+            raise InputError("moments must be symmetric")
+        if np.any(np.linalg.eigvalsh(m)[:, 0] < -1e-9 * scale):
+            raise InputError("moments must be positive semidefinite (a second-moment tensor)")
+        if not np.all(np.einsum("ij,nji->n", self.P, m) > 0):
+            raise InputError("moments must carry power: tr(PM) > 0")
+        return np.ascontiguousarray(m)
+
+    def moment_weights(self, moments):
+        """Banks and weights of second-moment tensors (n, 3, 3) (checked by
+        :meth:`check_moments`): ``(Mxx, Myy, Mzz, 2Mxy, 2Mxz, 2Myz) / tr(PM)``.
+
+        Returns
+        -------
+        banks : (n, 6) int64 ndarray
+        weights : (n, 1, 6) float64 ndarray
+        """
+        m = np.asarray(moments, float)
+        c = np.stack([m[:, a, b] * (1.0 if a == b else 2.0) for a, b in BASIS_PAIRS], axis=1)
+        w = c / np.einsum("ij,nji->n", self.P, m)[:, None]
+        banks = np.broadcast_to(np.arange(6, dtype=np.int64), (m.shape[0], 6))
+        return np.ascontiguousarray(banks), np.ascontiguousarray(w[:, None, :])
+
+    def combined(self, theta: float | None = None, phi: float | None = None,
+                 moments=None) -> np.ndarray:
+        """The table collapsed to one bank for one orientation (or one second-moment
+        tensor ``moments`` (3, 3), checked), (1, n_d, n_v, n_u) float32.
 
         ``Σ_b w_b(θ, φ) · coef_b``, combined in float64 and stored as float32 like the
         table (splines are linear in their coefficients, so the only difference from the
         per-bank evaluation is that rounding: ~1e-5 nm in fitted positions). The last few
         orientations are kept, so repeated fits with one orientation pay for this once.
         """
-        key = (float(theta), float(phi))
+        if moments is not None:
+            m = np.asarray(moments, float)
+            key = ("moments",) + tuple(m.ravel().tolist())
+        else:
+            key = (float(theta), float(phi))
         cache = self._combined
         if key not in cache:
-            banks, w = self.bank_weights(np.array([theta]), np.array([phi]))
+            banks, w = (self.bank_weights(np.array([theta]), np.array([phi]))
+                        if moments is None else self.moment_weights(m[None]))
             acc = np.zeros(self.coefficients.shape[1:])
             for b, wb in zip(banks[0], w[0, 0]):
                 if wb != 0.0:
@@ -439,15 +484,16 @@ class PSFTable:
             cache[key] = one
         return cache[key]
 
-    def defocus_planes(self, d_nm, orientation=None) -> np.ndarray:
+    def defocus_planes(self, d_nm, orientation=None, moments=None) -> np.ndarray:
         """The table at fixed defocus values, (n_banks, n, n_v, n_u) float64: each bank's
         defocus B-spline summed at every ``d_nm`` (n,), a lateral spline per value (the
         fitter's start scan evaluates these; ~1e-16 from summing the defocus weights
-        at every node). ``orientation`` (θ, φ), rad: of :meth:`combined`'s one bank
-        instead. The last few are kept.
+        at every node). ``orientation`` (θ, φ), rad, or ``moments`` (3, 3): of
+        :meth:`combined`'s one bank instead. The last few are kept.
         """
         d_nm = tuple(float(d) for d in np.atleast_1d(d_nm))
-        key = (d_nm, None if orientation is None else tuple(map(float, orientation)))
+        key = (d_nm, None if orientation is None else tuple(map(float, orientation)),
+               None if moments is None else tuple(np.asarray(moments, float).ravel().tolist()))
         cache = self._defocus_planes
         if key not in cache:
             g = self.grid
@@ -455,7 +501,9 @@ class PSFTable:
             nd = self.coefficients.shape[1]
             if np.any(~np.isfinite(td) | (np.floor(td) < 1) | (np.floor(td) + 2 >= nd)):
                 raise InputError(f"defocus planes outside the table's grid: {d_nm} nm")
-            coef = self.coefficients if orientation is None else self.combined(*orientation)
+            coef = (self.combined(moments=moments) if moments is not None
+                    else self.coefficients if orientation is None
+                    else self.combined(*orientation))
             out = np.empty((coef.shape[0], td.size) + coef.shape[2:])
             _spline.defocus_planes(coef, td, out)
             out.setflags(write=False)

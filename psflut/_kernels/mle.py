@@ -32,8 +32,8 @@ from ._flags import JIT, NO_REFCOUNT_JIT, PARALLEL_JIT
 from .spline import CHUNK, OK, OUTSIDE, eval_scratch, plane_eval, roi_eval
 from .weights import basis_bank_weights
 
-X, Y, D, PHOTONS, BACKGROUND, THETA, PHI = range(7)
-N_PARAMS = 7
+X, Y, D, PHOTONS, BACKGROUND, THETA, PHI, GAMMA = range(8)
+N_PARAMS = 8
 #: Rows of :func:`_score_fisher`'s scratch: the Jacobian, residual weights, 1/μ, ones.
 JAC_ROWS = N_PARAMS + 3
 
@@ -44,14 +44,19 @@ CONVERGED, MAX_ITERATIONS, HIT_BOUND, BAD_INPUT, FAILED = range(5)
 #: first defocus node (nm), defocus step (nm).
 G_S, G_HALF, G_PIXEL, G_D0, G_DD = range(5)
 N_GEOM = 5
-#: Rows of a ROI's bounds (2, 7): lower and upper bound of each parameter.
+#: Rows of a ROI's bounds (2, 8): lower and upper bound of each parameter.
 LO, HI = 0, 1
 #: Info columns: log-likelihood (with ln z!), iterations, status; the Poisson deviance
 #: against the saturated model and the sums over pixels of its mean and variance under
-#: the fitted model (``psflut.gof``).
-INFO_LOGLIK, INFO_ITERATIONS, INFO_STATUS, INFO_DEVIANCE, INFO_DEV_MEAN, INFO_DEV_VAR = \
-    range(6)
-N_INFO = 6
+#: the fitted model (``psflut.gof``); with the moment start, the log-likelihood margin of
+#: the kept orientation over the second start's (inf when there was none) and the angle
+#: between their dipole axes (rad, μ ≡ −μ), and the moment tensor's eigenvalue ratio
+#: λ2/λ1 at the start.
+(INFO_LOGLIK, INFO_ITERATIONS, INFO_STATUS, INFO_DEVIANCE, INFO_DEV_MEAN, INFO_DEV_VAR,
+ INFO_ALT_MARGIN, INFO_ALT_ANGLE, INFO_EIG_RATIO) = range(9)
+N_INFO = 9
+#: A second start (the moment tensor's second axis) where λ2/λ1 exceeds this.
+ALT_RATIO = 0.5
 #: The deviance-moments grid vector: ln μ of the first node, node spacing, node count,
 #: and the 1/μ² coefficient of the variance's large-μ series.
 GOF_START, GOF_STEP, GOF_N, GOF_C = range(4)
@@ -61,7 +66,7 @@ TableView = namedtuple("TableView", ["coef", "P", "geom", "scan_planes", "nodes"
                                      "scan_nodes"])
 FitOptions = namedtuple("FitOptions", ["free", "orient_free", "roi_norm", "n_in_scan",
                                        "estimate_bg", "n_fixed", "scan_d", "max_iter",
-                                       "gof_table", "gof_grid"])
+                                       "gof_table", "gof_grid", "moment_start"])
 FitBatch = namedtuple("FitBatch", ["z", "v", "banks", "wts", "start", "bounds", "bad"])
 FitOutput = namedtuple("FitOutput", ["params", "crb", "info"])
 #: One ROI of a batch (row views of :data:`FitBatch`).
@@ -74,11 +79,13 @@ FitScratch = namedtuple("FitScratch", [
     "jac",                                               # per-pixel Jacobian, weights
     "lscan", "nscan", "info2", "p", "trial",             # start scan, state
     "comb", "comb_ok", "bank0", "wt1",                   # the ROI's combined bank
-    "lx", "ly", "le"])                                   # logarithms (_log_many)
+    "lx", "ly", "le",                                    # logarithms (_log_many)
+    "bimg", "m3", "v3", "l3", "oscan", "alt", "bank1",   # moment start
+    "wheld", "p0", "pstart", "pbest", "cbest"])          # held orientation, starts
 
 #: Convergence: every free parameter's last step below these (nm, nm, nm, relative N,
 #: relative bg, rad, rad); far below any CRB, so stopping never costs precision.
-STEP_TOL = np.array([1e-4, 1e-4, 1e-3, 1e-7, 1e-7, 1e-6, 1e-6])
+STEP_TOL = np.array([1e-4, 1e-4, 1e-3, 1e-7, 1e-7, 1e-6, 1e-6, 1e-6])
 #: ... or the Newton decrement ½ gᵀF⁻¹g (the log-likelihood a full Newton step would
 #: still gain) below this: the remaining distance to the optimum is then below 0.002 CRB.
 LOGLIK_TOL = 2e-6
@@ -98,7 +105,7 @@ def fit_scratch(roi, m, n_banks, n_comb, n_scan, comb_shape):
     return FitScratch(
         np.empty((roi, roi)), np.empty((roi, roi)),
         eval_scratch(m, roi, n_comb, n_banks), np.empty((3 + n_comb, roi, roi)),
-        np.empty((roi, roi)), np.zeros((k, roi, roi)), np.empty((3, 6)),
+        np.empty((roi, roi)), np.zeros((k, roi, roi)), np.empty((4, 6)),
         np.empty((roi, roi)),
         np.empty(k), np.empty((k, k)), np.empty((k, k)), np.empty((k, k)), np.empty(k),
         np.empty(k), np.zeros(k, np.bool_),
@@ -106,7 +113,10 @@ def fit_scratch(roi, m, n_banks, n_comb, n_scan, comb_shape):
         jac,
         np.empty(n_scan), np.empty(n_scan), np.empty(N_INFO), np.empty(k), np.empty(k),
         np.empty((1, nd, nv, nu)), np.zeros(nd, np.bool_), np.zeros(1, np.int64),
-        np.ones((1, 1)), np.empty(npx), np.empty(npx), np.empty(npx))
+        np.ones((1, 1)), np.empty(npx), np.empty(npx), np.empty(npx),
+        np.empty((6, roi, roi)), np.empty((3, 3)), np.empty((3, 3)), np.empty(3),
+        np.empty((max(n_scan, 1), 6)), np.zeros(3), np.zeros(1, np.int64),
+        np.empty((1, 6)), np.empty(k), np.empty(k), np.empty(k), np.empty(k))
 
 
 @njit(**NO_REFCOUNT_JIT)
@@ -164,7 +174,7 @@ def _add_banks(coef, banks, wts, b, q, add, c):
 @njit(**NO_REFCOUNT_JIT)
 def _evaluate(p, tab, banks, wts, opts, nodes, deriv, s, psf):
     """Model PSF at parameters ``p`` into ``psf`` (R, R; R from ``nodes``) and, if
-    ``deriv``, its parameter derivatives into ``s.dpsf`` (7, R, R). Returns the status
+    ``deriv``, its parameter derivatives into ``s.dpsf`` (8, R, R). Returns the status
     of :func:`spline.roi_eval`. With a fixed orientation over several banks, the ROI's
     combined bank is evaluated (:func:`uses_combined_bank`)."""
     if uses_combined_bank(opts.orient_free, banks.shape[0]):
@@ -178,26 +188,27 @@ def _evaluate(p, tab, banks, wts, opts, nodes, deriv, s, psf):
         if math.isfinite(td):
             _combine_planes(tab.coef, banks, wts, math.floor(td) - 1, s.comb, s.comb_ok)
         return _model(p, s.comb, tab.P, tab.geom, s.bank0, s.wt1,
-                      (opts.orient_free, opts.roi_norm), nodes, deriv, s.ev,
+                      (opts.orient_free, opts.roi_norm, False), nodes, deriv, s.ev,
                       (s.kout, psf, s.dpsf, s.wbuf))
-    return _model(p, tab.coef, tab.P, tab.geom, banks, wts, (opts.orient_free, opts.roi_norm),
-                  nodes, deriv, s.ev, (s.kout, psf, s.dpsf, s.wbuf))
+    return _model(p, tab.coef, tab.P, tab.geom, banks, wts,
+                  (opts.orient_free, opts.roi_norm, opts.free[GAMMA]), nodes, deriv, s.ev,
+                  (s.kout, psf, s.dpsf, s.wbuf))
 
 
 @njit(**NO_REFCOUNT_JIT)
 def _model(p, coef, P, geom, banks, wts, flags, nodes, deriv, ev, bufs):
     """:func:`_evaluate` on plain arrays (the hot path: calls that pass whole structures
-    cost their every array). ``flags`` = (orientation free, ROI normalisation); ``bufs``
-    = (kout, psf, dpsf, wbuf)."""
-    orient_free, roi_norm = flags
+    cost their every array). ``flags`` = (orientation free, ROI normalisation, γ free);
+    ``bufs`` = (kout, psf, dpsf, wbuf)."""
+    orient_free, roi_norm, gamma_free = flags
     kout, psf, dpsf, wbuf = bufs
     roi = nodes.loc.shape[0]
     sn = geom[G_S]
     tu, tv = _lateral(p, geom, roi)
     td = (p[D] - geom[G_D0]) / geom[G_DD]
     if orient_free:
-        basis_bank_weights(p[THETA], p[PHI], P, wbuf)
-        w = wbuf if deriv else wbuf[:1]
+        basis_bank_weights(p[THETA], p[PHI], p[GAMMA], P, wbuf)
+        w = wbuf[:4 if gamma_free else 3] if deriv else wbuf[:1]
     else:
         w = wts
     st = roi_eval(coef, banks, w, (tu, tv, td), nodes, deriv, ev, kout)
@@ -216,12 +227,14 @@ def _model(p, coef, P, geom, banks, wts, flags, nodes, deriv, ev, bufs):
                 if orient_free:
                     dpsf[THETA, i, j] = kout[4, i, j]
                     dpsf[PHI, i, j] = kout[5, i, j]
+                    if gamma_free:
+                        dpsf[GAMMA, i, j] = kout[6, i, j]
     if roi_norm:  # the paper's convention: PSF renormalised over the ROI (quotient rule)
         total = psf.sum()
         psf /= total
         if deriv:
-            for k in (X, Y, D, THETA, PHI):
-                if k >= THETA and not orient_free:
+            for k in (X, Y, D, THETA, PHI, GAMMA):
+                if (k >= THETA and not orient_free) or (k == GAMMA and not gamma_free):
                     continue
                 dsum = dpsf[k].sum()
                 for i in range(roi):
@@ -247,7 +260,7 @@ def _scan_model(p, i, banks, wts, tab, opts, s, psf):
     roi = tab.scan_nodes.loc.shape[0]
     tu, tv = _lateral(p, tab.geom, roi)
     if opts.orient_free:
-        basis_bank_weights(p[THETA], p[PHI], tab.P, s.wbuf)
+        basis_bank_weights(p[THETA], p[PHI], p[GAMMA], tab.P, s.wbuf)
         w = s.wbuf[:1]
     else:
         w = wts
@@ -753,18 +766,308 @@ def _copy(dst, src):
 
 
 @njit(**NO_REFCOUNT_JIT)
+def _sym3_eig(a, vals, vecs):
+    """Eigenvalues (descending) into ``vals`` (3,) and unit eigenvectors into the columns
+    of ``vecs`` (3, 3) of the symmetric (3, 3) ``a`` (overwritten), by cyclic Jacobi
+    rotations (converges quadratically; 3 x 3 needs a handful of sweeps)."""
+    for i in range(3):
+        for j in range(3):
+            vecs[i, j] = 1.0 if i == j else 0.0
+    for _sweep in range(30):
+        off = a[0, 1] * a[0, 1] + a[0, 2] * a[0, 2] + a[1, 2] * a[1, 2]
+        diag = a[0, 0] * a[0, 0] + a[1, 1] * a[1, 1] + a[2, 2] * a[2, 2]
+        if not (off > 1e-32 * diag):
+            break
+        for pq in range(3):
+            ip = 0 if pq < 2 else 1
+            iq = 1 if pq == 0 else 2
+            apq = a[ip, iq]
+            if apq == 0.0:
+                continue
+            h = (a[iq, iq] - a[ip, ip]) / (2.0 * apq)
+            t = 1.0 / (abs(h) + math.sqrt(h * h + 1.0))
+            if h < 0.0:
+                t = -t
+            c = 1.0 / math.sqrt(t * t + 1.0)
+            sn = t * c
+            a[ip, ip] -= t * apq
+            a[iq, iq] += t * apq
+            a[ip, iq] = 0.0
+            a[iq, ip] = 0.0
+            ir = 3 - ip - iq
+            arp = a[ir, ip]
+            arq = a[ir, iq]
+            a[ir, ip] = a[ip, ir] = c * arp - sn * arq
+            a[ir, iq] = a[iq, ir] = sn * arp + c * arq
+            for r in range(3):
+                vrp = vecs[r, ip]
+                vrq = vecs[r, iq]
+                vecs[r, ip] = c * vrp - sn * vrq
+                vecs[r, iq] = sn * vrp + c * vrq
+    # sort descending (the columns with them)
+    for i in range(3):
+        vals[i] = a[i, i]
+    for i in range(2):
+        for j in range(2 - i):
+            if vals[j] < vals[j + 1]:
+                vals[j], vals[j + 1] = vals[j + 1], vals[j]
+                for r in range(3):
+                    vecs[r, j], vecs[r, j + 1] = vecs[r, j + 1], vecs[r, j]
+
+
+@njit(**NO_REFCOUNT_JIT)
+def _axis_angles(vecs, col):
+    """(θ, φ) of the unit vector in column ``col`` of ``vecs``, with μz >= 0 (μ ≡ −μ):
+    θ in [0, π/2], φ in [0, 2π)."""
+    x, y, z = vecs[0, col], vecs[1, col], vecs[2, col]
+    if z < 0.0:
+        x, y, z = -x, -y, -z
+    nrm = math.sqrt(x * x + y * y + z * z)
+    theta = math.acos(min(1.0, z / nrm)) if nrm > 0.0 else 0.0
+    phi = math.atan2(y, x)
+    if phi < 0.0:
+        phi += 2.0 * math.pi
+    return theta, phi
+
+
+@njit(**NO_REFCOUNT_JIT)
+def _moments_to_start(c, P, gamma_free, s, row):
+    """The start orientation from the six bank amplitudes ``c`` (6,) of a linear solve:
+    ``c = N (Mxx, Myy, Mzz, 2Mxy, 2Mxz, 2Myz) / tr(PM)``. The principal axis of M gives θ,
+    φ; γ (if fitted) = (λ1 − (λ2 + λ3)/2) / tr M in [0, 1]; N follows. Writes (θ, φ, γ, N,
+    λ2/λ1, θ2, φ2 of the second axis) into ``row`` (7,); N <= 0 when M has no positive
+    axis."""
+    m = s.m3
+    m[0, 0], m[1, 1], m[2, 2] = c[0], c[1], c[2]
+    m[0, 1] = m[1, 0] = 0.5 * c[3]
+    m[0, 2] = m[2, 0] = 0.5 * c[4]
+    m[1, 2] = m[2, 1] = 0.5 * c[5]
+    vals, vecs = s.l3, s.v3
+    _sym3_eig(m, vals, vecs)
+    theta, phi = _axis_angles(vecs, 0)
+    theta2, phi2 = _axis_angles(vecs, 1)
+    l1 = vals[0]
+    tr = vals[0] + vals[1] + vals[2]
+    gamma = 1.0
+    if gamma_free:
+        gamma = (l1 - 0.5 * (vals[1] + vals[2])) / tr if tr > 0.0 else 1.0
+        gamma = max(0.0, min(1.0, gamma))
+    # tr(P M) with M = γ μμᵀ + (1 − γ) I/3, μ the principal axis
+    q = 0.0
+    for i in range(3):
+        for j in range(3):
+            q += vecs[i, 0] * P[i, j] * vecs[j, 0]
+    trp = P[0, 0] + P[1, 1] + P[2, 2]
+    if gamma_free:
+        n = tr * (gamma * q + (1.0 - gamma) * trp / 3.0)
+    else:
+        n = l1 * q
+    row[0], row[1], row[2], row[3] = theta, phi, gamma, n
+    row[4] = max(vals[1], 0.0) / l1 if l1 > 0.0 else 1.0
+    row[5], row[6] = theta2, phi2
+
+
+@njit(**NO_REFCOUNT_JIT)
+def _moment_scan(p, roi, tab, opts, s):
+    """Start of an orientation fit without a search over orientations: at each defocus
+    of ``opts.scan_d``, on the scan's central sub-ROI, the image is linear in the six
+    second moments of the dipole; a weighted linear solve (weights 1/max(z, 1)) gives
+    them, the principal axis of the moment tensor the orientation and its eigenvalue the
+    photons (:func:`_moments_to_start`). The defocus whose model of that orientation has
+    the best likelihood wins (refined by a parabola). Updates d, θ, φ, N (and γ when
+    fitted) of ``p``; ``s.alt`` receives the second axis (θ2, φ2) and λ2/λ1 (0 when the
+    scan found nothing)."""
+    scan_d = opts.scan_d
+    ns = scan_d.shape[0]
+    gamma_free = opts.free[GAMMA]
+    lo = roi.bounds[LO]
+    hi = roi.bounds[HI]
+    trial = s.trial
+    lscan = s.lscan
+    oscan = s.oscan
+    z, v = roi.z, roi.v
+    r = z.shape[0]
+    rs = tab.scan_nodes.loc.shape[0]
+    c0 = (r - rs) // 2
+    zs = z[c0:c0 + rs, c0:c0 + rs]
+    vs = v[c0:c0 + rs, c0:c0 + rs]
+    psf_s = s.psf[:rs, :rs]
+    mu_s = s.mu[:rs, :rs]
+    bimg = s.bimg
+    a = s.a[:6, :6]
+    work = s.work[:6, :6]
+    rhs = s.rhs[:6]
+    sol = s.step[:6]
+    tu, tv = _lateral(p, tab.geom, rs)
+    bg = p[BACKGROUND]
+    best = -1
+    lbest = -math.inf
+    s.alt[2] = 0.0
+    for si in range(ns):
+        lscan[si] = -math.inf
+        ok = True
+        for b in range(6):
+            s.bank1[0] = roi.banks[b]
+            if plane_eval(tab.scan_planes, si, s.bank1, s.wt1, tu, tv, tab.scan_nodes, s.ev,
+                          s.kout) != OK:
+                ok = False
+                break
+            for i in range(rs):
+                for j in range(rs):
+                    bimg[b, i, j] = s.kout[0, i, j]
+        if not ok:
+            continue
+        for ia in range(6):
+            rhs[ia] = 0.0
+            for ib in range(6):
+                a[ia, ib] = 0.0
+        for i in range(rs):
+            for j in range(rs):
+                wgt = 1.0 / max(zs[i, j], 1.0)
+                y = (zs[i, j] - vs[i, j] - bg) * wgt
+                for ia in range(6):
+                    ba = bimg[ia, i, j]
+                    rhs[ia] += ba * y
+                    bw = ba * wgt
+                    for ib in range(ia + 1):
+                        a[ia, ib] += bw * bimg[ib, i, j]
+        for ia in range(6):
+            for ib in range(ia):
+                a[ib, ia] = a[ia, ib]
+        if not _cholesky_solve(a, rhs, sol, work):
+            continue
+        row = oscan[si]
+        _moments_to_start(sol, tab.P, gamma_free, s, row)
+        if not (row[3] > 0.0):
+            continue
+        basis_bank_weights(row[0], row[1], row[2], tab.P, s.wbuf)
+        for i in range(rs):
+            for j in range(rs):
+                acc = 0.0
+                for b in range(6):
+                    acc += s.wbuf[0, b] * bimg[b, i, j]
+                psf_s[i, j] = acc
+        trial[PHOTONS] = max(row[3], lo[PHOTONS])
+        trial[BACKGROUND] = bg
+        _expected(trial, psf_s, vs, mu_s)
+        lscan[si] = _loglik(zs, mu_s, s.lx, s.ly, s.le)
+        if lscan[si] > lbest:
+            lbest = lscan[si]
+            best = si
+    if best < 0:
+        return
+    row = oscan[best]
+    p[D] = scan_d[best]
+    p[THETA], p[PHI] = row[0], row[1]
+    if gamma_free:
+        p[GAMMA] = row[2]
+    p[PHOTONS] = max(row[3], lo[PHOTONS])
+    s.alt[0], s.alt[1], s.alt[2] = row[5], row[6], row[4]
+    if (0 < best < ns - 1 and math.isfinite(lscan[best - 1])
+            and math.isfinite(lscan[best + 1])):
+        den = lscan[best - 1] - 2.0 * lscan[best] + lscan[best + 1]
+        if den < 0.0:
+            h = 0.5 * (scan_d[best + 1] - scan_d[best - 1])
+            shift = 0.5 * h * (lscan[best - 1] - lscan[best + 1]) / den
+            p[D] = scan_d[best] + max(-h, min(h, shift))
+    p[D] = max(lo[D], min(hi[D], p[D]))
+
+
+@njit(**NO_REFCOUNT_JIT)
+def _fit_from(p, roi, tab, opts, s, idx, crb_out):
+    """The Levenberg-Marquardt fit from the start ``p`` (updated in place), its CRB into
+    ``crb_out`` (8,); returns (status, iterations, log-likelihood without ln z!, whether
+    the scratch holds the model at p: False when the model could not be evaluated).
+
+    A fit from the scan's start can fail on a stationary point without information
+    (d = 0 of a PSF symmetric in defocus: no astigmatism); it is retried once, half a
+    scan step away. An orientation fit first fits position, defocus, N and bg with the
+    orientation held at its start, on the ROI's banks combined with the held weights
+    (one bank to evaluate instead of six with their orientation derivatives): from a
+    rough start, a joint step in θ, φ can be wild (the PSF's orientation and position
+    derivatives are strongly correlated off the optimum).
+    """
+    k = idx.shape[0]
+    hi = roi.bounds[HI]
+    ns = opts.scan_d.shape[0]
+    z = roi.z
+    _copy(s.p0, p)
+    it = 0
+    status = FAILED
+    lcur = -math.inf
+    for attempt in range(2):
+        if attempt == 1:
+            _copy(p, s.p0)
+            h = 0.5 * (opts.scan_d[1] - opts.scan_d[0])
+            p[D] = p[D] + h if p[D] + h <= hi[D] else p[D] - h
+        done = 0
+        if opts.orient_free:
+            kpos = 0
+            for r in range(k):
+                if idx[r] < THETA:
+                    kpos += 1
+            basis_bank_weights(p[THETA], p[PHI], p[GAMMA], tab.P, s.wbuf)
+            for b in range(s.wheld.shape[1]):
+                s.wheld[0, b] = s.wbuf[0, b]
+            s.comb_ok[:] = False
+            held = FitOptions(opts.free, False, opts.roi_norm, opts.n_in_scan,
+                              opts.estimate_bg, opts.n_fixed, opts.scan_d, opts.max_iter,
+                              opts.gof_table, opts.gof_grid, opts.moment_start)
+            roi_h = RoiData(roi.z, roi.v, roi.banks, s.wheld, roi.start, roi.bounds)
+            if _refresh(p, roi_h, tab, held, s) != OK:
+                return HIT_BOUND, it, lcur, False
+            lcur = _loglik(z, s.mu, s.lx, s.ly, s.le)
+            if not math.isfinite(lcur):
+                return FAILED, it, lcur, False
+            _lm(p, lcur, idx[:kpos], opts.max_iter, roi_h, tab, held, s)
+            done = int(s.info2[INFO_ITERATIONS])
+        if _refresh(p, roi, tab, opts, s) != OK:
+            return HIT_BOUND, it + done, lcur, False
+        lcur = _loglik(z, s.mu, s.lx, s.ly, s.le)
+        if not math.isfinite(lcur):
+            return FAILED, it + done, lcur, False
+        at_p = _lm(p, lcur, idx, max(opts.max_iter - done, 1), roi, tab, opts, s)
+        status = int(s.info2[INFO_STATUS])
+        lcur = s.info2[INFO_LOGLIK]
+        it += done + int(s.info2[INFO_ITERATIONS])
+        # Model and CRB at the final estimate: the model re-evaluated only if the scratch
+        # holds a rejected trial; the Fisher matrix is the one _lm computed at p (every
+        # exit of its loop follows the score and Fisher at the current p).
+        if not at_p:
+            _refresh(p, roi, tab, opts, s)
+        crb_out[:] = 0.0
+        if _crb(s.fisher[:k, :k], s.sd[:k], s.work[:k, :k], s.e[:k], s.col[:k]):
+            for r in range(k):
+                crb_out[idx[r]] = s.sd[r]
+        else:  # no CRB at the estimate: the fit is not usable, whatever the loop said
+            status = FAILED
+        if status != FAILED or ns < 2:
+            break
+    return status, it, lcur, True
+
+
+@njit(**NO_REFCOUNT_JIT)
+def _axis_angle(t1, p1, t2, p2):
+    """Angle between the dipole axes (θ1, φ1) and (θ2, φ2), rad in [0, π/2] (μ ≡ −μ)."""
+    c = (math.sin(t1) * math.sin(t2) * math.cos(p1 - p2) + math.cos(t1) * math.cos(t2))
+    return math.acos(min(1.0, abs(c)))
+
+
+@njit(**NO_REFCOUNT_JIT)
 def fit_one(roi, tab, opts, s, out):
-    """Fit one ROI; results into the row views ``out`` (params (7,), crb (7,), info (3,)).
+    """Fit one ROI; results into the row views ``out`` (params (8,), crb (8,), info
+    (N_INFO,)).
 
     Parameters
     ----------
     roi : RoiData
         ``z`` (R, R) data plus the camera term v, photons (all >= 0); ``v`` (R, R) the
         camera term (zeros without a camera); ``banks`` (k,), ``wts`` (1, k) the fixed
-        bank weights; ``start`` (7,): start values of d (replaced by the scan when
+        bank weights; ``start`` (8,): start values of d (replaced by the scan when
         ``opts.scan_d`` is not empty), of bg (unless ``opts.estimate_bg``), of N (if
-        ``opts.n_fixed``) and the orientation (x, y start at the background-corrected
-        centroid, N at the background-corrected sum); ``bounds`` (2, 7).
+        ``opts.n_fixed``), the orientation and γ (replaced by the moment start when
+        ``opts.moment_start``; x, y start at the background-corrected centroid, N at the
+        background-corrected sum); ``bounds`` (2, 8).
     tab : TableView
     opts : FitOptions
     s : FitScratch
@@ -788,6 +1091,10 @@ def fit_one(roi, tab, opts, s, out):
     s.comb_ok[:] = False  # the combined bank belongs to this ROI's weights
     _copy(p, roi.start)
     signal = _start_values(roi, opts, tab.geom[G_PIXEL], p)
+    info = out.info
+    info[INFO_ALT_MARGIN] = math.inf
+    info[INFO_ALT_ANGLE] = 0.0
+    info[INFO_EIG_RATIO] = 0.0
     if not (signal > 0.0):  # no signal above the background: nothing to fit
         out.params[:] = 0.0
         out.crb[:] = 0.0
@@ -796,62 +1103,42 @@ def fit_one(roi, tab, opts, s, out):
         out.info[INFO_STATUS] = BAD_INPUT
         return
     _copy(trial, p)
+    two = False
     if ns > 0:
-        _scan_defocus(p, roi, tab, opts, s)
+        if opts.moment_start:
+            _moment_scan(p, roi, tab, opts, s)
+            info[INFO_EIG_RATIO] = s.alt[2]
+            two = s.alt[2] > ALT_RATIO
+        else:
+            _scan_defocus(p, roi, tab, opts, s)
         _copy(trial, p)  # the scan changed N and d of the trial vector
-
-    # A fit from the scan's start can fail on a stationary point without information
-    # (d = 0 of a PSF symmetric in defocus: no astigmatism). It is retried once, half a
-    # scan step away; out.params keeps the start meanwhile.
     p_out = out.params
-    info = out.info
-    _copy(p_out, p)
-    it = 0
-    status = FAILED
-    for attempt in range(2):
-        if attempt == 1:
-            _copy(p, p_out)
-            h = 0.5 * (opts.scan_d[1] - opts.scan_d[0])
-            p[D] = p[D] + h if p[D] + h <= hi[D] else p[D] - h
-        if _refresh(p, roi, tab, opts, s) != OK:
-            info[INFO_STATUS] = HIT_BOUND
-            _copy(p_out, p)
-            return
-        lcur = _loglik(z, s.mu, s.lx, s.ly, s.le)
-        if not math.isfinite(lcur):
-            info[INFO_STATUS] = FAILED
-            _copy(p_out, p)
-            return
-        done = 0
-        if opts.orient_free:
-            # Position, defocus, N and bg first, with the orientation held at its start:
-            # from a rough start, a joint step in θ, φ can be wild (the PSF's orientation
-            # and position derivatives are strongly correlated off the optimum).
-            kpos = 0
-            for r in range(k):
-                if idx[r] < THETA:
-                    kpos += 1
-            at_p = _lm(p, lcur, idx[:kpos], opts.max_iter, roi, tab, opts, s)
-            done = int(s.info2[INFO_ITERATIONS])
-            if not at_p:
+    _copy(s.pstart, p)
+    status, it, lcur, ok = _fit_from(p, roi, tab, opts, s, idx, out.crb)
+    if two:  # the second axis of the moment tensor as a second start; the better wins
+        _copy(s.pbest, p)
+        _copy(s.cbest, out.crb)
+        _copy(p, s.pstart)
+        p[THETA], p[PHI] = s.alt[0], s.alt[1]
+        status2, it2, lcur2, ok2 = _fit_from(p, roi, tab, opts, s, idx, out.crb)
+        it += it2
+        use1 = ok and status != FAILED
+        use2 = ok2 and status2 != FAILED
+        if use1 and use2:
+            info[INFO_ALT_ANGLE] = _axis_angle(p[THETA], p[PHI], s.pbest[THETA],
+                                               s.pbest[PHI])
+            info[INFO_ALT_MARGIN] = abs(lcur2 - lcur)
+        if use2 and (not use1 or lcur2 > lcur):
+            status, lcur, ok = status2, lcur2, ok2
+        else:
+            _copy(p, s.pbest)
+            _copy(out.crb, s.cbest)
+            if ok:
                 _refresh(p, roi, tab, opts, s)
-            lcur = _loglik(z, s.mu, s.lx, s.ly, s.le)
-        at_p = _lm(p, lcur, idx, max(opts.max_iter - done, 1), roi, tab, opts, s)
-        status = int(s.info2[INFO_STATUS])
-        it += done + int(s.info2[INFO_ITERATIONS])
-        # Model and CRB at the final estimate: the model re-evaluated only if the scratch
-        # holds a rejected trial; the Fisher matrix is the one _lm computed at p (every
-        # exit of its loop follows the score and Fisher at the current p).
-        if not at_p:
-            _refresh(p, roi, tab, opts, s)
-        out.crb[:] = 0.0
-        if _crb(s.fisher[:k, :k], s.sd[:k], s.work[:k, :k], s.e[:k], s.col[:k]):
-            for r in range(k):
-                out.crb[idx[r]] = s.sd[r]
-        else:  # no CRB at the estimate: the fit is not usable, whatever the loop said
-            status = FAILED
-        if status != FAILED or ns < 2:
-            break
+    if not ok:  # the model could not be evaluated at the estimate
+        info[INFO_STATUS] = status
+        _copy(p_out, p)
+        return
     ll = 0.0
     dev = 0.0
     dev_mean = 0.0
@@ -917,8 +1204,10 @@ def _fit_row(batch, i, tab, opts, s, row):
 
 
 @njit(**JIT)
-def _comb_shape(coef, orient_free, n_banks):
-    if uses_combined_bank(orient_free, n_banks):
+def _comb_shape(coef, n_banks):
+    """The combined-bank cache's shape: a fixed orientation over several banks, or an
+    orientation fit's first stage, which holds the orientation (:func:`_fit_from`)."""
+    if n_banks > 1:
         return coef.shape[1], coef.shape[2], coef.shape[3]
     return 1, 1, 1
 
@@ -942,14 +1231,14 @@ def fit_batch(batch, spline, nodes, scan_nodes, opts, out):
     n = batch.z.shape[0]
     roi = batch.z.shape[1]
     k = batch.banks.shape[1]
-    n_comb = 3 if opts.orient_free else batch.wts.shape[1]
+    n_comb = 4 if opts.orient_free else batch.wts.shape[1]
     m = nodes.offs.shape[0]
     n_items = (n + CHUNK - 1) // CHUNK
     for item in prange(n_items):
         tab = TableView(spline.coef, spline.P, spline.geom, spline.scan_planes, nodes,
                         scan_nodes)
         s = fit_scratch(roi, m, k, n_comb, opts.scan_d.shape[0],
-                        _comb_shape(spline.coef, opts.orient_free, k))
+                        _comb_shape(spline.coef, k))
         for i in range(item * CHUNK, min(n, (item + 1) * CHUNK)):
             _fit_row(batch, i, tab, opts, s, FitOutput(out.params[i], out.crb[i],
                                                        out.info[i]))
@@ -961,10 +1250,10 @@ def fit_serial(batch, spline, nodes, scan_nodes, opts, out):
     n = batch.z.shape[0]
     roi = batch.z.shape[1]
     k = batch.banks.shape[1]
-    n_comb = 3 if opts.orient_free else batch.wts.shape[1]
+    n_comb = 4 if opts.orient_free else batch.wts.shape[1]
     tab = TableView(spline.coef, spline.P, spline.geom, spline.scan_planes, nodes,
                     scan_nodes)
     s = fit_scratch(roi, nodes.offs.shape[0], k, n_comb, opts.scan_d.shape[0],
-                    _comb_shape(spline.coef, opts.orient_free, k))
+                    _comb_shape(spline.coef, k))
     for i in range(n):
         _fit_row(batch, i, tab, opts, s, FitOutput(out.params[i], out.crb[i], out.info[i]))

@@ -1,7 +1,8 @@
 """Orientation -> bank weights for the two table layouts, with θ and φ derivatives.
 
 Dipole basis (docs/physics.md §6): ``PSF = Σ_b w_b(μ) B_b / (μᵀPμ)`` with
-``w = (μx², μy², μz², 2μxμy, 2μxμz, 2μyμz)``; exact and closed-form.
+``w = (μx², μy², μz², 2μxμy, 2μxμz, 2μyμz)``; exact and closed-form. A partially mobile
+emitter's second-moment tensor M weights the same banks by ``c(M) / tr(PM)``.
 
 Orientation grid: Catmull-Rom (cubic, interpolating) weights over the 4 × 4 nearest
 (θ, φ) nodes, periodic in φ; beyond the θ range [0, π/2] the nodes are mirrored with
@@ -19,15 +20,22 @@ TWO_PI = 2.0 * math.pi
 
 
 @njit(**JIT)
-def basis_bank_weights(theta, phi, P, out):
-    """Bank weights of the dipole basis and their θ, φ derivatives.
+def basis_bank_weights(theta, phi, gamma, P, out):
+    """Bank weights of the dipole basis and their θ, φ (and γ) derivatives.
+
+    The second-moment tensor ``M = γ μμᵀ + (1 − γ) I/3`` (γ = 1 a fixed dipole, 0 a
+    freely rotating one) weights the six banks by ``c(M) / tr(PM)`` with
+    ``c(M) = (Mxx, Myy, Mzz, 2Mxy, 2Mxz, 2Myz)``; at γ = 1 these are the fixed dipole's
+    ``w(μ) / μᵀPμ`` bit for bit.
 
     Parameters
     ----------
     theta, phi : float, rad
+    gamma : float, in [0, 1]
     P : (3, 3) float64, pupil-power matrix
-    out : (3, 6) float64
-        Row 0 the weights ``w/Q``, rows 1 and 2 their θ and φ derivatives.
+    out : (3, 6) or (4, 6) float64
+        Row 0 the weights, rows 1 and 2 their θ and φ derivatives, row 3 (if present)
+        the γ derivative.
     """
     st = math.sin(theta)
     ct = math.cos(theta)
@@ -40,10 +48,15 @@ def basis_bank_weights(theta, phi, P, out):
     for a in range(3):
         for b in range(3):
             q += mu[a] * P[a, b] * mu[b]
+    iso = (1.0 - gamma) / 3.0  # the isotropic part's weight of each diagonal bank
+    trp = P[0, 0] + P[1, 1] + P[2, 2]
+    qm = gamma * q + iso * trp  # tr(PM)
     w = (mu[0] * mu[0], mu[1] * mu[1], mu[2] * mu[2],
          2.0 * mu[0] * mu[1], 2.0 * mu[0] * mu[2], 2.0 * mu[1] * mu[2])
+    c = (gamma * w[0] + iso, gamma * w[1] + iso, gamma * w[2] + iso,
+         gamma * w[3], gamma * w[4], gamma * w[5])
     for b in range(6):
-        out[0, b] = w[b] / q
+        out[0, b] = c[b] / qm
     for r in range(2):
         dm = dmu_t if r == 0 else dmu_p
         dq = 0.0
@@ -55,7 +68,12 @@ def basis_bank_weights(theta, phi, P, out):
               2.0 * (dm[0] * mu[2] + mu[0] * dm[2]),
               2.0 * (dm[1] * mu[2] + mu[1] * dm[2]))
         for b in range(6):
-            out[1 + r, b] = dw[b] / q - w[b] * dq / (q * q)
+            out[1 + r, b] = gamma * dw[b] / qm - c[b] * (gamma * dq) / (qm * qm)
+    if out.shape[0] > 3:
+        dqm = q - trp / 3.0
+        for b in range(6):
+            dc = w[b] - (1.0 / 3.0 if b < 3 else 0.0)
+            out[3, b] = dc / qm - c[b] * dqm / (qm * qm)
 
 
 @njit(**JIT)
@@ -150,10 +168,11 @@ def grid_bank_weights(theta, phi, dtheta, dphi, n_theta, n_phi, banks, out):
 
 
 @njit(**JIT)
-def basis_bank_weights_batch(theta, phi, P, out):
-    """:func:`basis_bank_weights` for (n,) orientations; ``out`` (n, 3, 6)."""
+def basis_bank_weights_batch(theta, phi, gamma, P, out):
+    """:func:`basis_bank_weights` for (n,) orientations and constraints γ (n,);
+    ``out`` (n, 3 or 4, 6)."""
     for i in range(theta.shape[0]):
-        basis_bank_weights(theta[i], phi[i], P, out[i])
+        basis_bank_weights(theta[i], phi[i], gamma[i], P, out[i])
 
 
 @njit(**JIT)
