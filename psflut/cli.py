@@ -91,11 +91,12 @@ def _cmd_localize(args) -> int:
     from .localize import LocalizeSettings, dask_executor, localize, poor_fit_hint
 
     formats = tuple(f for f in args.format.split(",") if f)
-    sources = [args.orientation is not None, args.theta is not None, args.fit_orientation,
+    fit_orient = args.fit_orientation or args.fit_mobility
+    sources = [args.orientation is not None, args.theta is not None, fit_orient,
                args.polarization is not None]
     if sum(sources) > 1:
         raise InputError("give one orientation source: --theta/--phi, --orientation, "
-                         "--polarization or --fit-orientation")
+                         "--polarization or --fit-orientation (--fit-mobility)")
     if args.workers is not None and args.workers < 1:
         raise InputError(f"--workers must be >= 1, got {args.workers}")
     camera = Camera.from_toml(args.camera) if args.camera else None
@@ -106,7 +107,8 @@ def _cmd_localize(args) -> int:
                                                   else args.min_net_gradient),
                                 box_px=args.box,
                                 polarization_max_photons=args.polarization_max_photons,
-                                params="xydNb+thetaphi" if args.fit_orientation else "xydNb")
+                                params=("xydNb+thetaphi+gamma" if args.fit_mobility
+                                        else "xydNb+thetaphi" if fit_orient else "xydNb"))
     executor, close = (dask_executor(args.workers, args.scheduler)
                        if (args.workers or args.scheduler) else (None, None))
     try:
@@ -463,7 +465,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help="orientation-file match radius, px (default λ/NA in pixels, at "
                     "least 3: 9 px for the default optics)")
     lo.add_argument("--fit-orientation", action="store_true",
-                    help="fit theta and phi too (dipole-basis tables)")
+                    help="fit theta and phi too (dipole-basis tables), started from each "
+                    "ROI's moment solve")
+    lo.add_argument("--fit-mobility", action="store_true",
+                    help="fit theta, phi and the rotational constraint gamma (1 fixed, 0 "
+                    "freely rotating; implies --fit-orientation)")
     lo.add_argument("-o", "--output", required=True, help="native localization HDF5")
     lo.add_argument("--format", default="native", help="comma-separated: native (always), "
                     + ", ".join(f"{f.name} ({f.description})" for f in OUTPUT_FORMATS.values()))

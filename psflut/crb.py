@@ -17,7 +17,7 @@ __all__ = ["crb_direct", "crb_table", "poisson_fisher", "crb_from_fisher", "expe
 
 
 def expected_counts(model, theta, phi, x_nm, y_nm, d_nm, photons, background, roi=17,
-                    oversampling=9, photons_in_roi=False, params=None):
+                    oversampling=9, photons_in_roi=False, params=None, gamma=None):
     """Expected counts and their Jacobian for one or many emitters.
 
     Parameters
@@ -33,6 +33,8 @@ def expected_counts(model, theta, phi, x_nm, y_nm, d_nm, photons, background, ro
         Renormalise the PSF over the ROI.
     params : str or None
         Parameter set of :data:`psflut.params.PARAM_SETS`; None for values only.
+    gamma : float or (n,) array_like, optional
+        Rotational constraint of a partially mobile emitter (a PSFTable only).
 
     Returns
     -------
@@ -43,6 +45,8 @@ def expected_counts(model, theta, phi, x_nm, y_nm, d_nm, photons, background, ro
     norm = "roi" if photons_in_roi else "plane"
     # A table integrates pixels as it was built; only the direct model takes q.
     kw = {} if oversampling is None else {"oversampling": oversampling}
+    if gamma is not None:
+        kw["gamma"] = gamma
     out = model.roi(np.atleast_1d(theta), phi, x_nm, y_nm, d_nm, roi=roi,
                     derivatives=want, normalize=norm, **kw)
     psf, grads = out if want else (out, None)
@@ -126,18 +130,22 @@ def crb_direct(model, theta, phi, x_nm, y_nm, d_nm, photons, background, roi=17,
     >>> bool(0.5 < crb["x"] < 1.5)
     True
     """
+    if "gamma" in str(params):
+        raise InputError("crb_direct is for fixed dipoles; the CRB of γ is crb_table's")
     return _crb(model, theta, phi, x_nm, y_nm, d_nm, photons, background, roi, params,
                 oversampling, photons_in_roi)
 
 
 def crb_table(table, theta, phi, x_nm, y_nm, d_nm, photons, background, roi=17,
-              params="xyd", photons_in_roi=False):
+              params="xyd", photons_in_roi=False, gamma=None):
     """Cramér-Rao bound from a PSF table's spline derivatives (the fitter's own).
 
     Same parameters and return value as :func:`crb_direct`, with a
     :class:`psflut.PSFTable` instead of the direct model (no ``oversampling``: the table
     integrates pixels as it was built). Queries outside the table's usable range raise
-    :class:`psflut.errors.InputError`.
+    :class:`psflut.errors.InputError`. ``gamma`` (float or (n,), in [0, 1]; dipole-basis
+    tables): the rotational constraint of a partially mobile emitter (default 1, a fixed
+    dipole, when ``params`` fits γ: ``"xydNb+thetaphi+gamma"``).
 
     Examples
     --------
@@ -149,23 +157,25 @@ def crb_table(table, theta, phi, x_nm, y_nm, d_nm, photons, background, roi=17,
     >>> bool(0.5 < crb["x"] < 1.5)
     True
     """
+    if gamma is None and "gamma" in str(params):
+        gamma = 1.0
     return _crb(table, theta, phi, x_nm, y_nm, d_nm, photons, background, roi, params,
-                None, photons_in_roi)
+                None, photons_in_roi, gamma)
 
 
 def _crb(model, theta, phi, x_nm, y_nm, d_nm, photons, background, roi, params,
-         oversampling, photons_in_roi):
+         oversampling, photons_in_roi, gamma=None):
     if np.any(np.asarray(photons, float) <= 0):
         raise InputError("photons must be > 0")
     if np.any(np.asarray(background, float) < 0):
         raise InputError("background must be >= 0 (mean photons per pixel)")
     idx = param_indices(params)
     mu, jac = expected_counts(model, theta, phi, x_nm, y_nm, d_nm, photons, background,
-                              roi, oversampling, photons_in_roi, params)
+                              roi, oversampling, photons_in_roi, params, gamma)
     if np.any(mu <= 0):
         raise InputError("expected counts must be > 0 in every pixel (raise background)")
     sd = crb_from_fisher(poisson_fisher(jac, mu))
     scalar = all(np.ndim(v) == 0 for v in (theta, phi, x_nm, y_nm, d_nm, photons,
-                                           background))
+                                           background, gamma))
     return {PARAM_NAMES[i]: (float(sd[0, k]) if scalar else sd[:, k])
             for k, i in enumerate(idx)}

@@ -148,7 +148,8 @@ def write_fits(path, result, attrs: dict) -> None:
         for key, value in attrs.items():
             f.attrs[key] = value
         for name in ("x_nm", "y_nm", "d_nm", "photons", "background", "theta", "phi",
-                     "loglik", "iterations", "status", "deviance", "p_value"):
+                     "gamma", "ambiguous", "loglik", "iterations", "status", "deviance",
+                     "p_value"):
             f.create_dataset(name, data=getattr(result, name))
         for key, value in result.crb.items():
             f.create_dataset(f"crb_{key}", data=value)
@@ -356,8 +357,9 @@ PICASSO_FIELDS = (("frame", "u4"), ("x", "f4"), ("y", "f4"), ("photons", "f4"),
                   ("sx", "f4"), ("sy", "f4"), ("bg", "f4"), ("lpx", "f4"), ("lpy", "f4"),
                   ("z", "f4"), ("lpz", "f4"), ("photons_unc", "f4"), ("bg_unc", "f4"),
                   ("log_likelihood", "f4"), ("iterations", "i4"), ("status", "i4"),
-                  ("theta", "f4"), ("phi", "f4"), ("p_value", "f4"), ("molecule_id", "i4"),
-                  ("net_gradient", "f4"))
+                  ("theta", "f4"), ("phi", "f4"), ("crb_theta", "f4"), ("crb_phi", "f4"),
+                  ("ambiguous", "u1"), ("gamma", "f4"), ("crb_gamma", "f4"),
+                  ("p_value", "f4"), ("molecule_id", "i4"), ("net_gradient", "f4"))
 
 
 def picasso_info(meta: dict, n_frames: int, all_rows: bool = False) -> list[dict]:
@@ -400,7 +402,9 @@ def write_picasso(path, cols: dict, frame_shape, n_frames: int, pixel_nm: float,
     x, y in camera pixels (pixel centre = integer, Picasso's convention), lpx, lpy the CRB
     in pixels, z and lpz in nm, bg photons per pixel, ``photons_unc`` and ``bg_unc`` the
     CRBs of photons and background, ``status`` the :class:`psflut.status.FitStatus` code
-    (0 = CONVERGED), ``p_value`` the goodness of fit, ``molecule_id`` the orientation
+    (0 = CONVERGED), ``p_value`` the goodness of fit, ``theta``, ``phi``, ``crb_theta``,
+    ``crb_phi`` (rad), ``ambiguous`` (0/1), ``gamma`` and ``crb_gamma`` as in the native
+    file (CRBs 0 where not fitted), ``molecule_id`` the orientation
     file's id or −1, ``net_gradient`` Picasso's net gradient at the candidate. ``sx``,
     ``sy`` (Gaussian widths, which this model has none of) are 1 so Picasso's filters
     accept the file. Only CONVERGED rows unless ``all_rows``. ``info``: the metadata
@@ -426,6 +430,10 @@ def write_picasso(path, cols: dict, frame_shape, n_frames: int, pixel_nm: float,
            "log_likelihood": cols["loglik"], "iterations": cols["iterations"],
            "status": cols.get("status", np.zeros(n)), "theta": cols["theta"],
            "phi": cols["phi"], "p_value": cols["p_value"],
+           "crb_theta": cols.get("crb_theta", np.zeros(n)),
+           "crb_phi": cols.get("crb_phi", np.zeros(n)),
+           "ambiguous": cols.get("ambiguous", np.zeros(n)),
+           "gamma": cols.get("gamma", np.ones(n)), "crb_gamma": cols.get("crb_gamma", np.zeros(n)),
            "molecule_id": cols.get("molecule_id", np.full(n, -1)),
            "net_gradient": cols.get("net_gradient", np.full(n, np.nan))}
     for k, _ in PICASSO_FIELDS:
@@ -447,10 +455,14 @@ def _yaml_document(d: dict) -> str:
 
 THUNDERSTORM_HEADER = ('"id","frame","x [nm]","y [nm]","z [nm]","sigma1 [nm]","sigma2 [nm]",'
                        '"intensity [photon]","offset [photon]","uncertainty_xy [nm]",'
-                       '"uncertainty_z [nm]","p_value"')
-#: Fixed decimals per ThunderSTORM column: 0.01 nm for positions at any field size.
+                       '"uncertainty_z [nm]","p_value","theta [rad]","phi [rad]",'
+                       '"uncertainty_theta [rad]","uncertainty_phi [rad]","gamma",'
+                       '"uncertainty_gamma"')
+#: Fixed decimals per ThunderSTORM column: 0.01 nm for positions at any field size;
+#: angles to 1e-6 rad.
 THUNDERSTORM_FORMATS = ["%d", "%d", "%.2f", "%.2f", "%.2f", "%.2f", "%.2f", "%.2f", "%.4f",
-                        "%.4f", "%.4f", "%.6g"]
+                        "%.4f", "%.4f", "%.6g", "%.6f", "%.6f", "%.6f", "%.6f", "%.6f",
+                        "%.6f"]
 
 
 def psf_sigma_nm(wavelength_nm: float, na: float) -> float:
@@ -462,14 +474,17 @@ def psf_sigma_nm(wavelength_nm: float, na: float) -> float:
 
 def write_thunderstorm(path, cols: dict, pixel_nm: float, sigma_nm: float) -> None:
     """ThunderSTORM CSV: 1-based frames, nm from the image corner (+0.5 px), fixed
-    decimals, ``sigma1``/``sigma2`` = ``sigma_nm`` (:func:`psf_sigma_nm`)."""
+    decimals, ``sigma1``/``sigma2`` = ``sigma_nm`` (:func:`psf_sigma_nm`); the orientation,
+    γ and their CRBs as in the native file (uncertainties 0 where not fitted)."""
     n = cols["frame"].size
     sigma = np.full(n, float(sigma_nm))
     data = np.column_stack([np.arange(1, n + 1), cols["frame"] + 1,
                             (cols["x_px"] + 0.5) * pixel_nm, (cols["y_px"] + 0.5) * pixel_nm,
                             cols["z_nm"], sigma, sigma, cols["photons"], cols["background"],
                             0.5 * (cols["crb_x_nm"] + cols["crb_y_nm"]), cols["crb_z_nm"],
-                            cols["p_value"]])
+                            cols["p_value"], cols["theta"], cols["phi"],
+                            cols.get("crb_theta", np.zeros(n)), cols.get("crb_phi", np.zeros(n)),
+                            cols.get("gamma", np.ones(n)), cols.get("crb_gamma", np.zeros(n))])
     with atomic_path(path) as tmp:
         np.savetxt(tmp, data, delimiter=",", header=THUNDERSTORM_HEADER, comments="",
                    fmt=THUNDERSTORM_FORMATS)

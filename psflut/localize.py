@@ -68,8 +68,14 @@ COLUMNS = {
     "crb_x_nm": "nm", "crb_y_nm": "nm", "crb_z_nm": "nm", "crb_photons": "photons",
     "crb_background": "photons per pixel", "loglik": "log-likelihood",
     "p_value": "goodness of fit: probability of a worse fit under the model",
-    "iterations": "", "status": "psflut.status.FitStatus", "theta": "rad (used)",
-    "phi": "rad (used)", "molecule_id": "id from the orientation file, or -1",
+    "iterations": "", "status": "psflut.status.FitStatus", "theta": "rad (used or fitted)",
+    "phi": "rad (used or fitted)",
+    "crb_theta": "rad (0 when the orientation was not fitted)",
+    "crb_phi": "rad (0 when the orientation was not fitted; large near θ = 0)",
+    "ambiguous": "1: the fitted dipole axis is not determined by the data, else 0",
+    "gamma": "rotational constraint (1 fixed dipole, 0 freely rotating; 1 unless fitted)",
+    "crb_gamma": "(0 when γ was not fitted)",
+    "molecule_id": "id from the orientation file, or -1",
     "net_gradient": "Picasso's net gradient at the candidate (box_px), photons",
 }
 
@@ -579,7 +585,8 @@ def process_chunk(movie_path, table_path, camera: Camera, settings: LocalizeSett
             res, choice, margin = best_of([fit_rois(table, rois, theta, ph,
                                                     params=settings.params, camera=cam,
                                                     background=bg) for ph in phis])
-            counts["orientation_ambiguous"] = int(np.sum(margin < 1.0))
+            res.ambiguous = margin < 1.0  # the channels cannot tell φ from its mirror
+            counts["orientation_ambiguous"] = int(res.ambiguous.sum())
             phi = phis[choice, np.arange(choice.size)]
         elif orient_free and settings.theta is None:
             res, ambiguous = fit_orientation(table, rois, params=settings.params, camera=cam,
@@ -628,8 +635,11 @@ def process_chunk(movie_path, table_path, camera: Camera, settings: LocalizeSett
                "iterations": res.iterations, "status": res.status,
                "theta": res.theta if orient_free else theta,
                "phi": res.phi if orient_free else phi,
+               "crb_theta": crb.get("theta", 0 * x_px), "crb_phi": crb.get("phi", 0 * x_px),
+               "ambiguous": res.ambiguous, "gamma": res.gamma,
+               "crb_gamma": crb.get("gamma", 0 * x_px),
                "molecule_id": mol, "net_gradient": ng}
-    ints = ("frame", "iterations", "status", "molecule_id")
+    ints = ("frame", "iterations", "status", "molecule_id", "ambiguous")
     out = {k: np.asarray(v, np.int64 if k in ints else float) for k, v in out.items()}
     return out, counts
 

@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["BASIS_NAMES", "BASIS_PAIRS", "dipole_vector", "basis_weights"]
+__all__ = ["BASIS_NAMES", "BASIS_PAIRS", "dipole_vector", "basis_weights", "moment_weights",
+           "mobile_moments", "cone_gamma"]
 
 #: Order of the six independent basis images B_ab.
 BASIS_NAMES = ("xx", "yy", "zz", "xy", "xz", "yz")
@@ -55,3 +56,47 @@ def basis_weights(mu):
     mu = np.asarray(mu, float)
     return np.stack([mu[..., a] * mu[..., b] * (1.0 if a == b else 2.0)
                      for a, b in BASIS_PAIRS], axis=-1)
+
+
+def moment_weights(moments):
+    """Weights of the six basis images for second-moment tensor(s) ``moments``.
+
+    ``I(M) = Σ_k c_k B_k`` with c = (Mxx, Myy, Mzz, 2Mxy, 2Mxz, 2Myz): the images are
+    linear in M, and a fixed dipole's M = μμᵀ gives :func:`basis_weights`.
+
+    Parameters
+    ----------
+    moments : (..., 3, 3) array_like, symmetric
+
+    Returns
+    -------
+    (..., 6) ndarray
+    """
+    m = np.asarray(moments, float)
+    return np.stack([m[..., a, b] * (1.0 if a == b else 2.0) for a, b in BASIS_PAIRS],
+                    axis=-1)
+
+
+def mobile_moments(mu, gamma):
+    """Second-moment tensor γ μμᵀ + (1 − γ) I/3 of a partially mobile dipole (unit trace).
+
+    Parameters
+    ----------
+    mu : (..., 3) array_like, unit vectors
+    gamma : float or (...) array_like, in [0, 1] (1 fixed, 0 freely rotating)
+
+    Returns
+    -------
+    (..., 3, 3) ndarray
+    """
+    mu = np.asarray(mu, float)
+    g = np.asarray(gamma, float)[..., None, None]
+    return g * mu[..., :, None] * mu[..., None, :] + (1.0 - g) / 3.0 * np.eye(3)
+
+
+def cone_gamma(alpha):
+    """γ of a dipole that wobbles uniformly (in solid angle) within a cone of half-angle
+    ``alpha`` (rad) about its mean axis: γ = cos α (1 + cos α) / 2, the order parameter
+    ⟨(3 cos²β − 1)/2⟩ over the cone (β the angle from the axis)."""
+    c = np.cos(np.asarray(alpha, float))
+    return c * (1.0 + c) / 2.0

@@ -20,7 +20,7 @@ from .camera import CameraMaps
 from .direct import DirectPSF
 from .errors import InputError
 from .optics import OpticalSystem
-from .orientation import basis_weights, dipole_vector
+from .orientation import basis_weights, dipole_vector, mobile_moments, moment_weights
 
 __all__ = ["GroundTruth", "simulate_rois", "MAX_LATTICE_PITCH_NM", "MovieTruth",
            "simulate_movie", "render_movie", "scmos_camera", "BeadTruth",
@@ -70,7 +70,8 @@ def simulate_rois(optics: OpticalSystem | None, n: int, theta: float, phi: float
                   d_nm: float, photons: float, b: float, roi: int = 17,
                   oversampling: int = 9, rng=None, reduced_excitation: bool = False,
                   angle_noise_deg=(0.0, 0.0), axial_term: str = "exact",
-                  photons_in_roi: bool = False, model: DirectPSF | None = None):
+                  photons_in_roi: bool = False, model: DirectPSF | None = None,
+                  gamma=1.0):
     """Simulate ``n`` noisy ROIs of one fixed dipole configuration.
 
     Parameters
@@ -105,6 +106,10 @@ def simulate_rois(optics: OpticalSystem | None, n: int, theta: float, phi: float
         N counts the photons inside the ROI (the paper's code) instead of all collected.
     model : DirectPSF, optional
         Reuse a model (its optics and axial term win over ``optics`` and ``axial_term``).
+    gamma : float or (n,) array_like
+        Rotational constraint in [0, 1]: the emitter's second-moment tensor is
+        γ μμᵀ + (1 − γ) I/3 (1 a fixed dipole, the default; a dipole wobbling uniformly
+        in a cone of half-angle α has γ = cos α (1 + cos α) / 2, :func:`cone_gamma`).
 
     Returns
     -------
@@ -135,7 +140,10 @@ def simulate_rois(optics: OpticalSystem | None, n: int, theta: float, phi: float
     rng = np.random.default_rng(rng)
     if model is None:
         model = DirectPSF(optics, axial_term=axial_term)
-    kx, ky, delta, psf = lattice_psfs(model, n, theta, phi, d_nm, roi, q, rng)
+    gamma = per_roi("gamma", gamma, n)
+    if np.any((gamma < 0) | (gamma > 1)):
+        raise InputError("gamma must be in [0, 1] (1 a fixed dipole, 0 freely rotating)")
+    kx, ky, delta, psf = lattice_psfs(model, n, theta, phi, d_nm, roi, q, rng, gamma)
     if photons_in_roi:
         psf /= psf.sum(axis=(1, 2))[:, None, None]
     n_photons = photons * (np.sin(theta) ** 2 if reduced_excitation else np.ones(n))
@@ -153,7 +161,7 @@ def simulate_rois(optics: OpticalSystem | None, n: int, theta: float, phi: float
 
 
 def lattice_psfs(model: DirectPSF, n: int, theta, phi, d_nm: float,
-                 roi: int, q: int, rng: np.random.Generator):
+                 roi: int, q: int, rng: np.random.Generator, gamma=None):
     """Noise-free PSFs of ``n`` emitters at random lattice positions in the central 2×2 px.
 
     ``theta`` and ``phi`` are floats or (n,) arrays, rad; when all equal the PSF is
@@ -179,14 +187,20 @@ def lattice_psfs(model: DirectPSF, n: int, theta, phi, d_nm: float,
     n_fine = int(round(sub[-1] - sub[0])) + 2 * big_k + 1
     fine_coords = (lo + np.arange(n_fine)) * delta
     theta, phi = (np.broadcast_to(np.asarray(v, float), (n,)) for v in (theta, phi))
-    single = bool(np.all(theta == theta[0]) and np.all(phi == phi[0]))
+    gamma = np.ones(n) if gamma is None else np.broadcast_to(np.asarray(gamma, float), (n,))
+    single = bool(np.all(theta == theta[0]) and np.all(phi == phi[0]) and np.all(gamma == 1))
     if single:
         fine = model.samples(theta[0], phi[0], fine_coords, fine_coords, d_nm)[None]
     else:
         fine = model.basis_samples(fine_coords, fine_coords, d_nm)  # (6, n_fine, n_fine)
         mu = dipole_vector(theta, phi)[0]  # (n, 3)
-        weights = basis_weights(mu) / np.einsum("ni,ij,nj->n", mu, model.pupil_power(),
-                                                mu)[:, None]
+        if np.all(gamma == 1):
+            weights = basis_weights(mu) / np.einsum("ni,ij,nj->n", mu, model.pupil_power(),
+                                                    mu)[:, None]
+        else:
+            moments = mobile_moments(mu, gamma)
+            weights = moment_weights(moments) / np.einsum("nij,ji->n", moments,
+                                                          model.pupil_power())[:, None]
 
     kx = rng.integers(-big_k, big_k + 1, size=n)
     ky = rng.integers(-big_k, big_k + 1, size=n)

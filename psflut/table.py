@@ -34,6 +34,7 @@ from . import _stop
 from ._checks import check_int, check_roi_size
 from ._files import atomic_hdf5, atomic_path
 from ._kernels import spline as _spline
+from ._kernels import weights as _weights
 from ._roi import broadcast_emitters, check_normalize, finish_roi
 from ._version import __version__
 from .crb import crb_from_fisher, poisson_fisher
@@ -41,7 +42,7 @@ from .direct import DirectPSF
 from .errors import InputError, TableError
 from .layouts import get_layout
 from .optics import OpticalSystem
-from .orientation import BASIS_PAIRS
+from .orientation import moment_weights
 from .recipe import Recipe, TableConfig
 
 __all__ = ["PSFTable", "TableGrid", "build_table", "build_or_open", "update_manifest",
@@ -394,24 +395,40 @@ class PSFTable:
             raise InputError(f"d_nm = {bad:g} outside the table's usable range "
                              f"[{g.usable_d_min_nm:g}, {g.usable_d_max_nm:g}] nm")
 
-    def bank_weights(self, theta, phi, orientation_derivatives: bool = False):
+    def bank_weights(self, theta, phi, orientation_derivatives: bool = False, gamma=None):
         """Banks and weights of each orientation.
 
         Parameters
         ----------
         theta, phi : (n,) ndarray, rad
         orientation_derivatives : bool
-            Also the θ and φ derivatives of the weights (rows 1 and 2).
+            Also the θ and φ derivatives of the weights (rows 1 and 2), and the γ
+            derivative (row 3) when ``gamma`` is given.
+        gamma : (n,) ndarray, optional
+            Rotational constraint in [0, 1] (dipole-basis tables): the moment tensor
+            γ μμᵀ + (1 − γ) I/3 instead of a fixed dipole.
 
         Returns
         -------
         banks : (n, k) int64 ndarray
-        weights : (n, 1 or 3, k) float64 ndarray
+        weights : (n, r, k) float64 ndarray
+            r = 1 without derivatives, 3 with them, 4 with them and ``gamma``.
         """
         theta = np.ascontiguousarray(theta, dtype=float)
         phi = np.ascontiguousarray(phi, dtype=float)
         if not (np.all(np.isfinite(theta)) and np.all(np.isfinite(phi))):
             raise InputError("theta and phi must be finite")
+        if gamma is not None:
+            gamma = np.ascontiguousarray(np.broadcast_to(np.asarray(gamma, float), theta.shape))
+            if not self.layout_rule.fits_orientation:
+                raise InputError(f"gamma needs a dipole-basis table, not a {self.layout} table")
+            if not np.all((gamma >= 0.0) & (gamma <= 1.0)):
+                raise InputError("gamma must be in [0, 1] (1 a fixed dipole, 0 freely "
+                                 "rotating)")
+            w = np.empty((theta.size, 4, 6))
+            _weights.basis_bank_weights_batch(theta, phi, gamma, self.P, w)
+            banks = np.broadcast_to(np.arange(6, dtype=np.int64), (theta.size, 6))
+            return np.ascontiguousarray(banks), (w if orientation_derivatives else w[:, :1])
         banks, w = self.layout_rule.bank_weights(theta, phi, self.P, self.config)
         if not orientation_derivatives:
             w = w[:, :1]
@@ -449,8 +466,7 @@ class PSFTable:
         weights : (n, 1, 6) float64 ndarray
         """
         m = np.asarray(moments, float)
-        c = np.stack([m[:, a, b] * (1.0 if a == b else 2.0) for a, b in BASIS_PAIRS], axis=1)
-        w = c / np.einsum("ij,nji->n", self.P, m)[:, None]
+        w = moment_weights(m) / np.einsum("ij,nji->n", self.P, m)[:, None]
         banks = np.broadcast_to(np.arange(6, dtype=np.int64), (m.shape[0], 6))
         return np.ascontiguousarray(banks), np.ascontiguousarray(w[:, None, :])
 
@@ -519,7 +535,7 @@ class PSFTable:
         return self._node_maps[roi]
 
     def roi(self, theta, phi, x_nm=0.0, y_nm=0.0, d_nm=0.0, roi: int = 17,
-            derivatives: bool = False, normalize: str = "plane"):
+            derivatives: bool = False, normalize: str = "plane", gamma=None):
         """Pixel-integrated, normalised PSF of a ROI from the table.
 
         Same conventions and return values as :meth:`psflut.DirectPSF.roi` (without
@@ -537,8 +553,12 @@ class PSFTable:
         roi : int
             Odd ROI size, pixels.
         derivatives : bool
-            Also return the derivatives (keys ``x, y, d`` per nm, ``theta, phi`` per rad).
+            Also return the derivatives (keys ``x, y, d`` per nm, ``theta, phi`` per rad,
+            and ``gamma`` when ``gamma`` is given).
         normalize : {"plane", "roi"}
+        gamma : float or (n,) array_like, optional
+            Rotational constraint in [0, 1] of a partially mobile emitter (dipole-basis
+            tables; docs/fitting.md): the PSF of γ μμᵀ + (1 − γ) I/3.
 
         Returns
         -------
@@ -557,19 +577,28 @@ class PSFTable:
         if theta.size == 0:
             raise InputError("theta, phi, x_nm, y_nm, d_nm are empty: no emitters")
         self.check_query(x, y, d, roi)
-        out = self._evaluate(theta, phi, x, y, d, roi, derivatives)
+        if gamma is not None:
+            scalar = scalar and np.ndim(gamma) == 0
+            g = np.asarray(gamma, float)
+            if g.ndim > 1 or (g.ndim == 1 and g.size not in (1, theta.size)):
+                raise InputError(f"gamma must be a scalar or {theta.size} values")
+            gamma = np.broadcast_to(g, theta.shape)
+        out = self._evaluate(theta, phi, x, y, d, roi, derivatives, gamma)
         img = out[:, 0]
         grads = {}
         if derivatives:
             s, p = self.grid.nodes_per_px, self.optics.pixel_size_nm
             grads = {"x": out[:, 1] * (-s / p), "y": out[:, 2] * (-s / p),
                      "d": out[:, 3] / self.grid.dd_nm, "theta": out[:, 4], "phi": out[:, 5]}
+            if gamma is not None:
+                grads["gamma"] = out[:, 6]
         img, grads = finish_roi(img, grads, normalize, scalar)
         return (img, grads) if derivatives else img
 
-    def _evaluate(self, theta, phi, x, y, d, roi, derivatives):
+    def _evaluate(self, theta, phi, x, y, d, roi, derivatives, gamma=None):
         """Kernel call on validated (n,) arrays: (n, 3 + n_comb, roi, roi) in node units."""
-        banks, w = self.bank_weights(theta, phi, orientation_derivatives=derivatives)
+        banks, w = self.bank_weights(theta, phi, orientation_derivatives=derivatives,
+                                     gamma=gamma)
         g = self.grid
         s, p = g.nodes_per_px, self.optics.pixel_size_nm
         c = (roi - 1) / 2.0

@@ -46,7 +46,8 @@ def _check_mc(res, truth, crb, n, sigma_window=SIGMA_OVER_CRB):
 
 
 def test_layout_constants_match_params():
-    assert (mle.X, mle.Y, mle.D, mle.PHOTONS, mle.BACKGROUND, mle.THETA, mle.PHI) == tuple(
+    assert (mle.X, mle.Y, mle.D, mle.PHOTONS, mle.BACKGROUND, mle.THETA, mle.PHI,
+            mle.GAMMA) == tuple(
         PARAM_NAMES.index(k) for k in PARAM_NAMES)
     assert [s.value for s in FitStatus] == [mle.CONVERGED, mle.MAX_ITERATIONS, mle.HIT_BOUND,
                                             mle.BAD_INPUT, mle.FAILED]

@@ -57,6 +57,8 @@ LO, HI = 0, 1
 N_INFO = 9
 #: A second start (the moment tensor's second axis) where λ2/λ1 exceeds this.
 ALT_RATIO = 0.5
+#: γ starts at the moment solve's estimate, at least this.
+GAMMA_START_MIN = 1.0
 #: The deviance-moments grid vector: ln μ of the first node, node spacing, node count,
 #: and the 1/μ² coefficient of the variance's large-μ series.
 GOF_START, GOF_STEP, GOF_N, GOF_C = range(4)
@@ -115,7 +117,7 @@ def fit_scratch(roi, m, n_banks, n_comb, n_scan, comb_shape):
         np.empty((1, nd, nv, nu)), np.zeros(nd, np.bool_), np.zeros(1, np.int64),
         np.ones((1, 1)), np.empty(npx), np.empty(npx), np.empty(npx),
         np.empty((6, roi, roi)), np.empty((3, 3)), np.empty((3, 3)), np.empty(3),
-        np.empty((max(n_scan, 1), 6)), np.zeros(3), np.zeros(1, np.int64),
+        np.empty((max(n_scan, 1), 8)), np.zeros(3), np.zeros(1, np.int64),
         np.empty((1, 6)), np.empty(k), np.empty(k), np.empty(k), np.empty(k))
 
 
@@ -868,101 +870,125 @@ def _moments_to_start(c, P, gamma_free, s, row):
 
 
 @njit(**NO_REFCOUNT_JIT)
+def _bank_images(p, banks, tab, s, si):
+    """Each of the six banks' image of the whole ROI at p's x, y into ``s.bimg`` (6, R, R):
+    on the scan's defocus plane ``si`` (:func:`spline.plane_eval`), or at p's defocus when
+    ``si`` < 0. Returns OK or OUTSIDE."""
+    r = tab.nodes.loc.shape[0]
+    tu, tv = _lateral(p, tab.geom, r)
+    td = (p[D] - tab.geom[G_D0]) / tab.geom[G_DD]
+    for b in range(6):
+        s.bank1[0] = banks[b]
+        if si >= 0:
+            st = plane_eval(tab.scan_planes, si, s.bank1, s.wt1, tu, tv, tab.nodes, s.ev,
+                            s.kout)
+        else:
+            st = roi_eval(tab.coef, s.bank1, s.wt1, (tu, tv, td), tab.nodes, False, s.ev,
+                          s.kout)
+        if st != OK:
+            return st
+        for i in range(r):
+            for j in range(r):
+                s.bimg[b, i, j] = s.kout[0, i, j]
+    return OK
+
+
+@njit(**NO_REFCOUNT_JIT)
+def _moment_solve(z, v, p, tab, opts, s, row):
+    """The moment solve on the bank images ``s.bimg``: weighted least squares (weights
+    1/max(z, 1)) of z − v = Σ_b c_b B_b + bg over the ROI, c the six bank amplitudes
+    (:func:`_moments_to_start`) and bg free; ``row`` (8,) receives θ, φ, γ, N, λ2/λ1, θ2,
+    φ2 and bg. Returns the log-likelihood (without ln z!) of the model of that
+    orientation (γ, N, bg), −inf when the solve has no positive axis; ``s.psf`` holds
+    its PSF, ``s.mu`` its expected counts."""
+    r = z.shape[0]
+    a = s.a[:7, :7]
+    work = s.work[:7, :7]
+    rhs = s.rhs[:7]
+    sol = s.step[:7]
+    bimg = s.bimg
+    for ia in range(7):
+        rhs[ia] = 0.0
+        for ib in range(7):
+            a[ia, ib] = 0.0
+    for i in range(r):
+        for j in range(r):
+            wgt = 1.0 / max(z[i, j], 1.0)
+            y = (z[i, j] - v[i, j]) * wgt
+            for ia in range(7):
+                ba = bimg[ia, i, j] if ia < 6 else 1.0
+                rhs[ia] += ba * y
+                bw = ba * wgt
+                for ib in range(ia + 1):
+                    a[ia, ib] += bw * (bimg[ib, i, j] if ib < 6 else 1.0)
+    for ia in range(7):
+        for ib in range(ia):
+            a[ib, ia] = a[ia, ib]
+    if not _cholesky_solve(a, rhs, sol, work):
+        return -math.inf
+    _moments_to_start(sol, tab.P, opts.free[GAMMA], s, row)
+    row[7] = max(sol[6], 0.0)
+    if not (row[3] > 0.0):
+        return -math.inf
+    basis_bank_weights(row[0], row[1], max(row[2], GAMMA_START_MIN) if opts.free[GAMMA]
+                       else 1.0, tab.P, s.wbuf)
+    psf = s.psf
+    for i in range(r):
+        for j in range(r):
+            acc = 0.0
+            for b in range(6):
+                acc += s.wbuf[0, b] * bimg[b, i, j]
+            psf[i, j] = acc
+    trial = s.trial
+    trial[PHOTONS] = max(row[3], 1.0)
+    trial[BACKGROUND] = row[7]
+    _expected(trial, psf, v, s.mu)
+    return _loglik(z, s.mu, s.lx, s.ly, s.le)
+
+
+@njit(**NO_REFCOUNT_JIT)
+def _take_moments(p, row, opts, s):
+    """θ, φ (γ when fitted), N and bg of a moment solve's ``row`` into p; the second
+    axis and λ2/λ1 into ``s.alt``."""
+    p[THETA], p[PHI] = row[0], row[1]
+    if opts.free[GAMMA]:
+        p[GAMMA] = max(row[2], GAMMA_START_MIN)
+    p[PHOTONS] = max(row[3], 1.0)
+    if opts.estimate_bg:
+        p[BACKGROUND] = row[7]
+    s.alt[0], s.alt[1], s.alt[2] = row[5], row[6], row[4]
+
+
+@njit(**NO_REFCOUNT_JIT)
 def _moment_scan(p, roi, tab, opts, s):
     """Start of an orientation fit without a search over orientations: at each defocus
-    of ``opts.scan_d``, on the scan's central sub-ROI, the image is linear in the six
-    second moments of the dipole; a weighted linear solve (weights 1/max(z, 1)) gives
-    them, the principal axis of the moment tensor the orientation and its eigenvalue the
+    of ``opts.scan_d`` the ROI's image is linear in the six second moments of the dipole
+    (and the background), so a weighted linear solve gives them (:func:`_moment_solve`),
+    the principal axis of the moment tensor the orientation and its eigenvalue the
     photons (:func:`_moments_to_start`). The defocus whose model of that orientation has
-    the best likelihood wins (refined by a parabola). Updates d, θ, φ, N (and γ when
+    the best likelihood wins (refined by a parabola). Updates d, θ, φ, N, bg (and γ when
     fitted) of ``p``; ``s.alt`` receives the second axis (θ2, φ2) and λ2/λ1 (0 when the
     scan found nothing)."""
     scan_d = opts.scan_d
     ns = scan_d.shape[0]
-    gamma_free = opts.free[GAMMA]
     lo = roi.bounds[LO]
     hi = roi.bounds[HI]
-    trial = s.trial
     lscan = s.lscan
-    oscan = s.oscan
-    z, v = roi.z, roi.v
-    r = z.shape[0]
-    rs = tab.scan_nodes.loc.shape[0]
-    c0 = (r - rs) // 2
-    zs = z[c0:c0 + rs, c0:c0 + rs]
-    vs = v[c0:c0 + rs, c0:c0 + rs]
-    psf_s = s.psf[:rs, :rs]
-    mu_s = s.mu[:rs, :rs]
-    bimg = s.bimg
-    a = s.a[:6, :6]
-    work = s.work[:6, :6]
-    rhs = s.rhs[:6]
-    sol = s.step[:6]
-    tu, tv = _lateral(p, tab.geom, rs)
-    bg = p[BACKGROUND]
     best = -1
     lbest = -math.inf
     s.alt[2] = 0.0
     for si in range(ns):
         lscan[si] = -math.inf
-        ok = True
-        for b in range(6):
-            s.bank1[0] = roi.banks[b]
-            if plane_eval(tab.scan_planes, si, s.bank1, s.wt1, tu, tv, tab.scan_nodes, s.ev,
-                          s.kout) != OK:
-                ok = False
-                break
-            for i in range(rs):
-                for j in range(rs):
-                    bimg[b, i, j] = s.kout[0, i, j]
-        if not ok:
+        if _bank_images(p, roi.banks, tab, s, si) != OK:
             continue
-        for ia in range(6):
-            rhs[ia] = 0.0
-            for ib in range(6):
-                a[ia, ib] = 0.0
-        for i in range(rs):
-            for j in range(rs):
-                wgt = 1.0 / max(zs[i, j], 1.0)
-                y = (zs[i, j] - vs[i, j] - bg) * wgt
-                for ia in range(6):
-                    ba = bimg[ia, i, j]
-                    rhs[ia] += ba * y
-                    bw = ba * wgt
-                    for ib in range(ia + 1):
-                        a[ia, ib] += bw * bimg[ib, i, j]
-        for ia in range(6):
-            for ib in range(ia):
-                a[ib, ia] = a[ia, ib]
-        if not _cholesky_solve(a, rhs, sol, work):
-            continue
-        row = oscan[si]
-        _moments_to_start(sol, tab.P, gamma_free, s, row)
-        if not (row[3] > 0.0):
-            continue
-        basis_bank_weights(row[0], row[1], row[2], tab.P, s.wbuf)
-        for i in range(rs):
-            for j in range(rs):
-                acc = 0.0
-                for b in range(6):
-                    acc += s.wbuf[0, b] * bimg[b, i, j]
-                psf_s[i, j] = acc
-        trial[PHOTONS] = max(row[3], lo[PHOTONS])
-        trial[BACKGROUND] = bg
-        _expected(trial, psf_s, vs, mu_s)
-        lscan[si] = _loglik(zs, mu_s, s.lx, s.ly, s.le)
+        lscan[si] = _moment_solve(roi.z, roi.v, p, tab, opts, s, s.oscan[si])
         if lscan[si] > lbest:
             lbest = lscan[si]
             best = si
     if best < 0:
         return
-    row = oscan[best]
+    _take_moments(p, s.oscan[best], opts, s)
     p[D] = scan_d[best]
-    p[THETA], p[PHI] = row[0], row[1]
-    if gamma_free:
-        p[GAMMA] = row[2]
-    p[PHOTONS] = max(row[3], lo[PHOTONS])
-    s.alt[0], s.alt[1], s.alt[2] = row[5], row[6], row[4]
     if (0 < best < ns - 1 and math.isfinite(lscan[best - 1])
             and math.isfinite(lscan[best + 1])):
         den = lscan[best - 1] - 2.0 * lscan[best] + lscan[best + 1]
@@ -974,7 +1000,7 @@ def _moment_scan(p, roi, tab, opts, s):
 
 
 @njit(**NO_REFCOUNT_JIT)
-def _fit_from(p, roi, tab, opts, s, idx, crb_out):
+def _fit_from(p, roi, tab, opts, s, idx, crb_out, resolve):
     """The Levenberg-Marquardt fit from the start ``p`` (updated in place), its CRB into
     ``crb_out`` (8,); returns (status, iterations, log-likelihood without ln z!, whether
     the scratch holds the model at p: False when the model could not be evaluated).
@@ -985,7 +1011,10 @@ def _fit_from(p, roi, tab, opts, s, idx, crb_out):
     orientation held at its start, on the ROI's banks combined with the held weights
     (one bank to evaluate instead of six with their orientation derivatives): from a
     rough start, a joint step in θ, φ can be wild (the PSF's orientation and position
-    derivatives are strongly correlated off the optimum).
+    derivatives are strongly correlated off the optimum). With ``resolve``, the moment
+    solve is repeated at that fit's position and defocus, where the image is exactly
+    linear in the moments, and its orientation taken when its likelihood is higher
+    (``s.alt`` then holds its second axis).
     """
     k = idx.shape[0]
     hi = roi.bounds[HI]
@@ -1021,6 +1050,10 @@ def _fit_from(p, roi, tab, opts, s, idx, crb_out):
                 return FAILED, it, lcur, False
             _lm(p, lcur, idx[:kpos], opts.max_iter, roi_h, tab, held, s)
             done = int(s.info2[INFO_ITERATIONS])
+            if resolve and _bank_images(p, roi.banks, tab, s, -1) == OK:
+                row = s.oscan[0]
+                if _moment_solve(z, roi.v, p, tab, opts, s, row) > s.info2[INFO_LOGLIK]:
+                    _take_moments(p, row, opts, s)
         if _refresh(p, roi, tab, opts, s) != OK:
             return HIT_BOUND, it + done, lcur, False
         lcur = _loglik(z, s.mu, s.lx, s.ly, s.le)
@@ -1107,20 +1140,21 @@ def fit_one(roi, tab, opts, s, out):
     if ns > 0:
         if opts.moment_start:
             _moment_scan(p, roi, tab, opts, s)
-            info[INFO_EIG_RATIO] = s.alt[2]
-            two = s.alt[2] > ALT_RATIO
         else:
             _scan_defocus(p, roi, tab, opts, s)
         _copy(trial, p)  # the scan changed N and d of the trial vector
     p_out = out.params
     _copy(s.pstart, p)
-    status, it, lcur, ok = _fit_from(p, roi, tab, opts, s, idx, out.crb)
+    status, it, lcur, ok = _fit_from(p, roi, tab, opts, s, idx, out.crb, opts.moment_start)
+    if opts.moment_start:
+        info[INFO_EIG_RATIO] = s.alt[2]
+        two = s.alt[2] > ALT_RATIO
     if two:  # the second axis of the moment tensor as a second start; the better wins
         _copy(s.pbest, p)
         _copy(s.cbest, out.crb)
         _copy(p, s.pstart)
         p[THETA], p[PHI] = s.alt[0], s.alt[1]
-        status2, it2, lcur2, ok2 = _fit_from(p, roi, tab, opts, s, idx, out.crb)
+        status2, it2, lcur2, ok2 = _fit_from(p, roi, tab, opts, s, idx, out.crb, False)
         it += it2
         use1 = ok and status != FAILED
         use2 = ok2 and status2 != FAILED
