@@ -164,6 +164,9 @@ def best_of(results) -> tuple[FitResult, np.ndarray, np.ndarray]:
 #: starts=ORIENTATION_STARTS)``): θ = π/4 and four azimuths. The default start needs no
 #: search over orientations (the moment start of :func:`fit_orientation`).
 ORIENTATION_STARTS = tuple((math.pi / 4, math.pi / 4 + k * math.pi / 2) for k in range(4))
+#: The moment start tries the moment tensor's second axis as well where its eigenvalue
+#: exceeds this fraction of the first's.
+SECOND_START_RATIO = 0.5
 #: ``ambiguous``: another start within this log-likelihood of the best ...
 AMBIGUOUS_LOGLIK = 1.0
 #: ... with a dipole axis more than this many degrees away (μ ≡ −μ);
@@ -180,7 +183,7 @@ def fit_orientation(table, rois, starts=None, params="xydNb+thetaphi",
     scan the ROI's image is linear in the dipole's six second moments, so a weighted
     linear solve gives the moment tensor M, whose principal axis starts θ, φ (and whose
     eigenvalues start γ and N); where the second eigenvalue exceeds
-    ``mle.ALT_RATIO`` of the first, the second axis is tried as well and the better
+    :data:`SECOND_START_RATIO` of the first, the second axis is tried as well and the better
     likelihood kept. Position, defocus, N and bg are then fitted with the orientation
     held, then everything together.
 
@@ -652,7 +655,8 @@ def _fit(table, rois, theta, phi, params="xydNb", background=None, photons=None,
     spline = mle.SplineTable(coef, table.P, geom, scan_planes)
     opts = mle.FitOptions(free, orient_free, paper_mode, PHOTONS in idx, background is None,
                           photons is not None, scan, max_iter, gof.moments_table(),
-                          gof.kernel_grid(), bool(moment_start and orient_free and scan.size))
+                          gof.kernel_grid(), bool(moment_start and orient_free and scan.size),
+                          float(SECOND_START_RATIO))
     out = mle.FitOutput(np.zeros((n, mle.N_PARAMS)), np.zeros((n, mle.N_PARAMS)),
                         np.zeros((n, mle.N_INFO)))
     kernel = mle.fit_serial if n <= _spline.SERIAL_MAX else mle.fit_batch

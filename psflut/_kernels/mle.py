@@ -55,8 +55,6 @@ LO, HI = 0, 1
 (INFO_LOGLIK, INFO_ITERATIONS, INFO_STATUS, INFO_DEVIANCE, INFO_DEV_MEAN, INFO_DEV_VAR,
  INFO_ALT_MARGIN, INFO_ALT_ANGLE, INFO_EIG_RATIO) = range(9)
 N_INFO = 9
-#: A second start (the moment tensor's second axis) where λ2/λ1 exceeds this.
-ALT_RATIO = 0.5
 #: γ starts at the moment solve's estimate, at least this.
 GAMMA_START_MIN = 1.0
 #: The deviance-moments grid vector: ln μ of the first node, node spacing, node count,
@@ -68,7 +66,8 @@ TableView = namedtuple("TableView", ["coef", "P", "geom", "scan_planes", "nodes"
                                      "scan_nodes"])
 FitOptions = namedtuple("FitOptions", ["free", "orient_free", "roi_norm", "n_in_scan",
                                        "estimate_bg", "n_fixed", "scan_d", "max_iter",
-                                       "gof_table", "gof_grid", "moment_start"])
+                                       "gof_table", "gof_grid", "moment_start",
+                                       "alt_ratio"])
 FitBatch = namedtuple("FitBatch", ["z", "v", "banks", "wts", "start", "bounds", "bad"])
 FitOutput = namedtuple("FitOutput", ["params", "crb", "info"])
 #: One ROI of a batch (row views of :data:`FitBatch`).
@@ -1041,7 +1040,8 @@ def _fit_from(p, roi, tab, opts, s, idx, crb_out, resolve):
             s.comb_ok[:] = False
             held = FitOptions(opts.free, False, opts.roi_norm, opts.n_in_scan,
                               opts.estimate_bg, opts.n_fixed, opts.scan_d, opts.max_iter,
-                              opts.gof_table, opts.gof_grid, opts.moment_start)
+                              opts.gof_table, opts.gof_grid, opts.moment_start,
+                              opts.alt_ratio)
             roi_h = RoiData(roi.z, roi.v, roi.banks, s.wheld, roi.start, roi.bounds)
             if _refresh(p, roi_h, tab, held, s) != OK:
                 return HIT_BOUND, it, lcur, False
@@ -1148,7 +1148,7 @@ def fit_one(roi, tab, opts, s, out):
     status, it, lcur, ok = _fit_from(p, roi, tab, opts, s, idx, out.crb, opts.moment_start)
     if opts.moment_start:
         info[INFO_EIG_RATIO] = s.alt[2]
-        two = s.alt[2] > ALT_RATIO
+        two = s.alt[2] > opts.alt_ratio
     if two:  # the second axis of the moment tensor as a second start; the better wins
         _copy(s.pbest, p)
         _copy(s.cbest, out.crb)
