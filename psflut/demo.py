@@ -6,8 +6,11 @@ system (NA 0.7, Z6 = 0.7 rad, N = 5·10⁵, φ = π/4) with the direct model for
 inclinations at three defocus values, localizes every ROI with the table fitter
 (``fit_rois``, ``xydNb``, defocus-scan start), and prints bias and precision against the
 CRB, the fraction converged and the speed, next to the direct-model fitter on a few of
-the same ROIs. Writes a figure of example PSFs like the paper's Fig. 1. Finally runs the
-movie pipeline (``psflut localize``) on a small simulated sCMOS movie and prints recall,
+the same ROIs. Then the case most real data are in, molecules of unknown orientation:
+direct-model ROIs at random orientations fitted with ``fit_orientation`` (θ, φ free,
+the moment start), precision against the 7-parameter CRB and the speed against the
+known-orientation fit of the same ROIs. Writes a figure of example PSFs like the paper's
+Fig. 1. Finally runs the movie pipeline (``psflut localize``) on a small simulated sCMOS movie and prints recall,
 Jaccard, lateral RMSE against the CRB and the speed.
 """
 
@@ -25,7 +28,7 @@ from .camera import Camera
 from .crb import crb_table
 from .direct import DirectPSF
 from .errors import InputError
-from .fit import fit_direct, fit_rois
+from .fit import fit_direct, fit_orientation, fit_rois
 from .io import read_localizations, write_movie_scene
 from .localize import LocalizeSettings, localize, match_localizations
 from .optics import OpticalSystem
@@ -102,6 +105,7 @@ def run_demo(n_per_point: int = 1000, b: float = 100.0, out_dir="psflut-demo", s
          f"{n_direct / direct_time:.1f} fits/s on {n_direct} of the same ROIs: "
          f"{(n_direct / direct_time) and (n_fits / fit_time) / (n_direct / direct_time):,.0f}x; "
          "the paper's MATLAB code needs ~500 ms per fit")
+    _orientation_report(table, model, rng, max(2 * n_per_point, 20), echo)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     png = out / "example_psfs.png"
@@ -110,6 +114,42 @@ def run_demo(n_per_point: int = 1000, b: float = 100.0, out_dir="psflut-demo", s
     echo(f"figure: {png}")
     _movie_report(table_path, out, rng, model, echo)
     return 0 if all(r[11] == 1.0 for r in rows) else 1
+
+
+def _orientation_report(table, model, rng, n, echo, photons=5e4, bg=20.0, d=-300.0):
+    """Unknown orientations: random axes (uniform on the hemisphere), fit_orientation
+    against the 7-parameter CRB, and its speed against fit_rois with the true
+    orientations on the same ROIs."""
+    theta = np.arccos(rng.uniform(0, 1, n))
+    phi = rng.uniform(0, 2 * math.pi, n)
+    rois, truth = simulate_rois(model.optics, n, theta, phi, d, photons, math.sqrt(bg),
+                                rng=rng, model=model)
+    fit_orientation(table, rois[:16])  # JIT warm-up
+    t0 = time.perf_counter()
+    known = fit_rois(table, rois, theta, phi)
+    t_known = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    res, ambiguous = fit_orientation(table, rois)
+    t_free = time.perf_counter() - t0
+    crb = crb_table(table, theta, phi, truth.x_nm, truth.y_nm, truth.d_nm, photons, bg,
+                    params="xydNb+thetaphi")
+    ok = res.status == FitStatus.CONVERGED
+    mu_f = np.stack([np.sin(res.theta) * np.cos(res.phi), np.sin(res.theta) * np.sin(res.phi),
+                     np.cos(res.theta)], axis=1)
+    mu_t = np.stack([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi),
+                     np.cos(theta)], axis=1)
+    axis_deg = np.degrees(np.arccos(np.clip(np.abs(np.sum(mu_f * mu_t, axis=1)), 0, 1)))
+    rel = [np.std((getattr(res, f"{k}_nm") - getattr(truth, f"{k}_nm"))[ok] / crb[k][ok])
+           for k in "xyd"]
+    echo(f"
+unknown orientation (fit_orientation, θ and φ free, no orientation given): "
+         f"{n} direct-model ROIs at random orientations, N = {photons:.0e}, bg {bg:g} "
+         f"photons/px, d = {d:g} nm: precision / 7-parameter CRB x {rel[0]:.2f}, y "
+         f"{rel[1]:.2f}, d {rel[2]:.2f}; dipole axis median error {np.median(axis_deg):.1f}° "
+         f"(median CRB {np.degrees(np.median(np.hypot(crb['theta'], np.sin(theta) * crb['phi']))):.1f}°); "
+         f"{ok.mean():.1%} converged, {int(ambiguous.sum())} ambiguous; "
+         f"{n / t_free:,.0f} fits/s, {t_known / t_free:.2f}x the known-orientation fit of "
+         f"the same ROIs ({n / t_known:,.0f} fits/s)")
 
 
 def _movie_report(table_path, out, rng, model, echo, n_frames=50, shape=(128, 128),

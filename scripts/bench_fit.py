@@ -5,7 +5,10 @@
 d in −500…500 nm), fitted with ``fit_rois`` (``xydNb``, defocus-scan start) on all cores
 after a warm-up; in the same run: the direct-model fitter on a subset of the same ROIs
 (the baseline), a single-start fit (d = 0, no scan), one thread, ``xyd``, ROI sizes 11 and
-25, and the nominal arithmetic rate. Options shrink the run for a quick look.
+25, and the nominal arithmetic rate. Unknown orientation on every 5th of the same ROIs:
+``fit_orientation`` (the moment start), with γ (``xydNb+thetaphi+gamma``) and with the
+older four starts, each against the known-orientation fit of the same ROIs timed just
+before it. Options shrink the run for a quick look.
 """
 
 import argparse
@@ -19,7 +22,7 @@ import numba
 import numpy as np
 
 from psflut import DirectPSF, __version__, build_table
-from psflut.fit import fit_direct, fit_rois
+from psflut.fit import ORIENTATION_STARTS, fit_direct, fit_orientation, fit_rois
 from psflut.simulate import simulate_rois
 
 ap = argparse.ArgumentParser(description=__doc__,
@@ -60,6 +63,8 @@ def main():
     t_sim, rois = timed(lambda: simulate(table.optics, model, args.n, 17, 1))
     report["simulate_s"] = t_sim
     fit_rois(table, rois[:64], THETA, PHI)  # warm-up: JIT, precombined table
+    for params in ("xydNb+thetaphi", "xydNb+thetaphi+gamma"):
+        fit_orientation(table, rois[:64], params=params)
     report["numba_threading_layer"] = numba.threading_layer()
 
     def rate(label, fn, n):
@@ -76,6 +81,12 @@ def main():
     rate("xyd_scan", lambda: fit_rois(table, rois, THETA, PHI, params="xyd",
                                       background=B * B), args.n)
     sub = rois[::5]  # every 5th: the same mix of defocus values as the full set
+    for label, kw in (("orientation", {}), ("mobility", {"params": "xydNb+thetaphi+gamma"}),
+                      ("orientation_four_starts", {"starts": ORIENTATION_STARTS})):
+        known = rate(f"known_before_{label}", lambda: fit_rois(table, sub, THETA, PHI),
+                     sub.shape[0])
+        unknown = rate(label, lambda kw=kw: fit_orientation(table, sub, **kw)[0], sub.shape[0])
+        report[f"{label}_vs_known"] = unknown / known
     threads = numba.get_num_threads()
     numba.set_num_threads(1)
     one = rate("xydNb_scan_1thread", lambda: fit_rois(table, sub, THETA, PHI), sub.shape[0])

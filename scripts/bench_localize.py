@@ -15,6 +15,10 @@ timed apart, in a fresh process with the kernel cache off (``compile_s``) and on
 loads it (``cache_load_s``). In-process (2 threads); ``--workers N`` also times a local
 Dask cluster of N workers when Dask is installed.
 
+``--fit-orientation`` (``--fit-mobility``) runs the pipeline with the orientation (and γ)
+fitted instead of read from the orientation file (``xydNb+thetaphi``, the moment start),
+and reports the fitted axes' error against the truth as well.
+
 When Picasso (PyPI ``picassosr``) is importable (``scripts/check_picasso.sh`` makes a venv
 with both), its ``identify`` + ``gausslq`` fit with its defaults (box 7, minimum net
 gradient 5000, the movie's mean camera baseline and sensitivity) runs on the same movie
@@ -58,6 +62,9 @@ ap.add_argument("--scene-cache", metavar="DIR", help="keep the simulated movie i
                 "re-drawn from the seed)")
 ap.add_argument("--skip-compile-time", action="store_true",
                 help="do not time the compilation (a minute in a fresh process)")
+ap.add_argument("--fit-orientation", action="store_true",
+                help="fit θ, φ (no orientation file)")
+ap.add_argument("--fit-mobility", action="store_true", help="fit θ, φ and γ")
 ap.add_argument("--rss-frames", type=int, default=0,
                 help="also measure peak memory on a movie of this many frames")
 args = ap.parse_args()
@@ -205,7 +212,12 @@ def main():
         files = write_movie_scene(d, movie, truth, maps)
         del movie
         cam = Camera.from_toml(files["camera"])
-        settings = LocalizeSettings(chunk_frames=100)
+        fitted = args.fit_orientation or args.fit_mobility
+        params = ("xydNb+thetaphi+gamma" if args.fit_mobility
+                  else "xydNb+thetaphi" if fitted else "xydNb")
+        settings = LocalizeSettings(chunk_frames=100, params=params)
+        orientations = None if fitted else files["orientations"]
+        out["params"] = params
         runs = {"in_process": None}
         if args.workers:
             runs[f"dask_{args.workers}_workers"] = args.workers
@@ -214,10 +226,10 @@ def main():
             try:
                 # warm-up: compile the kernels on two frames
                 process_chunk(str(files["movie"]), args.table, cam, settings, 0, 2,
-                              str(files["orientations"]))
+                              None if orientations is None else str(orientations))
                 t0 = time.perf_counter()
                 summary = localize(files["movie"], args.table, d / f"{name}.h5", cam,
-                                   settings, orientation_path=files["orientations"], executor=ex,
+                                   settings, orientation_path=orientations, executor=ex,
                                    progress=True, echo=lambda *_: None)
                 wall = time.perf_counter() - t0
             finally:
@@ -246,6 +258,15 @@ def main():
                 "localizations_per_s": round(cols["frame"].size / wall)}
             out[name]["rmse_over_crb_lateral"] = (out[name]["rmse_lateral_nm"]
                                                   / out[name]["rms_crb_lateral_nm"])
+            if fitted:  # the CRBs are the fitted orientation's own; the axes against the truth
+                mu = [np.stack([np.sin(a) * np.cos(b), np.sin(a) * np.sin(b), np.cos(a)], 1)
+                      for a, b in ((cols["theta"][c], cols["phi"][c]),
+                                   (truth.theta[t], truth.phi[t]))]
+                ang = np.degrees(np.arccos(np.clip(np.abs(np.sum(mu[0] * mu[1], 1)), 0, 1)))
+                out[name]["axis_error_deg_median"] = float(np.median(ang))
+                out[name]["axis_error_deg_p99"] = float(np.percentile(ang, 99))
+                out[name]["ambiguous"] = int(cols["ambiguous"].sum())
+                continue
             pred = predicted_lateral_rmse(table, truth, t, 100.0, args.angle_noise)
             out[name]["predicted_lateral_rmse_nm"] = pred
             out[name]["rmse_over_predicted_lateral"] = out[name]["rmse_lateral_nm"] / pred

@@ -148,6 +148,74 @@ def _accumulate(planes, n_planes, pw, coef, banks, bd, bv, bu, offs):
 
 
 @njit(**NO_REFCOUNT_JIT)
+def _accumulate_shared(planes, wts, wd, dwd, coef, banks, bd, bv, bu, offs, rows):
+    """:func:`_accumulate` for the value's d-derivative plus several weight combinations
+    (an orientation fit's θ, φ, γ derivatives): each bank's defocus spline and its
+    derivative are summed once per node and shared by every plane,
+    ``planes[0] = Σ_b wts[0, b] V_b``, ``planes[1] = Σ_b wts[0, b] dV_b``,
+    ``planes[1 + c] = Σ_b wts[c, b] V_b`` (c >= 1), with ``V_b = Σ_z wd[z] coef[b, bd + z]``
+    and ``dV_b`` the same with ``dwd``: 8 + n_comb + 1 multiply-adds a node and bank
+    instead of 4 (n_comb + 1). ``rows`` (contiguous, >= 2m elements) is scratch for one
+    row of V and dV.
+    Same indexing rules as :func:`_accumulate`."""
+    m = offs.shape[0]
+    um = np.uint64(m)
+    n_comb = wts.shape[0]
+    contiguous = offs[m - 1] == m - 1
+    ubu = np.uint64(bu)
+    ubv = np.uint64(bv)
+    z0 = np.uint64(bd)
+    z1 = z0 + np.uint64(1)
+    z2 = z0 + np.uint64(2)
+    z3 = z0 + np.uint64(3)
+    a0, a1, a2, a3 = wd[0], wd[1], wd[2], wd[3]
+    d0, d1, d2, d3 = dwd[0], dwd[1], dwd[2], dwd[3]
+    flat = rows.reshape(-1)
+    vrow = flat[:m]
+    drow = flat[m:2 * m]
+    for p in range(1 + n_comb):
+        for rv in range(um):
+            for ru in range(um):
+                planes[p, rv, ru] = 0.0
+    for b in range(banks.shape[0]):
+        used = False
+        for c in range(n_comb):
+            used = used or wts[c, b] != 0.0
+        if not used:
+            continue
+        bk = np.uint64(banks[b])
+        for rv in range(um):
+            cv = ubv + (rv if contiguous else np.uint64(offs[rv]))
+            if contiguous:
+                for ru in range(um):
+                    cu = ubu + ru
+                    c0 = coef[bk, z0, cv, cu]
+                    c1 = coef[bk, z1, cv, cu]
+                    c2 = coef[bk, z2, cv, cu]
+                    c3 = coef[bk, z3, cv, cu]
+                    vrow[ru] = a0 * c0 + a1 * c1 + a2 * c2 + a3 * c3
+                    drow[ru] = d0 * c0 + d1 * c1 + d2 * c2 + d3 * c3
+            else:
+                for ru in range(um):
+                    cu = ubu + np.uint64(offs[ru])
+                    c0 = coef[bk, z0, cv, cu]
+                    c1 = coef[bk, z1, cv, cu]
+                    c2 = coef[bk, z2, cv, cu]
+                    c3 = coef[bk, z3, cv, cu]
+                    vrow[ru] = a0 * c0 + a1 * c1 + a2 * c2 + a3 * c3
+                    drow[ru] = d0 * c0 + d1 * c1 + d2 * c2 + d3 * c3
+            w0 = wts[0, b]
+            for ru in range(um):
+                planes[0, rv, ru] += w0 * vrow[ru]
+            for ru in range(um):
+                planes[1, rv, ru] += w0 * drow[ru]
+            for c in range(1, n_comb):
+                wc = wts[c, b]
+                for ru in range(um):
+                    planes[1 + c, rv, ru] += wc * vrow[ru]
+
+
+@njit(**NO_REFCOUNT_JIT)
 def _contract_cols(src, w, first, m, dst):
     """``dst[r, j] = Σ_a w[a] · src[r, first[j] + a]`` for r < m: (m, m) -> (m, roi) (the
     scratch may be larger). ``first`` is an arithmetic progression (:func:`node_map`):
@@ -289,14 +357,17 @@ def roi_eval(coef, banks, wts, t, nodes, deriv, scratch, out):
 
     # Banks and defocus in one pass: plane 0 the value, plane 1 its d-derivative,
     # planes 2… the further combinations.
-    for b in range(k):
-        for z in range(4):
-            pw[0, b, z] = wts[0, b] * wd[z]
-            pw[1, b, z] = wts[0, b] * dwd[z] if deriv else 0.0
-            for c in range(1, n_comb):
-                pw[1 + c, b, z] = wts[c, b] * wd[z]
     n_planes = 1 + n_comb if (deriv or n_comb > 1) else 1
-    _accumulate(planes, n_planes, pw, coef, banks, bd, bv, bu, offs)
+    if deriv and 2 <= n_comb <= 4:  # an orientation fit: the defocus sums shared
+        _accumulate_shared(planes, wts, wd, dwd, coef, banks, bd, bv, bu, offs, lines[0])
+    else:
+        for b in range(k):
+            for z in range(4):
+                pw[0, b, z] = wts[0, b] * wd[z]
+                pw[1, b, z] = wts[0, b] * dwd[z] if deriv else 0.0
+                for c in range(1, n_comb):
+                    pw[1 + c, b, z] = wts[c, b] * wd[z]
+        _accumulate(planes, n_planes, pw, coef, banks, bd, bv, bu, offs)
     # Columns, then rows (each pixel's four nodes are consecutive in the compressed map).
     first = loc[:, 0]
     if deriv:
