@@ -165,8 +165,12 @@ def best_of(results) -> tuple[FitResult, np.ndarray, np.ndarray]:
 #: search over orientations (the moment start of :func:`fit_orientation`).
 ORIENTATION_STARTS = tuple((math.pi / 4, math.pi / 4 + k * math.pi / 2) for k in range(4))
 #: The moment start tries the moment tensor's second axis as well where its eigenvalue
-#: exceeds this fraction of the first's.
-SECOND_START_RATIO = 0.5
+#: exceeds this fraction of the first's (at 0.5 a quarter of the fits took a second
+#: start, 10 % more time, and no fewer gross outliers: those are the likelihood's own).
+SECOND_START_RATIO = 0.8
+#: Defocus step of the moment start's scan, nm: four solves over the default table's
+#: ±600 nm (seven at 200 nm cost 20 % more time for no fewer outliers).
+MOMENT_SCAN_STEP_NM = 400.0
 #: ``ambiguous``: another start within this log-likelihood of the best ...
 AMBIGUOUS_LOGLIK = 1.0
 #: ... with a dipole axis more than this many degrees away (μ ≡ −μ);
@@ -185,7 +189,8 @@ def fit_orientation(table, rois, starts=None, params="xydNb+thetaphi",
     eigenvalues start γ and N); where the second eigenvalue exceeds
     :data:`SECOND_START_RATIO` of the first, the second axis is tried as well and the better
     likelihood kept. Position, defocus, N and bg are then fitted with the orientation
-    held, then everything together.
+    held (three iterations at most), then everything together. The moment start scans
+    every :data:`MOMENT_SCAN_STEP_NM` unless ``scan_step_nm`` is given.
 
     Parameters
     ----------
@@ -206,6 +211,7 @@ def fit_orientation(table, rois, starts=None, params="xydNb+thetaphi",
     if not isinstance(params, str) or "theta" not in params:
         raise InputError(f"fit_orientation needs a parameter set that fits θ, got {params!r}")
     if starts is None and kwargs.get("d_start_nm") is None:
+        kwargs.setdefault("scan_step_nm", MOMENT_SCAN_STEP_NM)
         res = _fit(table, rois, math.pi / 4, math.pi / 4, params=params, moment_start=True,
                    **kwargs)
         return res, res.ambiguous

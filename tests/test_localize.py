@@ -1,6 +1,7 @@
 """The movie pipeline: camera, movie readers, output conventions, an end-to-end run on a
 direct-model movie with an sCMOS camera, executors, and kill-and-resume."""
 
+import csv
 import json
 import math
 import os
@@ -149,13 +150,67 @@ def test_fitted_orientation_runs_from_an_uninformed_start(scene, tmp_path):
     d, truth, table = scene
     localize(d / "movie.npy", table, tmp_path / "f.h5", Camera.from_toml(d / "camera.toml"),
              LocalizeSettings(chunk_frames=40, params="xydNb+thetaphi"), progress=False,
-             echo=lambda *_: None)
+             echo=lambda *_: None, formats=("native", "picasso", "thunderstorm"))
     cols, _ = read_localizations(tmp_path / "f.h5")
     pairs = _match(truth, cols)
     assert len(pairs) >= 0.95 * truth.frame.size
     # θ is fitted (reported in [0, π/2]) and mostly right; Fig. 3 shows its cost
     err = np.abs(np.cos(cols["theta"][pairs[:, 1]]) - np.cos(truth.theta[pairs[:, 0]]))
     assert np.median(err) < 0.1 and cols["theta"].max() <= math.pi / 2 + 1e-9
+    # the orientation's precision in every file: the native file read with h5py ...
+    with h5py.File(tmp_path / "f.h5", "r") as f:
+        g = f["localizations"]
+        native = {k: g[k][()] for k in ("crb_theta", "crb_phi", "ambiguous", "gamma",
+                                        "crb_gamma", "status", "theta", "phi")}
+        assert g["crb_theta"].attrs["unit"].startswith("rad")
+    ok = native["status"] == 0
+    assert np.all(native["crb_theta"][ok] > 0) and np.all(native["crb_phi"][ok] > 0)
+    assert set(np.unique(native["ambiguous"])) <= {0, 1}
+    assert np.all(native["gamma"] == 1.0) and np.all(native["crb_gamma"] == 0.0)
+    # the orientation CRB is the fit's: within a factor of the true axis error's scale
+    ax_err = np.arccos(np.clip(np.abs(np.sum(
+        _axis(cols["theta"][pairs[:, 1]], cols["phi"][pairs[:, 1]])
+        * _axis(truth.theta[pairs[:, 0]], truth.phi[pairs[:, 0]]), axis=1)), 0, 1))
+    ax_crb = np.hypot(cols["crb_theta"], np.sin(cols["theta"]) * cols["crb_phi"])[pairs[:, 1]]
+    assert 0.5 < np.sqrt(np.mean((ax_err / ax_crb) ** 2) / 2) < 2.0
+    # ... Picasso's /locs (CONVERGED rows) ...
+    with h5py.File(tmp_path / "f_locs.hdf5", "r") as f:
+        locs = f["locs"][()]
+    for k in ("crb_theta", "crb_phi", "ambiguous", "gamma", "crb_gamma"):
+        np.testing.assert_allclose(locs[k], native[k][ok], rtol=1e-6)
+    # ... and the ThunderSTORM CSV through the csv module
+    with open(tmp_path / "f.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == ok.size
+    for name, key, tol in (("theta [rad]", "theta", 1e-6), ("phi [rad]", "phi", 1e-6),
+                           ("uncertainty_theta [rad]", "crb_theta", 1e-6),
+                           ("uncertainty_phi [rad]", "crb_phi", 1e-6),
+                           ("gamma", "gamma", 1e-6), ("uncertainty_gamma", "crb_gamma", 1e-6)):
+        np.testing.assert_allclose([float(r[name]) for r in rows], native[key], atol=tol)
+
+
+def test_fitted_mobility_fills_gamma_in_every_file(scene, tmp_path):
+    d, truth, table = scene  # fixed dipoles: γ near 1, never above, with a CRB
+    localize(d / "movie.npy", table, tmp_path / "m.h5", Camera.from_toml(d / "camera.toml"),
+             LocalizeSettings(chunk_frames=40, params="xydNb+thetaphi+gamma"),
+             progress=False, echo=lambda *_: None, formats=("thunderstorm",))
+    with h5py.File(tmp_path / "m.h5", "r") as f:
+        gamma = f["localizations/gamma"][()]
+        crb_gamma = f["localizations/crb_gamma"][()]
+        status = f["localizations/status"][()]
+    ok = status == 0
+    assert ok.mean() > 0.9
+    assert np.all((gamma >= 0) & (gamma <= 1)) and np.median(gamma[ok]) > 0.95
+    assert np.all(crb_gamma[ok] > 0) and np.all(np.isfinite(crb_gamma))
+    with open(tmp_path / "m.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    np.testing.assert_allclose([float(r["uncertainty_gamma"]) for r in rows], crb_gamma,
+                               atol=1e-6)
+
+
+def _axis(theta, phi):
+    return np.stack([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi),
+                     np.cos(theta)], axis=1)
 
 
 def test_fixed_molecules_matched_by_id_in_every_frame(tmp_path, default_table_file):
@@ -451,6 +506,10 @@ def test_every_output_format_end_to_end(scene, tmp_path):
     assert np.allclose(locs["bg_unc"], cols["crb_background"], rtol=1e-6)
     assert np.allclose(locs["net_gradient"], cols["net_gradient"], rtol=1e-6)
     assert np.all(cols["net_gradient"] > 0)  # a maximum of the spot's net gradient
+    # orientation given, not fitted: its CRBs are 0, γ 1, no row ambiguous
+    assert np.all(locs["crb_theta"] == 0) and np.all(locs["crb_phi"] == 0)
+    assert np.all(locs["gamma"] == 1) and not locs["ambiguous"].any()
+    assert np.allclose(locs["theta"], cols["theta"], atol=1e-6)
     shutil.copy(tmp_path / "o.h5", tmp_path / "all.h5")
     write_formats(tmp_path / "all.h5", ("picasso",), picasso_all_rows=True)
     with h5py.File(tmp_path / "all_locs.hdf5", "r") as f:
@@ -462,6 +521,8 @@ def test_every_output_format_end_to_end(scene, tmp_path):
     assert np.allclose(ts[:, 2], (cols["x_px"] + 0.5) * pix, rtol=1e-5)
     header = (tmp_path / "o.csv").read_text().splitlines()[0].replace('"', "").split(",")
     assert np.allclose(ts[:, header.index("p_value")], cols["p_value"], rtol=1e-5, atol=1e-30)
+    assert np.allclose(ts[:, header.index("theta [rad]")], cols["theta"], atol=1e-6)
+    assert np.all(ts[:, header.index("uncertainty_theta [rad]")] == 0)
     assert (tmp_path / "o.png").stat().st_size > 10_000
     with pytest.raises(InputError, match="exists"):  # nothing is overwritten silently
         localize(d / "movie.npy", table, tmp_path / "o.h5",

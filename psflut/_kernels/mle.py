@@ -55,8 +55,13 @@ LO, HI = 0, 1
 (INFO_LOGLIK, INFO_ITERATIONS, INFO_STATUS, INFO_DEVIANCE, INFO_DEV_MEAN, INFO_DEV_VAR,
  INFO_ALT_MARGIN, INFO_ALT_ANGLE, INFO_EIG_RATIO) = range(9)
 N_INFO = 9
-#: γ starts at the moment solve's estimate, at least this.
+#: γ starts at the moment solve's estimate, at least this (γ = 1: the fixed dipole; a
+#: start at the noisy estimate sent 38 % of 20°-cone fits to γ = 0, x 80 nm off).
 GAMMA_START_MIN = 1.0
+#: Iterations at most of an orientation fit's first stage, the orientation held: a
+#: preconditioning step for the joint fit, not converged (9.0 against 10.2 iterations
+#: a fit in all, the same estimates).
+HELD_ITER = 3
 #: The deviance-moments grid vector: ln μ of the first node, node spacing, node count,
 #: and the 1/μ² coefficient of the variance's large-μ series.
 GOF_START, GOF_STEP, GOF_N, GOF_C = range(4)
@@ -115,7 +120,7 @@ def fit_scratch(roi, m, n_banks, n_comb, n_scan, comb_shape):
         np.empty(n_scan), np.empty(n_scan), np.empty(N_INFO), np.empty(k), np.empty(k),
         np.empty((1, nd, nv, nu)), np.zeros(nd, np.bool_), np.zeros(1, np.int64),
         np.ones((1, 1)), np.empty(npx), np.empty(npx), np.empty(npx),
-        np.empty((6, roi, roi)), np.empty((3, 3)), np.empty((3, 3)), np.empty(3),
+        np.empty((9, npx)), np.empty((3, 3)), np.empty((3, 3)), np.empty(3),
         np.empty((max(n_scan, 1), 8)), np.zeros(3), np.zeros(1, np.int64),
         np.empty((1, 6)), np.empty(k), np.empty(k), np.empty(k), np.empty(k))
 
@@ -870,25 +875,19 @@ def _moments_to_start(c, P, gamma_free, s, row):
 
 @njit(**NO_REFCOUNT_JIT)
 def _bank_images(p, banks, tab, s, si):
-    """Each of the six banks' image of the whole ROI at p's x, y into ``s.bimg`` (6, R, R):
-    on the scan's defocus plane ``si`` (:func:`spline.plane_eval`), or at p's defocus when
-    ``si`` < 0. Returns OK or OUTSIDE."""
+    """Each of the six banks' image of the whole ROI at p's x, y on the scan's defocus
+    plane ``si`` (:func:`spline.plane_eval`) into rows 0–5 of ``s.bimg`` (9, R·R), pixels
+    flat. Returns OK or OUTSIDE."""
     r = tab.nodes.loc.shape[0]
     tu, tv = _lateral(p, tab.geom, r)
-    td = (p[D] - tab.geom[G_D0]) / tab.geom[G_DD]
     for b in range(6):
         s.bank1[0] = banks[b]
-        if si >= 0:
-            st = plane_eval(tab.scan_planes, si, s.bank1, s.wt1, tu, tv, tab.nodes, s.ev,
-                            s.kout)
-        else:
-            st = roi_eval(tab.coef, s.bank1, s.wt1, (tu, tv, td), tab.nodes, False, s.ev,
-                          s.kout)
-        if st != OK:
-            return st
+        if plane_eval(tab.scan_planes, si, s.bank1, s.wt1, tu, tv, tab.nodes, s.ev,
+                      s.kout) != OK:
+            return OUTSIDE
         for i in range(r):
             for j in range(r):
-                s.bimg[b, i, j] = s.kout[0, i, j]
+                s.bimg[b, i * r + j] = s.kout[0, i, j]
     return OK
 
 
@@ -899,30 +898,29 @@ def _moment_solve(z, v, p, tab, opts, s, row):
     (:func:`_moments_to_start`) and bg free; ``row`` (8,) receives θ, φ, γ, N, λ2/λ1, θ2,
     φ2 and bg. Returns the log-likelihood (without ln z!) of the model of that
     orientation (γ, N, bg), −inf when the solve has no positive axis; ``s.psf`` holds
-    its PSF, ``s.mu`` its expected counts."""
+    its PSF, ``s.mu`` its expected counts. The normal equations are sums over pixels of
+    products of ``s.bimg``'s rows (6 the weights, 7 the data, 8 ones), in
+    :func:`_lane_dot`'s fixed order."""
     r = z.shape[0]
+    n = r * r
     a = s.a[:7, :7]
     work = s.work[:7, :7]
     rhs = s.rhs[:7]
     sol = s.step[:7]
-    bimg = s.bimg
-    for ia in range(7):
-        rhs[ia] = 0.0
-        for ib in range(7):
-            a[ia, ib] = 0.0
+    m = s.bimg
     for i in range(r):
         for j in range(r):
-            wgt = 1.0 / max(z[i, j], 1.0)
-            y = (z[i, j] - v[i, j]) * wgt
-            for ia in range(7):
-                ba = bimg[ia, i, j] if ia < 6 else 1.0
-                rhs[ia] += ba * y
-                bw = ba * wgt
-                for ib in range(ia + 1):
-                    a[ia, ib] += bw * (bimg[ib, i, j] if ib < 6 else 1.0)
+            t = i * r + j
+            m[6, t] = 1.0 / max(z[i, j], 1.0)
+            m[7, t] = z[i, j] - v[i, j]
+            m[8, t] = 1.0
     for ia in range(7):
-        for ib in range(ia):
-            a[ib, ia] = a[ia, ib]
+        ra = ia if ia < 6 else 8
+        rhs[ia] = _lane_dot(m, ra, 7, 6, n)
+        for ib in range(ia + 1):
+            acc = _lane_dot(m, ra, ib if ib < 6 else 8, 6, n)
+            a[ia, ib] = acc
+            a[ib, ia] = acc
     if not _cholesky_solve(a, rhs, sol, work):
         return -math.inf
     _moments_to_start(sol, tab.P, opts.free[GAMMA], s, row)
@@ -932,12 +930,13 @@ def _moment_solve(z, v, p, tab, opts, s, row):
     basis_bank_weights(row[0], row[1], max(row[2], GAMMA_START_MIN) if opts.free[GAMMA]
                        else 1.0, tab.P, s.wbuf)
     psf = s.psf
+    w0, w1, w2, w3, w4, w5 = (s.wbuf[0, 0], s.wbuf[0, 1], s.wbuf[0, 2], s.wbuf[0, 3],
+                              s.wbuf[0, 4], s.wbuf[0, 5])
     for i in range(r):
         for j in range(r):
-            acc = 0.0
-            for b in range(6):
-                acc += s.wbuf[0, b] * bimg[b, i, j]
-            psf[i, j] = acc
+            t = i * r + j
+            psf[i, j] = (w0 * m[0, t] + w1 * m[1, t] + w2 * m[2, t] + w3 * m[3, t]
+                         + w4 * m[4, t] + w5 * m[5, t])
     trial = s.trial
     trial[PHOTONS] = max(row[3], 1.0)
     trial[BACKGROUND] = row[7]
@@ -999,7 +998,7 @@ def _moment_scan(p, roi, tab, opts, s):
 
 
 @njit(**NO_REFCOUNT_JIT)
-def _fit_from(p, roi, tab, opts, s, idx, crb_out, resolve):
+def _fit_from(p, roi, tab, opts, s, idx, crb_out):
     """The Levenberg-Marquardt fit from the start ``p`` (updated in place), its CRB into
     ``crb_out`` (8,); returns (status, iterations, log-likelihood without ln z!, whether
     the scratch holds the model at p: False when the model could not be evaluated).
@@ -1007,13 +1006,9 @@ def _fit_from(p, roi, tab, opts, s, idx, crb_out, resolve):
     A fit from the scan's start can fail on a stationary point without information
     (d = 0 of a PSF symmetric in defocus: no astigmatism); it is retried once, half a
     scan step away. An orientation fit first fits position, defocus, N and bg with the
-    orientation held at its start, on the ROI's banks combined with the held weights
-    (one bank to evaluate instead of six with their orientation derivatives): from a
-    rough start, a joint step in θ, φ can be wild (the PSF's orientation and position
-    derivatives are strongly correlated off the optimum). With ``resolve``, the moment
-    solve is repeated at that fit's position and defocus, where the image is exactly
-    linear in the moments, and its orientation taken when its likelihood is higher
-    (``s.alt`` then holds its second axis).
+    orientation held at its start for at most :data:`HELD_ITER` iterations
+    (:func:`_held_stage`): from a rough start, a joint step in θ, φ can be wild (the PSF's
+    orientation and position derivatives are strongly correlated off the optimum).
     """
     k = idx.shape[0]
     hi = roi.bounds[HI]
@@ -1034,26 +1029,10 @@ def _fit_from(p, roi, tab, opts, s, idx, crb_out, resolve):
             for r in range(k):
                 if idx[r] < THETA:
                     kpos += 1
-            basis_bank_weights(p[THETA], p[PHI], p[GAMMA], tab.P, s.wbuf)
-            for b in range(s.wheld.shape[1]):
-                s.wheld[0, b] = s.wbuf[0, b]
-            s.comb_ok[:] = False
-            held = FitOptions(opts.free, False, opts.roi_norm, opts.n_in_scan,
-                              opts.estimate_bg, opts.n_fixed, opts.scan_d, opts.max_iter,
-                              opts.gof_table, opts.gof_grid, opts.moment_start,
-                              opts.alt_ratio)
-            roi_h = RoiData(roi.z, roi.v, roi.banks, s.wheld, roi.start, roi.bounds)
-            if _refresh(p, roi_h, tab, held, s) != OK:
-                return HIT_BOUND, it, lcur, False
-            lcur = _loglik(z, s.mu, s.lx, s.ly, s.le)
-            if not math.isfinite(lcur):
-                return FAILED, it, lcur, False
-            _lm(p, lcur, idx[:kpos], opts.max_iter, roi_h, tab, held, s)
-            done = int(s.info2[INFO_ITERATIONS])
-            if resolve and _bank_images(p, roi.banks, tab, s, -1) == OK:
-                row = s.oscan[0]
-                if _moment_solve(z, roi.v, p, tab, opts, s, row) > s.info2[INFO_LOGLIK]:
-                    _take_moments(p, row, opts, s)
+            st, done = _held_stage(p, roi, tab, opts, s, idx[:kpos],
+                                   min(HELD_ITER, opts.max_iter))
+            if st != OK:
+                return st, it + done, lcur, False
         if _refresh(p, roi, tab, opts, s) != OK:
             return HIT_BOUND, it + done, lcur, False
         lcur = _loglik(z, s.mu, s.lx, s.ly, s.le)
@@ -1077,6 +1056,29 @@ def _fit_from(p, roi, tab, opts, s, idx, crb_out, resolve):
         if status != FAILED or ns < 2:
             break
     return status, it, lcur, True
+
+
+@njit(**NO_REFCOUNT_JIT)
+def _held_stage(p, roi, tab, opts, s, idx_pos, max_iter):
+    """x, y, d, N, bg (``idx_pos``) fitted with the orientation held at p's, on the ROI's
+    banks combined with the held weights (one bank to evaluate instead of six with their
+    orientation derivatives). Returns (OK, HIT_BOUND or FAILED, iterations); on OK,
+    ``s.info2`` holds the stage's log-likelihood."""
+    basis_bank_weights(p[THETA], p[PHI], p[GAMMA], tab.P, s.wbuf)
+    for b in range(s.wheld.shape[1]):
+        s.wheld[0, b] = s.wbuf[0, b]
+    s.comb_ok[:] = False
+    held = FitOptions(opts.free, False, opts.roi_norm, opts.n_in_scan, opts.estimate_bg,
+                      opts.n_fixed, opts.scan_d, opts.max_iter, opts.gof_table, opts.gof_grid,
+                      opts.moment_start, opts.alt_ratio)
+    roi_h = RoiData(roi.z, roi.v, roi.banks, s.wheld, roi.start, roi.bounds)
+    if _refresh(p, roi_h, tab, held, s) != OK:
+        return HIT_BOUND, 0
+    lcur = _loglik(roi.z, s.mu, s.lx, s.ly, s.le)
+    if not math.isfinite(lcur):
+        return FAILED, 0
+    _lm(p, lcur, idx_pos, max_iter, roi_h, tab, held, s)
+    return OK, int(s.info2[INFO_ITERATIONS])
 
 
 @njit(**NO_REFCOUNT_JIT)
@@ -1140,21 +1142,20 @@ def fit_one(roi, tab, opts, s, out):
     if ns > 0:
         if opts.moment_start:
             _moment_scan(p, roi, tab, opts, s)
+            info[INFO_EIG_RATIO] = s.alt[2]
+            two = s.alt[2] > opts.alt_ratio
         else:
             _scan_defocus(p, roi, tab, opts, s)
         _copy(trial, p)  # the scan changed N and d of the trial vector
     p_out = out.params
     _copy(s.pstart, p)
-    status, it, lcur, ok = _fit_from(p, roi, tab, opts, s, idx, out.crb, opts.moment_start)
-    if opts.moment_start:
-        info[INFO_EIG_RATIO] = s.alt[2]
-        two = s.alt[2] > opts.alt_ratio
+    status, it, lcur, ok = _fit_from(p, roi, tab, opts, s, idx, out.crb)
     if two:  # the second axis of the moment tensor as a second start; the better wins
         _copy(s.pbest, p)
         _copy(s.cbest, out.crb)
         _copy(p, s.pstart)
         p[THETA], p[PHI] = s.alt[0], s.alt[1]
-        status2, it2, lcur2, ok2 = _fit_from(p, roi, tab, opts, s, idx, out.crb, False)
+        status2, it2, lcur2, ok2 = _fit_from(p, roi, tab, opts, s, idx, out.crb)
         it += it2
         use1 = ok and status != FAILED
         use2 = ok2 and status2 != FAILED
