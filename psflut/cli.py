@@ -236,7 +236,7 @@ def _cmd_fit(args) -> int:
     import numpy as np
 
     from ._version import __version__
-    from .fit import fit_rois
+    from .fit import fit_orientation, fit_rois
     from .io import read_orientations, read_rois, write_fits
     from .status import FitStatus
     from .table import PSFTable
@@ -251,7 +251,12 @@ def _cmd_fit(args) -> int:
         print(f"warning: {args.rois} was simulated with other optics than {args.table} was "
               "built for; the fits will be poor (see their p-values)", file=sys.stderr)
     n = rois.shape[0]
-    if args.orientation:
+    free = "phi" in args.params and args.orientation is None and args.theta is None \
+        and args.phi is None
+    if free:  # the orientation fitted without a start
+        theta = phi = None
+        source = "fitted (moment start)"
+    elif args.orientation:
         if args.theta is not None or args.phi is not None:
             raise InputError("give either --theta/--phi or --orientation, not both")
         theta, phi = read_orientations(args.orientation, n)
@@ -264,9 +269,10 @@ def _cmd_fit(args) -> int:
         source = f"{args.rois} (theta_fit, phi_fit of the simulation)"
     else:
         raise InputError("give the orientation: --theta and --phi (rad) or --orientation FILE")
+    kw = dict(params=args.params, background=args.background, max_iter=args.max_iter)
     t0 = time.perf_counter()
-    res = fit_rois(table, rois, theta, phi, params=args.params, background=args.background,
-                   max_iter=args.max_iter)
+    res = (fit_orientation(table, rois, **kw)[0] if free
+           else fit_rois(table, rois, theta, phi, **kw))
     dt = time.perf_counter() - t0
     write_fits(args.output, res, {"psflut_version": __version__, "table": str(args.table),
                                   "table_sha256": table.sha256, "rois": str(args.rois),
@@ -406,8 +412,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "a header, or HDF5 datasets (default for simulated files: their theta_fit, "
                    "phi_fit)")
     f.add_argument("--params", default="xydNb",
-                   choices=("xyd", "xydNb", "xydNb+theta", "xydNb+thetaphi"),
-                   help="parameter set (default xydNb)")
+                   choices=("xyd", "xydNb", "xydNb+theta", "xydNb+thetaphi",
+                            "xydNb+thetaphi+gamma"),
+                   help="parameter set (default xydNb); xydNb+thetaphi(+gamma) without "
+                   "--theta/--phi/--orientation starts each ROI from its moment solve")
     f.add_argument("--background", type=float, help="mean background per pixel, photons "
                    "(default: from each ROI's rim)")
     f.add_argument("--max-iter", type=int, default=50, help="iterations at most (default 50)")

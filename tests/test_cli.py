@@ -155,6 +155,14 @@ def test_fit_command(tmp_path, default_table_file):
     res = run("fit", str(rois), "--table", str(default_table_file), "-o", str(rois),
               "--overwrite")
     assert res.returncode == 2 and "would overwrite the ROI file" in res.stderr
+    # the orientation fitted without a start: θ, φ and their CRBs in the fit file
+    res = run("fit", str(rois), "--table", str(default_table_file), "-o", str(out),
+              "--params", "xydNb+thetaphi", "--overwrite")
+    assert res.returncode == 0, res.stderr
+    with h5py.File(out, "r") as f:
+        assert f.attrs["orientation"] == "fitted (moment start)"
+        assert np.median(np.abs(f["theta"][...] - math.pi / 3)) < 0.05
+        assert np.all(f["crb_theta"][...] > 0) and f["ambiguous"].shape == (30,)
 
 
 def _recipe_with(tmp_path, line):

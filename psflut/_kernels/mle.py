@@ -750,17 +750,27 @@ def _scan_defocus(p, roi, tab, opts, s):
             lbest = lscan[si]
             best = si
     if best >= 0:
-        p[D] = scan_d[best]
         if opts.n_in_scan:
             p[PHOTONS] = nscan[best]
-        if (0 < best < ns - 1 and math.isfinite(lscan[best - 1])
-                and math.isfinite(lscan[best + 1])):
-            den = lscan[best - 1] - 2.0 * lscan[best] + lscan[best + 1]
-            if den < 0.0:
-                h = 0.5 * (scan_d[best + 1] - scan_d[best - 1])
-                shift = 0.5 * h * (lscan[best - 1] - lscan[best + 1]) / den
-                p[D] = scan_d[best] + max(-h, min(h, shift))
+        p[D] = _scan_refine(scan_d, lscan, best, lo[D], hi[D])
     p[D] = max(lo[D], min(hi[D], p[D]))
+
+
+@njit(**NO_REFCOUNT_JIT)
+def _scan_refine(scan_d, lscan, best, lo, hi):
+    """The scan's defocus: its best point ``best`` of the log-likelihoods ``lscan`` at
+    ``scan_d``, moved to the vertex of the parabola through it and its neighbours (at
+    most half a step), within [lo, hi]."""
+    ns = scan_d.shape[0]
+    d = scan_d[best]
+    if (0 < best < ns - 1 and math.isfinite(lscan[best - 1])
+            and math.isfinite(lscan[best + 1])):
+        den = lscan[best - 1] - 2.0 * lscan[best] + lscan[best + 1]
+        if den < 0.0:
+            h = 0.5 * (scan_d[best + 1] - scan_d[best - 1])
+            shift = 0.5 * h * (lscan[best - 1] - lscan[best + 1]) / den
+            d = scan_d[best] + max(-h, min(h, shift))
+    return max(lo, min(hi, d))
 
 
 @njit(**NO_REFCOUNT_JIT)
@@ -986,15 +996,7 @@ def _moment_scan(p, roi, tab, opts, s):
     if best < 0:
         return
     _take_moments(p, s.oscan[best], opts, s)
-    p[D] = scan_d[best]
-    if (0 < best < ns - 1 and math.isfinite(lscan[best - 1])
-            and math.isfinite(lscan[best + 1])):
-        den = lscan[best - 1] - 2.0 * lscan[best] + lscan[best + 1]
-        if den < 0.0:
-            h = 0.5 * (scan_d[best + 1] - scan_d[best - 1])
-            shift = 0.5 * h * (lscan[best - 1] - lscan[best + 1]) / den
-            p[D] = scan_d[best] + max(-h, min(h, shift))
-    p[D] = max(lo[D], min(hi[D], p[D]))
+    p[D] = _scan_refine(scan_d, lscan, best, lo[D], hi[D])
 
 
 @njit(**NO_REFCOUNT_JIT)
