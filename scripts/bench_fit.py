@@ -7,8 +7,8 @@ after a warm-up; in the same run: the direct-model fitter on a subset of the sam
 (the baseline), a single-start fit (d = 0, no scan), one thread, ``xyd``, ROI sizes 11 and
 25, and the nominal arithmetic rate. Unknown orientation on every 5th of the same ROIs:
 ``fit_orientation`` (the moment start), with γ (``xydNb+thetaphi+gamma``) and with the
-older four starts, each against the known-orientation fit of the same ROIs timed just
-before it. Options shrink the run for a quick look.
+older four starts, each against the known-orientation fit of the same ROIs (three
+alternating runs of each, the best of each). Options shrink the run for a quick look.
 """
 
 import argparse
@@ -81,11 +81,18 @@ def main():
     rate("xyd_scan", lambda: fit_rois(table, rois, THETA, PHI, params="xyd",
                                       background=B * B), args.n)
     sub = rois[::5]  # every 5th: the same mix of defocus values as the full set
+    # Each unknown-orientation fit alternates three times with the known-orientation fit
+    # of the same ROIs; the best of each (the machine's noise only slows a run down).
     for label, kw in (("orientation", {}), ("mobility", {"params": "xydNb+thetaphi+gamma"}),
                       ("orientation_four_starts", {"starts": ORIENTATION_STARTS})):
-        known = rate(f"known_before_{label}", lambda: fit_rois(table, sub, THETA, PHI),
-                     sub.shape[0])
-        unknown = rate(label, lambda kw=kw: fit_orientation(table, sub, **kw)[0], sub.shape[0])
+        known = unknown = 0.0
+        for _ in range(3):
+            known = max(known, rate(f"known_beside_{label}",
+                                    lambda: fit_rois(table, sub, THETA, PHI), sub.shape[0]))
+            unknown = max(unknown, rate(label, lambda kw=kw: fit_orientation(table, sub, **kw)[0],
+                                        sub.shape[0]))
+        report[f"known_beside_{label}_fits_per_s"] = known
+        report[f"{label}_fits_per_s"] = unknown
         report[f"{label}_vs_known"] = unknown / known
     threads = numba.get_num_threads()
     numba.set_num_threads(1)

@@ -1040,6 +1040,15 @@ def _fit_from(p, roi, tab, opts, s, idx, crb_out):
         lcur = _loglik(z, s.mu, s.lx, s.ly, s.le)
         if not math.isfinite(lcur):
             return FAILED, it + done, lcur, False
+        if opts.free[GAMMA]:
+            # The fixed dipole first (γ held at its start, 1), then γ released from that
+            # optimum: from the moment start, 1 % of the pipeline's fits of fixed
+            # dipoles ran to γ = 0, where the axis has no information, 100 nm off.
+            at_p = _lm(p, lcur, idx[:k - 1], max(opts.max_iter - done, 1), roi, tab, opts, s)
+            done += int(s.info2[INFO_ITERATIONS])
+            if not at_p:
+                _refresh(p, roi, tab, opts, s)
+            lcur = s.info2[INFO_LOGLIK]
         at_p = _lm(p, lcur, idx, max(opts.max_iter - done, 1), roi, tab, opts, s)
         status = int(s.info2[INFO_STATUS])
         lcur = s.info2[INFO_LOGLIK]
