@@ -141,12 +141,12 @@ def _orientation_report(table, model, rng, n, echo, photons=5e4, bg=20.0, d=-300
     axis_deg = np.degrees(np.arccos(np.clip(np.abs(np.sum(mu_f * mu_t, axis=1)), 0, 1)))
     rel = [np.std((getattr(res, f"{k}_nm") - getattr(truth, f"{k}_nm"))[ok] / crb[k][ok])
            for k in "xyd"]
-    echo(f"
-unknown orientation (fit_orientation, θ and φ free, no orientation given): "
+    axis_crb = np.degrees(np.median(np.hypot(crb["theta"], np.sin(theta) * crb["phi"])))
+    echo(f"\nunknown orientation (fit_orientation, θ and φ free, no orientation given): "
          f"{n} direct-model ROIs at random orientations, N = {photons:.0e}, bg {bg:g} "
          f"photons/px, d = {d:g} nm: precision / 7-parameter CRB x {rel[0]:.2f}, y "
          f"{rel[1]:.2f}, d {rel[2]:.2f}; dipole axis median error {np.median(axis_deg):.1f}° "
-         f"(median CRB {np.degrees(np.median(np.hypot(crb['theta'], np.sin(theta) * crb['phi']))):.1f}°); "
+         f"(median CRB {axis_crb:.1f}°); "
          f"{ok.mean():.1%} converged, {int(ambiguous.sum())} ambiguous; "
          f"{n / t_free:,.0f} fits/s, {t_known / t_free:.2f}x the known-orientation fit of "
          f"the same ROIs ({n / t_known:,.0f} fits/s)")

@@ -58,6 +58,8 @@ N_INFO = 9
 #: γ starts at the moment solve's estimate, at least this (γ = 1: the fixed dipole; a
 #: start at the noisy estimate sent 38 % of 20°-cone fits to γ = 0, x 80 nm off).
 GAMMA_START_MIN = 1.0
+#: A mobility fit that ends below this γ (or fails) is fitted again, the fixed dipole first.
+GAMMA_RETRY = 0.05
 #: Iterations at most of an orientation fit's first stage, the orientation held: a
 #: preconditioning step for the joint fit, not converged (9.0 against 10.2 iterations
 #: a fit in all, the same estimates).
@@ -1000,7 +1002,7 @@ def _moment_scan(p, roi, tab, opts, s):
 
 
 @njit(**NO_REFCOUNT_JIT)
-def _fit_from(p, roi, tab, opts, s, idx, crb_out):
+def _fit_from(p, roi, tab, opts, s, idx, crb_out, fixed_first):
     """The Levenberg-Marquardt fit from the start ``p`` (updated in place), its CRB into
     ``crb_out`` (8,); returns (status, iterations, log-likelihood without ln z!, whether
     the scratch holds the model at p: False when the model could not be evaluated).
@@ -1011,6 +1013,8 @@ def _fit_from(p, roi, tab, opts, s, idx, crb_out):
     orientation held at its start for at most :data:`HELD_ITER` iterations
     (:func:`_held_stage`): from a rough start, a joint step in θ, φ can be wild (the PSF's
     orientation and position derivatives are strongly correlated off the optimum).
+    ``fixed_first``: a mobility fit converges with γ held at its start before γ is
+    released.
     """
     k = idx.shape[0]
     hi = roi.bounds[HI]
@@ -1040,10 +1044,7 @@ def _fit_from(p, roi, tab, opts, s, idx, crb_out):
         lcur = _loglik(z, s.mu, s.lx, s.ly, s.le)
         if not math.isfinite(lcur):
             return FAILED, it + done, lcur, False
-        if opts.free[GAMMA]:
-            # The fixed dipole first (γ held at its start, 1), then γ released from that
-            # optimum: from the moment start, 1 % of the pipeline's fits of fixed
-            # dipoles ran to γ = 0, where the axis has no information, 100 nm off.
+        if opts.free[GAMMA] and fixed_first:
             at_p = _lm(p, lcur, idx[:k - 1], max(opts.max_iter - done, 1), roi, tab, opts, s)
             done += int(s.info2[INFO_ITERATIONS])
             if not at_p:
@@ -1090,6 +1091,34 @@ def _held_stage(p, roi, tab, opts, s, idx_pos, max_iter):
         return FAILED, 0
     _lm(p, lcur, idx_pos, max_iter, roi_h, tab, held, s)
     return OK, int(s.info2[INFO_ITERATIONS])
+
+
+@njit(**NO_REFCOUNT_JIT)
+def _fit_again(p, roi, tab, opts, s, idx, out, first, theta, phi, fixed_first):
+    """A second fit from ``s.pstart`` with the orientation (θ, φ); ``first`` = (status,
+    iterations, log-likelihood, evaluated) of the fit now in p and ``out.crb``. The better
+    likelihood of the two stays in p, ``out.crb`` and the scratch; with both usable, the
+    margin and the angle between their axes go to the info columns. Returns the kept
+    fit's (status, iterations of both, log-likelihood, evaluated)."""
+    status, it, lcur, ok = first
+    info = out.info
+    _copy(s.pbest, p)
+    _copy(s.cbest, out.crb)
+    _copy(p, s.pstart)
+    p[THETA], p[PHI] = theta, phi
+    status2, it2, lcur2, ok2 = _fit_from(p, roi, tab, opts, s, idx, out.crb, fixed_first)
+    use1 = ok and status != FAILED
+    use2 = ok2 and status2 != FAILED
+    if use1 and use2 and not fixed_first:
+        info[INFO_ALT_ANGLE] = _axis_angle(p[THETA], p[PHI], s.pbest[THETA], s.pbest[PHI])
+        info[INFO_ALT_MARGIN] = abs(lcur2 - lcur)
+    if use2 and (not use1 or lcur2 > lcur):
+        return status2, it + it2, lcur2, ok2
+    _copy(p, s.pbest)
+    _copy(out.crb, s.cbest)
+    if ok:
+        _refresh(p, roi, tab, opts, s)
+    return status, it + it2, lcur, ok
 
 
 @njit(**NO_REFCOUNT_JIT)
@@ -1160,27 +1189,17 @@ def fit_one(roi, tab, opts, s, out):
         _copy(trial, p)  # the scan changed N and d of the trial vector
     p_out = out.params
     _copy(s.pstart, p)
-    status, it, lcur, ok = _fit_from(p, roi, tab, opts, s, idx, out.crb)
+    status, it, lcur, ok = _fit_from(p, roi, tab, opts, s, idx, out.crb, False)
     if two:  # the second axis of the moment tensor as a second start; the better wins
-        _copy(s.pbest, p)
-        _copy(s.cbest, out.crb)
-        _copy(p, s.pstart)
-        p[THETA], p[PHI] = s.alt[0], s.alt[1]
-        status2, it2, lcur2, ok2 = _fit_from(p, roi, tab, opts, s, idx, out.crb)
-        it += it2
-        use1 = ok and status != FAILED
-        use2 = ok2 and status2 != FAILED
-        if use1 and use2:
-            info[INFO_ALT_ANGLE] = _axis_angle(p[THETA], p[PHI], s.pbest[THETA],
-                                               s.pbest[PHI])
-            info[INFO_ALT_MARGIN] = abs(lcur2 - lcur)
-        if use2 and (not use1 or lcur2 > lcur):
-            status, lcur, ok = status2, lcur2, ok2
-        else:
-            _copy(p, s.pbest)
-            _copy(out.crb, s.cbest)
-            if ok:
-                _refresh(p, roi, tab, opts, s)
+        status, it, lcur, ok = _fit_again(p, roi, tab, opts, s, idx, out, (status, it, lcur, ok),
+                                          s.alt[0], s.alt[1], False)
+    if free[GAMMA] and (status == FAILED or not ok or p[GAMMA] < GAMMA_RETRY):
+        # A mobility fit that ended at γ ~ 0, where the axis has no information (1 % of
+        # the pipeline's fixed dipoles, 100 nm off): again, the fixed dipole converged
+        # first and γ released from there; the better likelihood wins. (Always that way
+        # round, wobbling emitters at 45° kept a γ biased by 2 CRB.)
+        status, it, lcur, ok = _fit_again(p, roi, tab, opts, s, idx, out, (status, it, lcur, ok),
+                                          s.pstart[THETA], s.pstart[PHI], True)
     if not ok:  # the model could not be evaluated at the estimate
         info[INFO_STATUS] = status
         _copy(p_out, p)
