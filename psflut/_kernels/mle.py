@@ -58,8 +58,10 @@ N_INFO = 9
 #: γ starts at the moment solve's estimate, at least this (γ = 1: the fixed dipole; a
 #: start at the noisy estimate sent 38 % of 20°-cone fits to γ = 0, x 80 nm off).
 GAMMA_START_MIN = 1.0
-#: A mobility fit that ends below this γ (or fails) is fitted again, the fixed dipole first.
-GAMMA_RETRY = 0.05
+#: A mobility fit converges the fixed dipole first, then releases γ; one that ends below
+#: this γ, on the bound γ = 1, or fails is fitted again jointly from the moment start,
+#: the better likelihood kept (a higher threshold costs time, never accuracy).
+GAMMA_RETRY = 0.9
 #: Iterations at most of an orientation fit's first stage, the orientation held: a
 #: preconditioning step for the joint fit, not converged (9.0 against 10.2 iterations
 #: a fit in all, the same estimates).
@@ -1189,17 +1191,19 @@ def fit_one(roi, tab, opts, s, out):
         _copy(trial, p)  # the scan changed N and d of the trial vector
     p_out = out.params
     _copy(s.pstart, p)
-    status, it, lcur, ok = _fit_from(p, roi, tab, opts, s, idx, out.crb, False)
+    status, it, lcur, ok = _fit_from(p, roi, tab, opts, s, idx, out.crb, free[GAMMA])
     if two:  # the second axis of the moment tensor as a second start; the better wins
         status, it, lcur, ok = _fit_again(p, roi, tab, opts, s, idx, out, (status, it, lcur, ok),
-                                          s.alt[0], s.alt[1], False)
-    if free[GAMMA] and (status == FAILED or not ok or p[GAMMA] < GAMMA_RETRY):
-        # A mobility fit that ended at γ ~ 0, where the axis has no information (1 % of
-        # the pipeline's fixed dipoles, 100 nm off): again, the fixed dipole converged
-        # first and γ released from there; the better likelihood wins. (Always that way
-        # round, wobbling emitters at 45° kept a γ biased by 2 CRB.)
+                                          s.alt[0], s.alt[1], free[GAMMA])
+    if free[GAMMA] and (status == FAILED or not ok or p[GAMMA] < GAMMA_RETRY
+                        or p[GAMMA] >= roi.bounds[HI, GAMMA]):
+        # Two ways to γ, the better likelihood wins: from the fixed dipole's optimum
+        # alone, 45°-cone fits kept a γ biased by 2 CRB; fitted jointly from the moment
+        # start alone, 1 % of the pipeline's fixed dipoles ran to γ ~ 0, where the axis
+        # has no information, 100 nm off. Retried where γ is below GAMMA_RETRY or on its
+        # bound: the same estimates as retrying every fit (measured), at 1.1x its speed.
         status, it, lcur, ok = _fit_again(p, roi, tab, opts, s, idx, out, (status, it, lcur, ok),
-                                          s.pstart[THETA], s.pstart[PHI], True)
+                                          s.pstart[THETA], s.pstart[PHI], False)
     if not ok:  # the model could not be evaluated at the estimate
         info[INFO_STATUS] = status
         _copy(p_out, p)
