@@ -87,9 +87,22 @@ def poisson_fisher(jac: np.ndarray, mu: np.ndarray) -> np.ndarray:
 
 
 def crb_from_fisher(fisher: np.ndarray) -> np.ndarray:
-    """Square roots of the diagonal of the inverse Fisher matrix, (n, p)."""
-    inv = np.linalg.inv(fisher)
-    return np.sqrt(np.diagonal(inv, axis1=1, axis2=2))
+    """Square roots of the diagonal of the inverse Fisher matrix, (n, p).
+
+    A parameter without any information (a zero diagonal: its derivative vanishes in
+    every pixel, as d at the focus of a PSF symmetric in defocus) has an infinite bound;
+    the others come from the rest of the matrix.
+    """
+    fisher = np.asarray(fisher, float)
+    none = ~(np.diagonal(fisher, axis1=1, axis2=2) > 0)
+    if not none.any():
+        return np.sqrt(np.diagonal(np.linalg.inv(fisher), axis1=1, axis2=2))
+    out = np.full(none.shape, np.inf)
+    for i in range(fisher.shape[0]):
+        keep = ~none[i]
+        if keep.any():
+            out[i, keep] = np.sqrt(np.diag(np.linalg.inv(fisher[i][np.ix_(keep, keep)])))
+    return out
 
 
 def crb_direct(model, theta, phi, x_nm, y_nm, d_nm, photons, background, roi=17,

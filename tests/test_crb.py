@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from psflut import InputError
-from psflut.crb import crb_direct, expected_counts
+from psflut.crb import crb_direct, crb_from_fisher, expected_counts, poisson_fisher
 from reference.naive import fisher_finite_difference
 
 D = np.arange(-500.0, 501.0, 100.0)
@@ -79,3 +79,14 @@ def test_bad_input(model):
         crb_direct(model, 1, 0, 0, 0, 0, 5e5, -1)
     with pytest.raises(InputError, match="photons"):
         crb_direct(model, 1, 0, 0, 0, 0, 0, 1)
+
+
+def test_a_parameter_without_information_has_an_infinite_bound():
+    # the second parameter's derivative is zero in every pixel: no information
+    rng = np.random.default_rng(0)
+    jac = rng.normal(size=(1, 3, 50))
+    jac[:, 1] = 0.0
+    mu = rng.uniform(1.0, 2.0, (1, 50))
+    sd = crb_from_fisher(poisson_fisher(jac, mu))
+    ref = crb_from_fisher(poisson_fisher(jac[:, [0, 2]], mu))
+    assert np.isinf(sd[0, 1]) and np.allclose(sd[0, [0, 2]], ref[0], rtol=1e-12)

@@ -52,7 +52,11 @@ def test_every_figure_writes_csv_and_png(figures):
                     x = float(v)
                 except ValueError:
                     continue
-                assert math.isfinite(x), (name, k)
+                # the one exception: d has no information at the focus of a PSF
+                # symmetric in defocus (θ = 0 without astigmatism), its CRB is infinite
+                # (crb_from_fisher); any other value is finite
+                assert math.isfinite(x) or (k == "crb_d" and float(r["d_nm"]) == 0.0
+                                            and float(r["theta_rad"]) == 0.0), (name, k)
 
 
 def test_reported_crbs_match_the_reference_figures(figures):
