@@ -906,7 +906,7 @@ def _bank_images(p, banks, tab, s, si):
 
 
 @njit(**NO_REFCOUNT_JIT)
-def _moment_solve(z, v, p, tab, opts, s, row):
+def _moment_solve(z, v, tab, opts, s, row):
     """The moment solve on the bank images ``s.bimg``: weighted least squares (weights
     1/max(z, 1)) of z − v = Σ_b c_b B_b + bg over the ROI, c the six bank amplitudes
     (:func:`_moments_to_start`) and bg free; ``row`` (8,) receives θ, φ, γ, N, λ2/λ1, θ2,
@@ -993,7 +993,7 @@ def _moment_scan(p, roi, tab, opts, s):
         lscan[si] = -math.inf
         if _bank_images(p, roi.banks, tab, s, si) != OK:
             continue
-        lscan[si] = _moment_solve(roi.z, roi.v, p, tab, opts, s, s.oscan[si])
+        lscan[si] = _moment_solve(roi.z, roi.v, tab, opts, s, s.oscan[si])
         if lscan[si] > lbest:
             lbest = lscan[si]
             best = si
