@@ -16,10 +16,27 @@ from pathlib import Path
 from .errors import InputError
 
 __all__ = ["atomic_path", "atomic_hdf5", "stderr_closed", "one_line", "check_outputs",
-           "fingerprint"]
+           "fingerprint", "cache_dir"]
 
 _UMASK = os.umask(0o022)  # read once at import (os.umask only reads by setting)
 os.umask(_UMASK)
+
+
+def cache_dir() -> Path:
+    """psflut's user cache folder: ``$PSFLUT_CACHE``, else the platform's cache directory
+    (``$XDG_CACHE_HOME/psflut`` or ``~/.cache/psflut`` on Linux, ``~/Library/Caches/psflut``
+    on macOS, ``%LOCALAPPDATA%\\psflut\\Cache`` on Windows). Not created here."""
+    env = os.environ.get("PSFLUT_CACHE")
+    if env:
+        return Path(env).expanduser()
+    home = Path.home()
+    if sys.platform == "darwin":
+        return home / "Library" / "Caches" / "psflut"
+    if os.name == "nt":
+        base = os.environ.get("LOCALAPPDATA")
+        return (Path(base) if base else home / "AppData" / "Local") / "psflut" / "Cache"
+    base = os.environ.get("XDG_CACHE_HOME")
+    return (Path(base) if base and os.path.isabs(base) else home / ".cache") / "psflut"
 
 
 @contextlib.contextmanager

@@ -16,8 +16,9 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any, Mapping
 
-from ._toml import read_toml, reject_unknown, section, toml_value
+from ._toml import reject_unknown, section, toml_value
 from .errors import ConfigError
+from .recipes import read_recipe
 
 __all__ = ["OpticalSystem", "RECIPE_SECTIONS", "MAX_PUPIL_SAMPLES", "default_pupil_samples"]
 
@@ -211,12 +212,13 @@ class OpticalSystem:
 
     @classmethod
     def from_toml(cls, path: str | Path) -> "OpticalSystem":
-        """Read the ``[optics]`` section of a recipe (or a bare optics TOML).
+        """Read the ``[optics]`` section of a recipe (or a bare optics TOML, or a built-in
+        recipe by name: :mod:`psflut.recipes`).
 
         Unknown keys, in ``[optics]`` or at the top level, are rejected with an
         error naming the file.
         """
-        data = read_toml(path)
+        data, path = read_recipe(path)
         if "optics" in data:
             data = section(data, "optics", path, RECIPE_SECTIONS)
         return cls.from_dict(data, source=str(path))

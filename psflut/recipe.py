@@ -20,6 +20,7 @@ from .errors import ConfigError
 from .layouts import LAYOUTS
 from .optics import RECIPE_SECTIONS, OpticalSystem
 from .pupil import AXIAL_TERMS
+from .recipes import read_recipe
 
 __all__ = ["TableConfig", "Recipe", "choose_resolution", "RESOLUTION_KEYS"]
 
@@ -247,8 +248,9 @@ class Recipe:
 
     @classmethod
     def from_toml(cls, path: str | Path) -> "Recipe":
-        """Read a recipe file; errors name the file and the key."""
-        return cls._from_data(read_toml(path), path)
+        """Read a recipe file, or a built-in recipe by name (``default``,
+        ``tirf-na149-oil``, …: :mod:`psflut.recipes`); errors name the file and the key."""
+        return cls._from_data(*read_recipe(path))
 
     @classmethod
     def from_toml_text(cls, text: str, source: str = "recipe") -> "Recipe":
