@@ -10,7 +10,7 @@ import numpy as np
 from .errors import InputError
 
 __all__ = ["check_roi_size", "check_int", "check_number", "check_choice", "finite",
-           "per_roi"]
+           "per_roi", "read_only_view"]
 
 
 def check_int(value, name: str, low: int = 1, high: int | None = None) -> int:
@@ -71,3 +71,15 @@ def per_roi(name: str, value, n: int) -> np.ndarray:
         raise InputError(f"{name} must be a scalar or an array of length {n} (one per ROI), "
                          f"got shape {arr.shape}")
     return arr
+
+
+def read_only_view(a) -> np.ndarray:
+    """A C-contiguous, read-only view of ``a`` (a copy if it is not contiguous).
+
+    Every array a kernel only reads goes in this way, whatever the caller had (a table's
+    cached banks, camera maps, a fresh array): numba compiles a kernel for each
+    combination of writable and read-only arguments, up to a minute each for the fitter,
+    so one combination is what keeps the first run's compilation short."""
+    view = np.ascontiguousarray(a).view()
+    view.setflags(write=False)
+    return view

@@ -24,7 +24,8 @@ from scipy.special import gammaln
 from tqdm import tqdm
 
 from . import gof
-from ._checks import check_int, check_roi_size, per_roi
+from ._checks import check_int, check_roi_size, per_roi, read_only_view
+from ._kernels import _flags
 from ._kernels import detect as _detect
 from ._kernels import mle
 from ._kernels import spline as _spline
@@ -116,6 +117,26 @@ class FitResult:
     def status_counts(self) -> dict[str, int]:
         """Status name -> number of fits."""
         return {s.name: int(np.sum(self.status == s)) for s in FitStatus}
+
+    def columns(self) -> dict[str, np.ndarray]:
+        """Every per-fit array by name (``crb_x``, … for the CRBs), in fit order."""
+        out = {}
+        for k, v in self.__dict__.items():
+            if isinstance(v, dict):
+                out.update({f"crb_{c}": a for c, a in v.items()})
+            elif isinstance(v, np.ndarray):
+                out[k] = v
+        return out
+
+    def to_pandas(self):
+        """The fits as a pandas DataFrame (one row per ROI, :meth:`columns`); needs
+        pandas, which psflut does not depend on."""
+        try:
+            import pandas
+        except ImportError:
+            raise InputError("FitResult.to_pandas needs pandas (pip install pandas); "
+                             "FitResult.columns() gives the same as numpy arrays") from None
+        return pandas.DataFrame(self.columns())
 
     def rows(self, idx) -> "FitResult":
         """The fits at indices (or a boolean mask) ``idx``, in that order."""
@@ -299,7 +320,7 @@ def _scan_start(model, z, theta, phi, x0, y0, bg, n_fixed, roi, q, paper_mode):
     return [(d[i], n_est[i]) for i in interior[:2]]
 
 
-def fit_direct(model, rois, theta, phi, params: str = "xyd", background=None, photons=None,
+def fit_direct(model, rois, theta, phi, params: str = "xydNb", background=None, photons=None,
                start: str = "scan", rng=None, oversampling: int = 3, max_iter: int = 100,
                d_bounds_nm=(-1000.0, 1000.0), progress: bool = False) -> FitResult:
     """Maximum-likelihood fit of ROIs with the direct model (reference and baseline).
@@ -312,7 +333,8 @@ def fit_direct(model, rois, theta, phi, params: str = "xyd", background=None, ph
     theta, phi : float or (n,) array_like
         Orientation (estimates handed to the fitter), rad; starting values when fitted.
     params : str
-        ``"xyd"`` (paper), ``"xydNb"``, ``"xydNb+theta"`` or ``"xydNb+thetaphi"``.
+        ``"xydNb"`` (default), ``"xyd"`` (paper), ``"xydNb+theta"`` or
+        ``"xydNb+thetaphi"``.
     background : float or (n,) array_like, optional
         Mean background per pixel, photons. Fixed for ``xyd``, start value otherwise;
         estimated from the ROI rim when None.
@@ -536,8 +558,8 @@ def fit_rois(table, rois, theta, phi, params: str = "xydNb", background=None, ph
     >>> from psflut.simulate import simulate_rois
     >>> t = build_table(progress=False, roi_max_px=11, defocus_min_nm=-400,
     ...                 defocus_max_nm=400, defocus_step_nm=50)
-    >>> rois, truth = simulate_rois(t.optics, 20, 1.2, 0.8, -200.0, 5e4, 10.0, roi=11,
-    ...                             rng=1)
+    >>> rois, truth = simulate_rois(t.optics, 20, 1.2, 0.8, -200.0, 5e4, background=100.0,
+    ...                             roi=11, rng=1)
     >>> res = fit_rois(t, rois, 1.2, 0.8)
     >>> bool(abs(np.median(res.d_nm - truth.d_nm)) < 20)
     True
@@ -595,14 +617,14 @@ def _fit(table, rois, theta, phi, params="xydNb", background=None, photons=None,
     # kernel, per ROI and in parallel; here only what needs the whole array: bad rows.
     if camera is None:
         data = np.ascontiguousarray(rois, dtype=float)
-        v = np.zeros((1, roi, roi))
+        v = read_only_view(np.zeros((1, roi, roi)))
         bad = ~np.isfinite(data).all(axis=(1, 2)) | (data < 0).any(axis=(1, 2))
     else:
         cam = CameraMaps.coerce(camera, rois.shape)
-        v = np.ascontiguousarray(cam.read_variance_photons2)
+        v = read_only_view(cam.read_variance_photons2)
         data = np.empty(rois.shape)
         bad = np.empty(n, bool)
-        _detect.rois_to_photons(rois, *cam.arrays()[:2], v, data, bad)
+        _detect.rois_to_photons(rois, *map(read_only_view, cam.arrays()[:2]), v, data, bad)
     start = np.zeros((n, mle.N_PARAMS))
     if background is not None:
         bg = per_roi("background", background, n)
@@ -665,9 +687,10 @@ def _fit(table, rois, theta, phi, params="xydNb", background=None, photons=None,
                           float(SECOND_START_RATIO))
     out = mle.FitOutput(np.zeros((n, mle.N_PARAMS)), np.zeros((n, mle.N_PARAMS)),
                         np.zeros((n, mle.N_INFO)))
-    kernel = mle.fit_serial if n <= _spline.SERIAL_MAX else mle.fit_batch
-    kernel(mle.FitBatch(data, v, banks, wts, start, bounds, bad), spline,
-           table.node_map(roi), table.node_map(min(roi, SCAN_ROI_PX)), opts, out)
+    with _flags.threads_for(n, _spline.SERIAL_MAX):
+        mle.fit_batch(mle.FitBatch(data, v, read_only_view(banks), wts, start, bounds, bad),
+                      spline, table.node_map(roi), table.node_map(min(roi, SCAN_ROI_PX)),
+                      opts, out)
     p_out, info = out.params, out.info
     status = info[:, mle.INFO_STATUS].astype(np.int64)
     bad = status == FitStatus.BAD_INPUT

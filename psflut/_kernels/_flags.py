@@ -12,6 +12,8 @@ clone's Dask test). Without it every sum has one order and results are bit for b
 same in every process; it costs ~23 % of the fitter's speed (docs/performance.md).
 """
 
+import contextlib
+
 import numba
 
 from ._cache import CACHE
@@ -35,6 +37,21 @@ NO_REFCOUNT_JIT = dict(JIT, _nrt=False)
 def cores() -> int:
     """Threads numba's parallel kernels may use (``NUMBA_NUM_THREADS``)."""
     return numba.config.NUMBA_NUM_THREADS
+
+
+@contextlib.contextmanager
+def threads_for(n_items: int, serial_max: int):
+    """Run the block's parallel kernels on one thread when they have at most
+    ``serial_max`` items (numba's setting is per calling thread; restored after)."""
+    if n_items > serial_max:
+        yield
+        return
+    before = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        yield
+    finally:
+        numba.set_num_threads(before)
 
 
 def set_threads(n: int) -> None:

@@ -1311,18 +1311,3 @@ def fit_batch(batch, spline, nodes, scan_nodes, opts, out):
         for i in range(item * CHUNK, min(n, (item + 1) * CHUNK)):
             _fit_row(batch, i, tab, opts, s, FitOutput(out.params[i], out.crb[i],
                                                        out.info[i]))
-
-
-@njit(**JIT)
-def fit_serial(batch, spline, nodes, scan_nodes, opts, out):
-    """:func:`fit_batch` in one thread, for small batches (identical results)."""
-    n = batch.z.shape[0]
-    roi = batch.z.shape[1]
-    k = batch.banks.shape[1]
-    n_comb = 4 if opts.orient_free else batch.wts.shape[1]
-    tab = TableView(spline.coef, spline.P, spline.geom, spline.scan_planes, nodes,
-                    scan_nodes)
-    s = fit_scratch(roi, nodes.offs.shape[0], k, n_comb, opts.scan_d.shape[0],
-                    _comb_shape(spline.coef, k))
-    for i in range(n):
-        _fit_row(batch, i, tab, opts, s, FitOutput(out.params[i], out.crb[i], out.info[i]))

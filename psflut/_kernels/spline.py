@@ -30,9 +30,11 @@ EvalScratch = namedtuple("EvalScratch", ["pw", "planes", "lines", "wgt"])
 
 #: ROIs per parallel work item; scratch is allocated once per item.
 CHUNK = 8
-#: Batches of at most this many ROIs run serially (the ``*_serial`` twins): they are one
-#: parallel work item anyway, and launching the parallel loop's threads for it costs
-#: more than the work when the cores are busy (measured: 4 fits 0.4–7.9 ms parallel).
+#: Batches of at most this many ROIs run on one thread (``_flags.threads_for``): they are
+#: one parallel work item anyway, and launching the parallel loop's threads for it costs
+#: more than the work when the cores are busy (measured: 4 fits 0.4–7.9 ms on two
+#: threads, 0.3–0.5 ms on one). One thread, not a serial twin of each kernel: a twin
+#: compiled the fitter a second time (about a minute on a fresh install).
 SERIAL_MAX = CHUNK
 
 #: Status codes of :func:`roi_eval`.
@@ -495,13 +497,3 @@ def roi_eval_batch(coef, banks, wts, t, nodes, deriv, out, status):
         for i in range(item * CHUNK, min(n, (item + 1) * CHUNK)):
             status[i] = roi_eval(coef, banks[i], wts[i], (t[i, 0], t[i, 1], t[i, 2]), nodes,
                                  deriv, scratch, out[i])
-
-
-@njit(**JIT)
-def roi_eval_serial(coef, banks, wts, t, nodes, deriv, out, status):
-    """:func:`roi_eval_batch` in one thread, for small batches (identical results)."""
-    scratch = eval_scratch(nodes.offs.shape[0], nodes.loc.shape[0], wts.shape[1],
-                           banks.shape[1])
-    for i in range(t.shape[0]):
-        status[i] = roi_eval(coef, banks[i], wts[i], (t[i, 0], t[i, 1], t[i, 2]), nodes,
-                             deriv, scratch, out[i])
