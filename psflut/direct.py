@@ -39,6 +39,10 @@ __all__ = ["DirectPSF", "basis_to_psf"]
 # keeps them in cache (~20 % faster at 385 pupil samples and 408 image samples).
 _CHUNK = 16
 _CHUNK_BYTES = 64e6
+#: Emitters per distinct position from which the direct model evaluates the three dipole
+#: components once per position instead of every emitter's field (3x the work per
+#: position, then any number of orientations nearly free).
+SHARED_POSITION_RATIO = 3
 
 
 class DirectPSF:
@@ -231,14 +235,10 @@ class DirectPSF:
         scalar = all(np.ndim(v) == 0 for v in (theta, phi, x_nm, y_nm, d_nm))
         args = broadcast_emitters(theta, phi, x_nm, y_nm, d_nm)
         xs = subsample_offsets(roi, q, self.optics.pixel_size_nm)
-        vals, grads = self._evaluate(*args, xs, xs, want)
-        n = vals.shape[0]
+        def pix(a):  # the mean of each pixel's q x q sub-samples (any leading axes)
+            return a.reshape(*a.shape[:-2], roi, q, roi, q).mean(axis=(-3, -1))
 
-        def pix(a):
-            return a.reshape(n, roi, q, roi, q).mean(axis=(2, 4))
-
-        img = pix(vals)
-        g = {k: pix(v) for k, v in grads.items()}
+        img, g = self._evaluate(*args, xs, xs, want, reduce=pix)
         return finish_roi(img, g, normalize, scalar)
 
     def _dft(self, coords: np.ndarray, shift: float) -> np.ndarray:
@@ -253,11 +253,18 @@ class DirectPSF:
                 self._dft_cache[key] = base
         return base * np.exp(1j * shift * self._k)[None, :]
 
-    def _evaluate(self, theta, phi, x0, y0, d, xs, ys, want):
-        """Point samples (n, my, mx) and the requested derivatives, batched over emitters."""
+    def _evaluate(self, theta, phi, x0, y0, d, xs, ys, want, reduce=None):
+        """Point samples (n, my, mx) and the requested derivatives, batched over emitters,
+        each passed through ``reduce`` (a linear map of the last two axes, such as the
+        pixel integration; default none)."""
+        reduce = (lambda a: a) if reduce is None else reduce
         mu, mu_t, mu_p = dipole_vector(theta, phi)
         quad = np.einsum("na,ab,nb->n", mu, self._P, mu)
         n = theta.size
+        pos, inv = np.unique(np.stack([x0, y0, d], axis=1), axis=0, return_inverse=True)
+        if SHARED_POSITION_RATIO * pos.shape[0] <= n:
+            return self._evaluate_by_position(mu, mu_t, mu_p, quad, pos, inv.reshape(-1),
+                                              xs, ys, want, reduce)
         vals = np.empty((n, ys.size, xs.size))
         grads = {k: np.empty_like(vals) for k in want}
         ik = 1j * self._k
@@ -298,6 +305,66 @@ class DirectPSF:
                     grads[key][sl] = (_dint(e, e_all[:, f:f + 2]) * scale
                                       - vals[sl] * (dquad / quad[sl])[:, None, None])
                     f += 2
+        return reduce(vals), {k: reduce(v) for k, v in grads.items()}
+
+
+    def _evaluate_by_position(self, mu, mu_t, mu_p, quad, pos, inv, xs, ys, want, reduce):
+        """:meth:`_evaluate` for emitters that share positions (several orientations at
+        each x, y, d). The image field is linear in μ, e = Σ_a μ_a E_a, so the intensity
+        is Σ_ab μ_a μ_b G_ab with G_ab = Re Σ_c conj(E_ac) E_bc, and its x, y, d
+        derivatives Σ_ab μ_a μ_b D_ab with D_ab = 2 Re Σ_c conj(E_ac) ∂E_bc; θ, φ
+        derivatives weight G by ∂μ. These dipole-pair images are found once per
+        position, integrated over pixels (``reduce``, linear) and combined per emitter."""
+        n = mu.shape[0]
+        vals = grads = None
+        ik = 1j * self._k
+        fields = self._fields.reshape(6, *self._fields.shape[2:])  # (dipole, polarisation)
+        n_fields = 6 * (1 + ("d" in want) + ("x" in want) + ("y" in want))
+        per_position = 16.0 * n_fields * self._k.size * (ys.size + xs.size) * max(ys.size, 1)
+        chunk = int(max(1, min(_CHUNK, _CHUNK_BYTES // per_position)))
+        order = np.argsort(inv, kind="stable")
+        starts = np.searchsorted(inv[order], np.arange(pos.shape[0] + 1))
+        for lo in range(0, pos.shape[0], chunk):
+            hi = min(lo + chunk, pos.shape[0])
+            x0, y0, d = pos[lo:hi].T
+            stack = [fields[None] * np.exp(1j * d[:, None, None] * self._kdef)[:, None]]
+            if "d" in want:
+                stack.append(1j * self._kdef * stack[0])
+            pupils = np.concatenate(stack, axis=1)                  # (m, 6 or 12, N, N)
+            ay = np.stack([self._dft(ys, v) for v in y0])           # (m, my, N)
+            axt = np.stack([self._dft(xs, v).T for v in x0])        # (m, N, mx)
+            t = ay[:, None] @ pupils
+            e_all = t @ axt[:, None]                                # (m, 6 or 12, my, mx)
+            parts = {}
+            if "x" in want:
+                parts["x"] = t[:, :6] @ (axt * ik[None, :, None])[:, None]
+            if "y" in want:
+                parts["y"] = (ay * ik[None, None, :])[:, None] @ pupils[:, :6] @ axt[:, None]
+            if "d" in want:
+                parts["d"] = e_all[:, 6:]
+            for j in range(lo, hi):
+                idx = order[starts[j]:starts[j + 1]]
+                e = e_all[j - lo, :6].reshape(3, 2, *e_all.shape[2:])
+                ec = e.conj()
+                gram = reduce(np.einsum("acyx,bcyx->abyx", ec, e).real)   # (3, 3, ...)
+                scale = self._scale / quad[idx]
+                v = np.einsum("na,nb,abij->nij", mu[idx], mu[idx], gram)
+                if vals is None:
+                    vals = np.empty((n, *v.shape[1:]))
+                    grads = {k: np.empty_like(vals) for k in want}
+                vals[idx] = v * scale[:, None, None]
+                for key, part in parts.items():
+                    de = part[j - lo].reshape(3, 2, *part.shape[2:])
+                    pair = reduce(2.0 * np.einsum("acyx,bcyx->abyx", ec, de).real)
+                    grads[key][idx] = (np.einsum("na,nb,abij->nij", mu[idx], mu[idx], pair)
+                                       * scale[:, None, None])
+                for key, dmu in (("theta", mu_t), ("phi", mu_p)):
+                    if key in want:
+                        dquad = 2.0 * np.einsum("na,ab,nb->n", mu[idx], self._P, dmu[idx])
+                        grads[key][idx] = (2.0 * np.einsum("na,nb,abij->nij", mu[idx],
+                                                           dmu[idx], gram)
+                                           * scale[:, None, None]
+                                           - vals[idx] * (dquad / quad[idx])[:, None, None])
         return vals, grads
 
 

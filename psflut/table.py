@@ -31,22 +31,25 @@ import numpy as np
 from tqdm import tqdm
 
 from . import _stop
-from ._checks import check_int, check_roi_size
-from ._files import atomic_hdf5, atomic_path
+from . import recipes as _recipes
+from ._checks import check_int, check_roi_size, read_only_view
+from ._files import atomic_hdf5, atomic_path, cache_dir
+from ._kernels import _flags
 from ._kernels import spline as _spline
 from ._kernels import weights as _weights
 from ._roi import broadcast_emitters, check_normalize, finish_roi
 from ._version import __version__
 from .crb import crb_from_fisher, poisson_fisher
 from .direct import DirectPSF
-from .errors import InputError, TableError
+from .errors import ConfigError, InputError, TableError
 from .layouts import get_layout
 from .optics import OpticalSystem
 from .orientation import moment_weights
 from .recipe import Recipe, TableConfig
 
-__all__ = ["PSFTable", "TableGrid", "build_table", "build_or_open", "update_manifest",
-           "table_nbytes", "build_nbytes", "TABLE_FORMAT", "TABLE_FORMAT_VERSION", "TOLERANCES",
+__all__ = ["PSFTable", "TableGrid", "build_table", "build_or_open", "open_table", "table_path",
+           "cached_table_path", "update_manifest", "table_nbytes", "build_nbytes",
+           "TABLE_FORMAT", "TABLE_FORMAT_VERSION", "TOLERANCES",
            "MAX_TABLE_BYTES"]
 
 TABLE_FORMAT = "psflut-table"
@@ -291,6 +294,9 @@ VALIDATION_PHOTONS = 5e5
 VALIDATION_BACKGROUNDS = (1.0, 1e4)
 #: Configurations whose θ, φ derivatives validation compares (reported, not checked).
 ORIENTATION_DERIVATIVE_CHECKS = 100
+#: Validation configurations per random position (x, y, d), each at its own random
+#: orientation: the direct model's cost is per position (docs/tables.md).
+VALIDATION_ORIENTATIONS_PER_POSITION = 25
 
 
 class PSFTable:
@@ -608,9 +614,9 @@ class PSFTable:
         t[:, 2] = (d - g.d0_nm) / g.dd_nm
         out = np.empty((theta.size, 3 + w.shape[1], roi, roi))
         status = np.empty(theta.size, np.int8)
-        kernel = (_spline.roi_eval_serial if theta.size <= _spline.SERIAL_MAX
-                  else _spline.roi_eval_batch)
-        kernel(self.coefficients, banks, w, t, self.node_map(roi), derivatives, out, status)
+        with _flags.threads_for(theta.size, _spline.SERIAL_MAX):
+            _spline.roi_eval_batch(self.coefficients, read_only_view(banks), w, t,
+                                   self.node_map(roi), derivatives, out, status)
         if np.any(status != _spline.OK):  # unreachable after check_query; never silent
             raise InputError("query outside the stored table grid")
         return out
@@ -631,7 +637,8 @@ class PSFTable:
         ----------
         n : int
             Random configurations (θ, φ, x, y uniform over [0, π], [0, 2π) and the usable
-            range for ``roi``, d uniform over the usable defocus).
+            range for ``roi``, d uniform over the usable defocus; each position x, y, d
+            shared by :data:`VALIDATION_ORIENTATIONS_PER_POSITION` orientations).
         seed : int
         roi : int, optional
             ROI size, default the table's ``roi_max_px``.
@@ -652,40 +659,38 @@ class PSFTable:
         rng = np.random.default_rng(seed)
         g = self.grid
         # θ uniform (not isotropic): the poles, where an orientation grid is worst, are
-        # sampled as densely as the equator.
+        # sampled as densely as the equator. Positions (x, y, d) are shared by
+        # VALIDATION_ORIENTATIONS_PER_POSITION consecutive configurations: the direct
+        # model then works out each position's pupil-to-image transform once.
         theta = rng.uniform(0.0, math.pi, n)
         phi = rng.uniform(0.0, 2 * math.pi, n)
-        x, y = rng.uniform(-lim, lim, (2, n))
-        d = rng.uniform(g.usable_d_min_nm, g.usable_d_max_nm, n)
+        k = VALIDATION_ORIENTATIONS_PER_POSITION
+        n_pos = -(-n // k)
+        x, y = (np.repeat(v, k)[:n] for v in rng.uniform(-lim, lim, (2, n_pos)))
+        d = np.repeat(rng.uniform(g.usable_d_min_nm, g.usable_d_max_nm, n_pos), k)[:n]
         sets = self.layout_rule.validation_orientations(self, rng, n, theta, phi)
         model = DirectPSF(self.optics, self.axial_term)
         q = self.config.nodes_per_px * self.config.subsamples_per_node
         spatial = ("x", "y", "d")
         orient = ("theta", "phi") if self.layout_rule.fits_orientation else ()
-        # θ, φ derivatives are reported, not checked: on the first configurations only
-        # (they double the direct model's work).
+        # θ, φ derivatives are reported, not checked, on the first configurations
         n_orient = min(n, ORIENTATION_DERIVATIVE_CHECKS)
         report = {}
-        chunk = 20
+        chunk = 2 * k  # whole positions
         for prefix, (th, ph) in sets.items():
             ref = np.empty((n, roi, roi))
-            ref_g = {k: np.empty((n, roi, roi)) for k in spatial}
-            ref_g.update({k: np.empty((n_orient, roi, roi)) for k in orient})
+            ref_g = {key: np.empty((n, roi, roi)) for key in spatial}
+            ref_g.update({key: np.empty((n_orient, roi, roi)) for key in orient})
             for lo in tqdm(range(0, n, chunk), desc=f"validate {prefix or 'table'}".strip("_ "),
                            unit="chunk", disable=not progress, leave=False):
                 _stop.check()
                 sl = slice(lo, lo + chunk)
+                want = spatial + (orient if lo < n_orient else ())
                 img, gr = model.roi(th[sl], ph[sl], x[sl], y[sl], d[sl], roi=roi,
-                                    oversampling=q, derivatives=spatial)
+                                    oversampling=q, derivatives=want)
                 ref[sl] = img
-                for k in spatial:
-                    ref_g[k][sl] = gr[k]
-                if orient and lo < n_orient:
-                    so = slice(lo, min(lo + chunk, n_orient))
-                    _, gr = model.roi(th[so], ph[so], x[so], y[so], d[so], roi=roi,
-                                      oversampling=q, derivatives=orient)
-                    for k in orient:
-                        ref_g[k][so] = gr[k]
+                for key in want:
+                    ref_g[key][sl] = gr[key][:ref_g[key][sl].shape[0]]
             img, gr = self.roi(th, ph, x, y, d, roi=roi, derivatives=True)
             for key, value in _compare(img, gr, ref, ref_g, orient).items():
                 report[prefix + key] = value
@@ -893,6 +898,63 @@ class PSFTable:
         return cls(recipe, grid, coef, banks, P, meta, path=path, validation=validation)
 
 
+def cached_table_path(name: str, recipe: Recipe | None = None, suffix: str = "") -> Path:
+    """Where the table of built-in recipe ``name`` is kept in the user cache folder
+    (:func:`psflut._files.cache_dir`): ``tables/NAME[SUFFIX]-HASH.h5``, the hash that of
+    the recipe (``recipe``, default the built-in's own), so a psflut whose recipe changed
+    builds its own table beside the old one."""
+    found = _recipes.canonical(name)
+    if found is None:
+        raise ConfigError(f"no built-in recipe {name!r}")
+    sha = (Recipe.from_toml(found) if recipe is None else recipe).sha256()[:12]
+    return cache_dir() / "tables" / f"{found}{suffix}-{sha}.h5"
+
+
+def table_path(table, echo=print, progress: bool = True, build: bool = True) -> Path:
+    """The table file ``table`` names: a path to an HDF5 table, or a built-in recipe's
+    name (``default``, …), whose table is built on first use into the user cache folder
+    (:func:`cached_table_path`) and reused afterwards (``build=False``: only its path).
+
+    Raises
+    ------
+    TableError
+        No such file (naming the next step), or a recipe TOML given as a table.
+    """
+    if isinstance(table, str) and _recipes.canonical(table) and not Path(table).exists():
+        path = cached_table_path(table)
+        if not build:
+            return path
+        if not path.is_file():
+            echo(f"building the table of the built-in recipe {table!r} (once; it is kept "
+                 f"in {path.parent}, PSFLUT_CACHE moves it)")
+        build_or_open(_recipes.canonical(table), path, progress=progress, echo=echo)
+        return path
+    path = Path(table)
+    if path.suffix.lower() == ".toml":
+        raise TableError(f"{path}: a recipe, not a table; build its table with psflut "
+                         f"build-tables {path} -o TABLE.h5")
+    if not path.exists():
+        raise TableError(f"{path}: no such table file; build one with psflut build-tables "
+                         f"RECIPE -o {path}, or name a built-in recipe (default, …: psflut "
+                         "recipe --list) to use its cached table")
+    return path
+
+
+def open_table(table, echo=print, progress: bool = True) -> "PSFTable":
+    """Open a PSF table: a :class:`PSFTable` (returned as is), a path to a table file or
+    a built-in recipe's name (its table built into the user cache on first use: see
+    :func:`table_path`).
+
+    Examples
+    --------
+    >>> import psflut
+    >>> table = psflut.open_table("default", progress=False)  # doctest: +SKIP
+    """
+    if isinstance(table, PSFTable):
+        return table
+    return PSFTable.open(table_path(table, echo=echo, progress=progress))
+
+
 def build_or_open(recipe, path, validate_n: int = 500, progress: bool = True,
                   echo=print) -> tuple["PSFTable", bool]:
     """Open the table at ``path`` if it was built from ``recipe``; otherwise build it.
@@ -926,6 +988,8 @@ def build_or_open(recipe, path, validate_n: int = 500, progress: bool = True,
     table.save(path)
     if recipe is None:
         label = "built-in default"
+    elif isinstance(recipe, str) and _recipes.canonical(recipe) and not Path(recipe).exists():
+        label = f"built-in {_recipes.canonical(recipe)}"
     elif isinstance(recipe, (str, os.PathLike)):
         label = str(recipe)
     else:

@@ -2,9 +2,10 @@
 """Benchmark PSF tables; prints JSON.
 
 Builds the default table (the paper's recipe) and times, after a warm-up and as the best
-of several repeats: the build; batched evaluation of random 17 x 17 ROIs (value only,
-with the x, y, d derivatives, and with the θ, φ derivatives as well) on all cores and on
-one; one ROI per call through the public wrapper (latency). The baseline, run in the
+of several repeats: the build; its validation (500 configurations; the same with one
+orientation per position, the sampling before it shared positions); batched evaluation
+of random 17 x 17 ROIs (value only, with the x, y, d derivatives, and with the θ, φ
+derivatives as well) on all cores and on one; one ROI per call through the public wrapper (latency). The baseline, run in the
 same process, is the direct model for the same ROIs with the same pixel integration
 (q = s·q_node = 12) and with q = 3. A 4-nodes-per-pixel table (16x the coefficients
 touched per ROI, ~50x more accurate) is timed too, for the resolution study.
@@ -82,10 +83,23 @@ def main():
     report = {"psflut": __version__, "python": platform.python_version(),
               "machine": platform.machine(), "cpus": os.cpu_count(),
               "numba_threads": numba.get_num_threads(), "n_rois": args.n}
-    t0 = time.perf_counter()
+    from psflut import table as table_module
+    from psflut._warmup import warm_up_all
+
+    warm_up_all(echo=lambda *a: None)  # the kernels compiled or loaded: not timed below
+    report["build_s_default_table"] = best_time(lambda: build_table(progress=False))
     table = build_table(progress=False)
-    report["build_s_default_table"] = time.perf_counter() - t0  # includes JIT warm-up
     report["size_mb_default_table"] = table.nbytes / 1e6
+    # validation at its defaults (500 configurations, 10 orientations per position), and
+    # the same with every configuration at its own position (how it sampled before)
+    report["validate_s_default_table"] = best_time(lambda: table.validate(n=500))
+    shared = table_module.VALIDATION_ORIENTATIONS_PER_POSITION
+    table_module.VALIDATION_ORIENTATIONS_PER_POSITION = 1
+    report["validate_s_one_orientation_per_position"] = best_time(
+        lambda: table.validate(n=500), repeat=1)
+    table_module.VALIDATION_ORIENTATIONS_PER_POSITION = shared
+    report["validate_over_build"] = (report["validate_s_default_table"]
+                                     / report["build_s_default_table"])
     report["default_table"] = table_timings(table, args.n)
 
     model = DirectPSF(table.optics)

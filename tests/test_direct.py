@@ -154,6 +154,24 @@ def test_batched_equals_single(model):
         assert np.allclose(grads["theta"][i], g1["theta"], rtol=1e-12, atol=1e-20)
 
 
+def test_orientations_sharing_a_position_equal_one_at_a_time(model):
+    """Emitters sharing x, y, d take the per-position path (the three dipole components'
+    fields once, combined per orientation): values and all five derivatives equal those
+    of each emitter evaluated alone, to rounding (the same sums in another order)."""
+    rng = np.random.default_rng(5)
+    theta, phi = rng.uniform(0, math.pi, 8), rng.uniform(0, 2 * math.pi, 8)
+    x, y, d = (np.repeat(v, 4) for v in (rng.uniform(-80, 80, 2), rng.uniform(-80, 80, 2),
+                                         rng.uniform(-500, 500, 2)))
+    keys = ("x", "y", "d", "theta", "phi")
+    shared, g = model.roi(theta, phi, x, y, d, roi=9, oversampling=3, derivatives=keys)
+    for i in range(8):
+        one, g1 = model.roi(theta[i], phi[i], x[i], y[i], d[i], roi=9, oversampling=3,
+                            derivatives=keys)
+        assert np.allclose(shared[i], one, rtol=0, atol=1e-13 * one.max())
+        for k in keys:
+            assert np.allclose(g[k][i], g1[k], rtol=0, atol=1e-12 * np.abs(g1[k]).max()), k
+
+
 @pytest.mark.parametrize("axial_term, expected_px", [("exact", 0.37), ("hinterer2022", 0.47)])
 def test_sign_check_tilted_dipole_centroid(axial_term, expected_px):
     m = DirectPSF(OpticalSystem(zernike={}), axial_term)
