@@ -106,7 +106,7 @@ def crb_from_fisher(fisher: np.ndarray) -> np.ndarray:
 
 
 def crb_direct(model, theta, phi, x_nm, y_nm, d_nm, photons, background, roi=17,
-               params="xyd", oversampling=9, photons_in_roi=False):
+               params="xydNb", oversampling=9, photons_in_roi=False):
     """Cramér-Rao bound from the direct model's exact derivatives.
 
     Parameters
@@ -123,8 +123,8 @@ def crb_direct(model, theta, phi, x_nm, y_nm, d_nm, photons, background, roi=17,
         Mean background per pixel, photons (= b² for the paper's b). Must be >= 0.
     roi, oversampling : int
     params : str
-        ``"xyd"`` (N and bg known), ``"xydNb"``, ``"xydNb+theta"`` or
-        ``"xydNb+thetaphi"``.
+        ``"xydNb"`` (default, as for the fitters), ``"xyd"`` (N and bg known),
+        ``"xydNb+theta"``, ``"xydNb+thetaphi"`` or ``"xydNb+thetaphi+gamma"``.
     photons_in_roi : bool
 
     Returns
@@ -150,7 +150,7 @@ def crb_direct(model, theta, phi, x_nm, y_nm, d_nm, photons, background, roi=17,
 
 
 def crb_table(table, theta, phi, x_nm, y_nm, d_nm, photons, background, roi=17,
-              params="xyd", photons_in_roi=False, gamma=None):
+              params="xydNb", photons_in_roi=False, gamma=None):
     """Cramér-Rao bound from a PSF table's spline derivatives (the fitter's own).
 
     Same parameters and return value as :func:`crb_direct`, with a

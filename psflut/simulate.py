@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 
 import numpy as np
 
@@ -66,12 +67,30 @@ class GroundTruth:
         return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
 
 
+def background_from_b(b, background, where: str) -> float:
+    """The background in photons per pixel from ``background`` or the deprecated
+    ``b = √background`` (a DeprecationWarning); checked finite and >= 0."""
+    if b is not None:
+        if background is not None:
+            raise InputError(f"{where}: give background (photons per pixel), not also b")
+        warnings.warn(f"{where}(..., b): b is the square root of the background and is "
+                      "deprecated; give background=b**2 (photons per pixel) instead",
+                      DeprecationWarning, stacklevel=3)
+        if not (np.isfinite(b) and b >= 0):
+            raise InputError(f"b must be >= 0 (background std), got {b!r}")
+        return float(b) ** 2
+    background = 0.0 if background is None else background
+    if isinstance(background, bool) or not (np.isfinite(background) and background >= 0):
+        raise InputError(f"background must be >= 0 photons per pixel, got {background!r}")
+    return float(background)
+
+
 def simulate_rois(optics: OpticalSystem | None, n: int, theta: float, phi: float,
-                  d_nm: float, photons: float, b: float, roi: int = 17,
+                  d_nm: float, photons: float, b: float | None = None, roi: int = 17,
                   oversampling: int = 9, rng=None, reduced_excitation: bool = False,
                   angle_noise_deg=(0.0, 0.0), axial_term: str = "exact",
                   photons_in_roi: bool = False, model: DirectPSF | None = None,
-                  gamma=1.0):
+                  gamma=1.0, *, background: float | None = None):
     """Simulate ``n`` noisy ROIs of one fixed dipole configuration.
 
     Parameters
@@ -88,9 +107,9 @@ def simulate_rois(optics: OpticalSystem | None, n: int, theta: float, phi: float
         Defocus, nm.
     photons : float
         N (or N_max under ``reduced_excitation``), photons.
-    b : float
-        Background standard deviation of the paper: Poisson background of mean b² per
-        pixel.
+    b : float, optional
+        Deprecated: the paper's background standard deviation, b = √background; give
+        ``background=b**2`` instead.
     roi : int
         Odd ROI size, pixels.
     oversampling : int
@@ -110,6 +129,8 @@ def simulate_rois(optics: OpticalSystem | None, n: int, theta: float, phi: float
         Rotational constraint in [0, 1]: the emitter's second-moment tensor is
         γ μμᵀ + (1 − γ) I/3 (1 a fixed dipole, the default; a dipole wobbling uniformly
         in a cone of half-angle α has γ = cos α (1 + cos α) / 2, :func:`cone_gamma`).
+    background : float
+        Mean Poisson background, photons per pixel (default 0), as everywhere in psflut.
 
     Returns
     -------
@@ -131,8 +152,7 @@ def simulate_rois(optics: OpticalSystem | None, n: int, theta: float, phi: float
     theta, phi = (per_roi(name, v, n) for name, v in (("theta", theta), ("phi", phi)))
     if not (np.isfinite(photons) and photons > 0):
         raise InputError(f"photons must be > 0, got {photons!r}")
-    if not (np.isfinite(b) and b >= 0):
-        raise InputError(f"b must be >= 0 (background std), got {b!r}")
+    background = background_from_b(b, background, "simulate_rois")
     noise = np.asarray(angle_noise_deg, float)
     if noise.shape != (2,) or np.any(noise < 0) or not np.all(np.isfinite(noise)):
         raise InputError(f"angle_noise_deg must be two standard deviations >= 0, "
@@ -147,7 +167,7 @@ def simulate_rois(optics: OpticalSystem | None, n: int, theta: float, phi: float
     if photons_in_roi:
         psf /= psf.sum(axis=(1, 2))[:, None, None]
     n_photons = photons * (np.sin(theta) ** 2 if reduced_excitation else np.ones(n))
-    bg = float(b) ** 2
+    bg = background
     rois = rng.poisson(n_photons[:, None, None] * psf + bg).astype(float)
 
     ones = np.ones(n)

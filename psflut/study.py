@@ -286,7 +286,8 @@ class _References:
         for theta in THETAS:
             for j in range(DEFOCUS_STRATA):
                 d = float(draw(1, edges[j], edges[j + 1])[0])
-                r, t = simulate_rois(base.optics, st.n_fits, theta, PHI, d, st.photons, 0.0,
+                r, t = simulate_rois(base.optics, st.n_fits, theta, PHI, d, st.photons,
+                                     background=0.0,
                                      roi=self.roi, oversampling=15, rng=rng, model=self.model)
                 rois.append(r)
                 truths.append(np.stack([t.x_nm, t.y_nm, t.d_nm], axis=1))

@@ -54,7 +54,7 @@ def end_to_end(nominal, true, res, n=400):
     truth_optics = nominal.replace(zernike=true)
     calibrated = nominal.replace(zernike=res.zernike(nominal.zernike))
     table_cfg = TableConfig(defocus_min_nm=-400.0, defocus_max_nm=400.0)
-    rois, gt = simulate_rois(truth_optics, n, 1.0, 2.4, -180.0, 2e5, 10.0, rng=9)
+    rois, gt = simulate_rois(truth_optics, n, 1.0, 2.4, -180.0, 2e5, background=100.0, rng=9)
     rows = []
     for label, optics in (("calibrated recipe", calibrated), ("nominal recipe", nominal)):
         table = build_table(Recipe(optics, table_cfg), progress=False)

@@ -62,7 +62,8 @@ def main():
     fine = np.arange(-13 * 12, 13 * 12 + 1) * (p / 12)
     t_basis = best_time(lambda: model.basis_samples(fine, fine, -250.0), r)
     rng = np.random.default_rng(0)
-    t_sim = best_time(lambda: simulate_rois(None, 1000, 1.0, 0.7, -250.0, 5e5, 100.0, rng=rng,
+    t_sim = best_time(lambda: simulate_rois(None, 1000, 1.0, 0.7, -250.0, 5e5, background=1e4,
+                                            rng=rng,
                                             model=model), max(1, r // 2))
     out = {
         "psflut_version": __version__, "machine": platform.processor() or platform.machine(),

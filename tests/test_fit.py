@@ -19,7 +19,7 @@ def errors(res, truth):
 def test_paper_mode_fit_reaches_the_crb(model):
     # The acceptance case: theta = pi/2, N = 5e5, b = 0, d = -300 nm, 200 fits.
     n, theta, phi, d = 200, math.pi / 2, math.pi / 4, -300.0
-    rois, truth = simulate_rois(None, n, theta, phi, d, 5e5, 0.0, rng=7, model=model)
+    rois, truth = simulate_rois(None, n, theta, phi, d, 5e5, background=0.0, rng=7, model=model)
     res = fit_direct(model, rois, theta, phi, params="xyd", background=0.0)
     assert np.all(res.status == FitStatus.CONVERGED)
     # Paper mode fixes N to the ROI sum: the matching bound is the ROI-normalised one.
@@ -37,7 +37,7 @@ def test_paper_mode_fit_reaches_the_crb(model):
 
 def test_full_fit_with_background_reaches_the_crb(model):
     n, theta, phi, d, b = 100, math.pi / 3, math.pi / 4, 200.0, 100.0
-    rois, truth = simulate_rois(None, n, theta, phi, d, 5e5, b, rng=11, model=model)
+    rois, truth = simulate_rois(None, n, theta, phi, d, 5e5, background=b ** 2, rng=11, model=model)
     res = fit_direct(model, rois, theta, phi, params="xydNb")
     assert np.all(res.status == FitStatus.CONVERGED)
     crb = crb_direct(model, theta, phi, 0, 0, d, 5e5, b * b, params="xydNb")
@@ -53,7 +53,7 @@ def test_full_fit_with_background_reaches_the_crb(model):
 
 
 def test_loglik_is_the_poisson_log_likelihood_at_the_estimate(model):
-    rois, _ = simulate_rois(None, 3, 1.0, 0.5, 100.0, 1e5, 10.0, rng=1, model=model)
+    rois, _ = simulate_rois(None, 3, 1.0, 0.5, 100.0, 1e5, background=100.0, rng=1, model=model)
     res = fit_direct(model, rois, 1.0, 0.5, params="xydNb")
     mu, _ = expected_counts(model, res.theta, res.phi, res.x_nm, res.y_nm, res.d_nm,
                             res.photons, res.background, 17, 3)
@@ -62,17 +62,18 @@ def test_loglik_is_the_poisson_log_likelihood_at_the_estimate(model):
 
 
 def test_paper_start_converges_on_easy_data(model):
-    rois, truth = simulate_rois(None, 10, math.pi / 2, math.pi / 4, -200.0, 5e5, 0.0, rng=4,
-                                model=model)
+    rois, truth = simulate_rois(None, 10, math.pi / 2, math.pi / 4, -200.0, 5e5,
+                                background=0.0, rng=4, model=model)
     res = fit_direct(model, rois, math.pi / 2, math.pi / 4, params="xyd", background=0.0,
                      start="paper", rng=1)
-    crb = crb_direct(model, math.pi / 2, math.pi / 4, 0, 0, -200.0, 5e5, 0.0)
+    crb = crb_direct(model, math.pi / 2, math.pi / 4, 0, 0, -200.0, 5e5, 0.0, params="xyd")
     assert np.median(np.abs(res.x_nm - truth.x_nm)) < 3 * crb["x"]
     assert np.mean(res.status == FitStatus.CONVERGED) >= 0.9
 
 
 def test_bad_rois_get_a_status_not_a_crash(model):
-    rois, _ = simulate_rois(None, 5, 1.0, 0.0, 0.0, 1e5, 10.0, rng=2, model=model, roi=11)
+    rois, _ = simulate_rois(None, 5, 1.0, 0.0, 0.0, 1e5, background=100.0, rng=2, model=model,
+                            roi=11)
     rois[0, 3, 3] = np.nan
     rois[1, 0, 0] = -5.0
     rois[2] = 0.0

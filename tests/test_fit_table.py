@@ -58,7 +58,8 @@ def test_layout_constants_match_params():
 def test_monte_carlo_xydnb_reaches_the_crb(table, model, theta, d, b):
     """Direct-model simulations (never table-made data), 400 fits per point."""
     n = 400
-    rois, truth = simulate_rois(table.optics, n, theta, PHI, d, 5e5, b, rng=7, model=model)
+    rois, truth = simulate_rois(table.optics, n, theta, PHI, d, 5e5, background=b ** 2, rng=7,
+                                model=model)
     res = fit_rois(table, rois, theta, PHI, params="xydNb")
     crb = crb_table(table, theta, PHI, 0.0, 0.0, d, 5e5, b * b, params="xydNb")
     _check_mc(res, truth, crb, n)
@@ -67,7 +68,7 @@ def test_monte_carlo_xydnb_reaches_the_crb(table, model, theta, d, b):
 
 def test_monte_carlo_paper_mode(table, model):
     n = 400
-    rois, truth = simulate_rois(table.optics, n, math.pi / 3, PHI, -200.0, 5e5, 100.0,
+    rois, truth = simulate_rois(table.optics, n, math.pi / 3, PHI, -200.0, 5e5, background=1e4,
                                 rng=8, model=model, photons_in_roi=True)
     res = fit_rois(table, rois, math.pi / 3, PHI, params="xyd", background=1e4)
     crb = crb_table(table, math.pi / 3, PHI, 0.0, 0.0, -200.0, 5e5, 1e4, params="xyd",
@@ -77,7 +78,7 @@ def test_monte_carlo_paper_mode(table, model):
 
 
 def test_table_fit_agrees_with_direct_fit(table, model):
-    rois, truth = simulate_rois(table.optics, 40, 1.0, PHI, 250.0, 5e5, 100.0, rng=3,
+    rois, truth = simulate_rois(table.optics, 40, 1.0, PHI, 250.0, 5e5, background=1e4, rng=3,
                                 model=model)
     a = fit_rois(table, rois, 1.0, PHI, params="xydNb")
     b = fit_direct(model, rois, 1.0, PHI, params="xydNb", oversampling=12)
@@ -89,7 +90,7 @@ def test_table_fit_agrees_with_direct_fit(table, model):
 
 
 def test_orientation_fit(table, model):
-    rois, truth = simulate_rois(table.optics, 60, 1.1, 0.9, -300.0, 5e5, 10.0, rng=4,
+    rois, truth = simulate_rois(table.optics, 60, 1.1, 0.9, -300.0, 5e5, background=100.0, rng=4,
                                 model=model)
     res = fit_rois(table, rois, 1.0, 0.8, params="xydNb+thetaphi")
     ok = res.status == 0
@@ -103,7 +104,8 @@ def test_orientation_fit(table, model):
 
 def test_per_roi_orientations_equal_the_shared_path(table, model):
     """Per-ROI weights (six banks) and the precombined single bank give the same fits."""
-    rois, _ = simulate_rois(table.optics, 16, 0.7, PHI, 100.0, 5e5, 10.0, rng=5, model=model)
+    rois, _ = simulate_rois(table.optics, 16, 0.7, PHI, 100.0, 5e5, background=100.0, rng=5,
+                            model=model)
     a = fit_rois(table, rois, 0.7, PHI)
     b = fit_rois(table, rois, np.full(16, 0.7), np.r_[np.full(15, PHI), PHI + 2 * math.pi])
     np.testing.assert_allclose(a.x_nm, b.x_nm, atol=1e-3)
@@ -112,7 +114,7 @@ def test_per_roi_orientations_equal_the_shared_path(table, model):
 
 def test_camera_model(table, model):
     """ADU with offset and gain, sCMOS read noise: same estimates as photon data."""
-    rois, truth = simulate_rois(table.optics, 50, 1.2, PHI, -100.0, 5e5, 30.0, rng=6,
+    rois, truth = simulate_rois(table.optics, 50, 1.2, PHI, -100.0, 5e5, background=900.0, rng=6,
                                 model=model)
     rng = np.random.default_rng(1)
     gain, offset, var = 2.0, 100.0, rng.uniform(1, 4, rois.shape[1:])
@@ -138,7 +140,8 @@ def test_camera_model(table, model):
 
 
 def test_bad_rois_get_status_codes(table, model):
-    rois, _ = simulate_rois(table.optics, 8, 1.0, PHI, 0.0, 5e5, 10.0, rng=2, model=model)
+    rois, _ = simulate_rois(table.optics, 8, 1.0, PHI, 0.0, 5e5, background=100.0, rng=2,
+                            model=model)
     rois[0, 3, 3] = np.nan
     rois[1, 5, 5] = np.inf
     rois[2, 0, 0] = -1.0
@@ -193,7 +196,8 @@ def test_bad_arguments(table):
 
 def test_per_roi_defocus_starts(table, model):
     # Per-ROI starts must reach each ROI's fit: the same result as a scalar start per ROI.
-    rois, _ = simulate_rois(table.optics, 6, 1.0, PHI, 200.0, 5e5, 10.0, rng=8, model=model)
+    rois, _ = simulate_rois(table.optics, 6, 1.0, PHI, 200.0, 5e5, background=100.0, rng=8,
+                            model=model)
     starts = np.array([-400.0, -100.0, 0.0, 150.0, 300.0, 450.0])
     res = fit_rois(table, rois, 1.0, PHI, d_start_nm=starts)
     for i, d0 in enumerate(starts):
@@ -210,7 +214,7 @@ def test_symmetric_psf_without_astigmatism_never_fails():
                     defocus_max_nm=400.0, defocus_step_nm=50.0)
     m = DirectPSF(optics)
     for d, theta in ((-300.0, 0.0), (0.0, math.pi / 2)):
-        rois, truth = simulate_rois(optics, 200, theta, PHI, d, 5e5, 300.0, roi=11, rng=4,
+        rois, truth = simulate_rois(optics, 200, theta, PHI, d, 5e5, background=9e4, roi=11, rng=4,
                                     model=m, photons_in_roi=True)
         res = fit_rois(t, rois, theta, PHI, params="xyd", background=9e4)
         assert np.count_nonzero(res.status == FitStatus.FAILED) == 0, res.status_counts()
@@ -220,7 +224,8 @@ def test_symmetric_psf_without_astigmatism_never_fails():
 
 def test_small_rois(table, model):
     for roi in (3, 5, 11):
-        rois, truth = simulate_rois(table.optics, 30, math.pi / 2, PHI, -200.0, 5e5, 10.0,
+        rois, truth = simulate_rois(table.optics, 30, math.pi / 2, PHI, -200.0, 5e5,
+                                    background=100.0,
                                     roi=roi, rng=roi, model=model)
         res = fit_rois(table, rois, math.pi / 2, PHI)
         ok = res.status == 0
@@ -246,7 +251,8 @@ def test_noise_free_fits_recover_the_truth_and_the_crb(table):
 
 def test_orientation_fit_from_theta_zero(table, model):
     """θ = 0 carries no φ information (dPSF/dφ = 0): the fit must still go on."""
-    rois, _ = simulate_rois(table.optics, 16, 0.6, 0.9, 100.0, 5e5, 10.0, rng=12, model=model)
+    rois, _ = simulate_rois(table.optics, 16, 0.6, 0.9, 100.0, 5e5, background=100.0, rng=12,
+                            model=model)
     res = fit_rois(table, rois, 0.0, 0.0, params="xydNb+thetaphi")
     assert np.mean(res.status == FitStatus.CONVERGED) > 0.9, res.status_counts()
     assert abs(np.median(res.theta[res.status == 0]) - 0.6) < 0.02
@@ -266,7 +272,7 @@ def _assert_same_fits(a, b, rows=slice(None)):
 def test_results_do_not_depend_on_batch_position_size_or_threads(table, model, params):
     """A ROI's fit is the same, bit for bit, whatever else is in its batch, wherever it
     sits in it, whichever thread fits it, and from whatever scratch state."""
-    rois, _ = simulate_rois(table.optics, 24, 0.8, PHI, -250.0, 5e5, 30.0, rng=13,
+    rois, _ = simulate_rois(table.optics, 24, 0.8, PHI, -250.0, 5e5, background=900.0, rng=13,
                             model=model)
     rois[2, 4, 4] = np.nan
     rois[5] = np.roll(rois[5], 6, axis=0)

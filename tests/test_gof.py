@@ -83,9 +83,9 @@ def test_mistakes_land_below_one_in_a_thousand(table, model):
     res = fit_rois(table, flat, THETA, PHI)
     assert np.all(res.p_value < 1e-3), res.status_counts()
     wide = table.optics.replace(pixel_size_nm=216.0)  # a table for another microscope
-    rois, _ = simulate_rois(wide, 50, THETA, PHI, -200.0, 2e5, 10.0, rng=6)
+    rois, _ = simulate_rois(wide, 50, THETA, PHI, -200.0, 2e5, background=100.0, rng=6)
     assert np.all(fit_rois(table, rois, THETA, PHI).p_value < 1e-3)
-    rois, _ = simulate_rois(table.optics, 50, THETA, PHI, -200.0, 2e5, 10.0, rng=7,
+    rois, _ = simulate_rois(table.optics, 50, THETA, PHI, -200.0, 2e5, background=100.0, rng=7,
                             model=model)
     assert np.mean(fit_rois(table, rois, THETA, PHI).p_value < 1e-3) == 0.0
     wrong = fit_rois(table, rois, THETA + math.radians(20), PHI)  # a wrong orientation
@@ -95,7 +95,7 @@ def test_mistakes_land_below_one_in_a_thousand(table, model):
 
 
 def test_direct_fitter_reports_the_same_p_value(table, model):
-    rois, _ = simulate_rois(table.optics, 4, THETA, PHI, -200.0, 5e4, 10.0, rng=8,
+    rois, _ = simulate_rois(table.optics, 4, THETA, PHI, -200.0, 5e4, background=100.0, rng=8,
                             model=model)
     a = fit_rois(table, rois, THETA, PHI)
     b = fit_direct(model, rois, THETA, PHI, params="xydNb", oversampling=12)

@@ -125,7 +125,7 @@ def test_moment_start_fit_reaches_the_crb_at_the_four_start_optimum(table, model
     n = 400
     theta = np.arccos(rng.uniform(0, 1, n))
     phi = rng.uniform(0, 2 * math.pi, n)
-    rois, truth = simulate_rois(table.optics, n, theta, phi, -250.0, 1e5, math.sqrt(20),
+    rois, truth = simulate_rois(table.optics, n, theta, phi, -250.0, 1e5, background=20,
                                 rng=4, model=model)
     res, amb = fit_orientation(table, rois)
     old, _ = fit_orientation(table, rois, starts=ORIENTATION_STARTS)
@@ -153,7 +153,7 @@ def test_moment_start_fit_reaches_the_crb_at_the_four_start_optimum(table, model
 def test_mobility_fit_recovers_gamma_and_removes_the_wobble_bias(table, model, cone_deg):
     gamma = float(cone_gamma(math.radians(cone_deg)))
     theta, phi, d, n_ph = 0.5, 1.0, -300.0, 1e5
-    rois, truth = simulate_rois(table.optics, 300, theta, phi, d, n_ph, math.sqrt(20),
+    rois, truth = simulate_rois(table.optics, 300, theta, phi, d, n_ph, background=20,
                                 rng=5, model=model, gamma=gamma)
     res, _ = fit_orientation(table, rois, params="xydNb+thetaphi+gamma")
     ok = res.status == 0
@@ -183,7 +183,7 @@ def test_known_moments_fit_like_the_orientation_and_unbiased_for_wobbling_dipole
                                                                                   model):
     theta, phi, d = 1.0, 0.4, 200.0
     mu = dipole_vector(theta, phi)[0]
-    rois, truth = simulate_rois(table.optics, 100, theta, phi, d, 5e4, 4.0, rng=6,
+    rois, truth = simulate_rois(table.optics, 100, theta, phi, d, 5e4, background=16.0, rng=6,
                                 model=model)
     a = fit_rois(table, rois, theta, phi)
     b = fit_rois(table, rois, None, None, moments=2.5 * np.outer(mu, mu))  # any scale
@@ -191,7 +191,7 @@ def test_known_moments_fit_like_the_orientation_and_unbiased_for_wobbling_dipole
     np.testing.assert_allclose(b.theta, theta, atol=1e-9)
     gamma = float(cone_gamma(math.radians(35)))
     m = mobile_moments(mu, gamma)
-    rois, truth = simulate_rois(table.optics, 300, theta, phi, d, 1e5, 4.0, rng=7,
+    rois, truth = simulate_rois(table.optics, 300, theta, phi, d, 1e5, background=16.0, rng=7,
                                 model=model, gamma=gamma)
     res = fit_rois(table, rois, None, None, moments=np.broadcast_to(m, (300, 3, 3)))
     ok = res.status == 0
@@ -209,7 +209,8 @@ def test_known_moments_fit_like_the_orientation_and_unbiased_for_wobbling_dipole
 def test_p_value_degrees_of_freedom_follow_the_parameter_set(table, model):
     # data from the fixed-dipole model: the 8-parameter fit's deviance is at most the
     # 7-parameter one's, and both p-values stay calibrated (not piled up near 0)
-    rois, _ = simulate_rois(table.optics, 200, 0.9, 0.3, 100.0, 5e4, 4.0, rng=8, model=model)
+    rois, _ = simulate_rois(table.optics, 200, 0.9, 0.3, 100.0, 5e4, background=16.0, rng=8,
+                            model=model)
     r7, _ = fit_orientation(table, rois)
     r8, _ = fit_orientation(table, rois, params="xydNb+thetaphi+gamma")
     both = (r7.status == 0) & (r8.status == 0)

@@ -29,7 +29,7 @@ def test_per_roi_orientations_equal_the_direct_model(model):
 
 def test_per_roi_orientations_in_simulate_rois(model):
     theta = np.array([0.2, 1.4] * 100)
-    rois, truth = simulate_rois(None, 200, theta, 0.3, 0.0, 5e5, 0.0, rng=3, model=model,
+    rois, truth = simulate_rois(None, 200, theta, 0.3, 0.0, 5e5, background=0.0, rng=3, model=model,
                                 roi=9, reduced_excitation=True)
     assert np.array_equal(truth.theta, theta) and np.array_equal(truth.theta_fit, theta)
     assert np.allclose(truth.photons, 5e5 * np.sin(theta) ** 2)
@@ -43,7 +43,8 @@ def test_per_roi_orientations_in_simulate_rois(model):
 
 
 def test_positions_uniform_in_central_two_by_two_pixels(model):
-    _, truth = simulate_rois(None, 4000, 1.2, 0.1, 0.0, 1e4, 0.0, rng=3, model=model, roi=9)
+    _, truth = simulate_rois(None, 4000, 1.2, 0.1, 0.0, 1e4, background=0.0, rng=3, model=model,
+                             roi=9)
     for v in (truth.x_nm, truth.y_nm):
         assert v.min() >= -108 and v.max() <= 108
         # uniform on [-108, 108]: sd = 108/sqrt(3) = 62.4; 4000 draws: ~1.1 % standard error
@@ -53,7 +54,8 @@ def test_positions_uniform_in_central_two_by_two_pixels(model):
 
 def test_poisson_statistics(model):
     n, b, photons = 300, 30.0, 2e5
-    rois, truth = simulate_rois(None, n, 0.8, 2.0, 150.0, photons, b, rng=5, model=model)
+    rois, truth = simulate_rois(None, n, 0.8, 2.0, 150.0, photons, background=b ** 2, rng=5,
+                                model=model)
     expected = photons * model.roi(0.8, 2.0, truth.x_nm, truth.y_nm, 150.0) + b * b
     z = (rois - expected) / np.sqrt(expected)
     # 300 * 289 standardised Poisson residuals: mean 0 and variance 1 within ~5 standard errors
@@ -64,16 +66,16 @@ def test_poisson_statistics(model):
 
 
 def test_photons_in_roi_convention(model):
-    rois, truth = simulate_rois(None, 400, 1.5, 0.0, 0.0, 1e5, 0.0, rng=2, model=model,
+    rois, truth = simulate_rois(None, 400, 1.5, 0.0, 0.0, 1e5, background=0.0, rng=2, model=model,
                                 photons_in_roi=True)
     # Sum of the ROI is Poisson(1e5): mean within 5 standard errors of sqrt(1e5)/sqrt(400)
     assert rois.sum(axis=(1, 2)).mean() == pytest.approx(1e5, abs=5 * math.sqrt(1e5 / 400))
-    rois, _ = simulate_rois(None, 400, 1.5, 0.0, 0.0, 1e5, 0.0, rng=2, model=model)
+    rois, _ = simulate_rois(None, 400, 1.5, 0.0, 0.0, 1e5, background=0.0, rng=2, model=model)
     assert rois.sum(axis=(1, 2)).mean() < 0.95e5  # all collected photons: ~86 % in the ROI
 
 
 def test_reduced_excitation_and_angle_noise(model):
-    _, truth = simulate_rois(None, 4000, math.pi / 6, 0.5, 0.0, 5e5, 0.0, rng=9, roi=5,
+    _, truth = simulate_rois(None, 4000, math.pi / 6, 0.5, 0.0, 5e5, background=0.0, rng=9, roi=5,
                              model=model, reduced_excitation=True, angle_noise_deg=(4.0, 2.0))
     assert np.allclose(truth.photons, 5e5 * 0.25)
     assert np.all(truth.theta == math.pi / 6)
@@ -83,19 +85,31 @@ def test_reduced_excitation_and_angle_noise(model):
 
 
 def test_seeded_runs_are_reproducible(model):
-    a, ta = simulate_rois(None, 5, 1.0, 1.0, 0.0, 1e4, 3.0, rng=42, model=model, roi=7)
-    b, tb = simulate_rois(None, 5, 1.0, 1.0, 0.0, 1e4, 3.0, rng=42, model=model, roi=7)
+    a, ta = simulate_rois(None, 5, 1.0, 1.0, 0.0, 1e4, background=9.0, rng=42, model=model, roi=7)
+    b, tb = simulate_rois(None, 5, 1.0, 1.0, 0.0, 1e4, background=9.0, rng=42, model=model, roi=7)
     assert np.array_equal(a, b) and np.array_equal(ta.x_nm, tb.x_nm)
 
 
 @pytest.mark.parametrize("kwargs, match", [
     ({"n": 0}, "n must be"), ({"roi": 4}, "roi"), ({"photons": -1.0}, "photons"),
-    ({"b": -2.0}, "b must be"), ({"oversampling": 0}, "oversampling"),
+    ({"background": -2.0}, "background must be"), ({"oversampling": 0}, "oversampling"),
+    ({"background": float("nan")}, "background must be"),
     ({"angle_noise_deg": (1.0,)}, "angle_noise_deg"), ({"d_nm": float("inf")}, "d_nm"),
     ({"theta": [1.0, 2.0]}, "theta"), ({"phi": float("nan")}, "phi"),
 ])
 def test_bad_input(model, kwargs, match):
-    args = dict(n=3, theta=1.0, phi=0.0, d_nm=0.0, photons=1e4, b=0.0)
+    args = dict(n=3, theta=1.0, phi=0.0, d_nm=0.0, photons=1e4, background=0.0)
     args.update(kwargs)
     with pytest.raises(InputError, match=match):
         simulate_rois(None, model=model, **args)
+
+
+def test_deprecated_b_is_the_square_root_of_the_background(model):
+    """The old spelling warns, and b = 3 is background = 9 (the same draws)."""
+    with pytest.warns(DeprecationWarning, match="background=b"):
+        old, _ = simulate_rois(None, 4, 1.0, 0.0, 0.0, 1e4, 3.0, rng=1, model=model, roi=7)
+    new, _ = simulate_rois(None, 4, 1.0, 0.0, 0.0, 1e4, background=9.0, rng=1, model=model,
+                           roi=7)
+    np.testing.assert_array_equal(old, new)
+    with pytest.raises(InputError, match="not also b"):
+        simulate_rois(None, 4, 1.0, 0.0, 0.0, 1e4, 3.0, background=9.0, model=model)

@@ -235,7 +235,8 @@ def run_defocus_figure(fig: str, argv=None) -> list[dict]:
     jobs = [(tl, t, d) for tl, t in thetas for d in axis(args, DEFOCUS_NM)]
     for tl, theta, d in tqdm(jobs, desc=fig, unit="point"):
         rois, truth = simulate_rois(None, args.n, theta, spec.phi, float(d), spec.photons,
-                                    spec.b, model=model, rng=rng, photons_in_roi=True,
+                                    background=spec.b ** 2, model=model, rng=rng,
+                                    photons_in_roi=True,
                                     reduced_excitation=spec.reduced_excitation,
                                     angle_noise_deg=spec.angle_noise_deg)
         n_eff = float(truth.photons[0])

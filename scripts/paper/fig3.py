@@ -44,7 +44,8 @@ def main(argv=None):
     for d in tqdm(axis(args, DEFOCUS_NM), desc="fig3", unit="point"):
         theta = np.arccos(rng.uniform(0.0, 1.0, args.n))  # uniform on the hemisphere
         phi = rng.uniform(0.0, 2 * math.pi, args.n)
-        rois, truth = simulate_rois(None, args.n, theta, phi, float(d), 5e5, B, model=model,
+        rois, truth = simulate_rois(None, args.n, theta, phi, float(d), 5e5, background=B ** 2,
+                                    model=model,
                                     rng=rng, photons_in_roi=True)
         k = min(CRB_SAMPLE, args.n)
         paper = args.protocol == "paper"

@@ -77,7 +77,7 @@ def main(argv=None):
         phi = rng.uniform(0.0, 2 * math.pi, n)
         sims = {}
         for term in ("hinterer2022", "exact"):
-            sims[term] = simulate_rois(None, n, theta, phi, float(d), N, B,
+            sims[term] = simulate_rois(None, n, theta, phi, float(d), N, background=B ** 2,
                                        model=models[term], rng=rng, photons_in_roi=True)
         start = random_start(rng, n, pixel, phi=phi)
         variants = {

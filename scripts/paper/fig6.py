@@ -40,7 +40,8 @@ def main(argv=None):
     rows = []
     jobs = [(d, b, r) for d in DEFOCUS_NM for b in BS for r in axis(args, ROI_SIZES)]
     for d, b, roi in tqdm(jobs, desc="fig6", unit="point"):
-        rois, truth = simulate_rois(None, args.n, THETA, PHI, d, 5e5, b, roi=roi, model=model,
+        rois, truth = simulate_rois(None, args.n, THETA, PHI, d, 5e5, background=b ** 2, roi=roi,
+                                    model=model,
                                     rng=rng, photons_in_roi=True)
         crb = rms_crb(table, THETA, PHI, d, 5e5, b * b, roi=roi)
         for n_mode in N_MODES:

@@ -38,7 +38,8 @@ def main(argv=None):
     rows = []
     jobs = [(tl, t, q) for tl, t in THETAS for q in axis(args, SIM_OVERSAMPLING)]
     for tl, theta, q in tqdm(jobs, desc="figS1", unit="point"):
-        rois, truth = simulate_rois(None, args.n, theta, PHI, D_NM, 5e5, 0.0, oversampling=q,
+        rois, truth = simulate_rois(None, args.n, theta, PHI, D_NM, 5e5, background=0.0,
+                                    oversampling=q,
                                     model=model, rng=rng, photons_in_roi=True)
         for n_fit, table in tables.items():
             if args.protocol == "paper":
