@@ -15,7 +15,7 @@ import threading
 from pathlib import Path
 
 from . import _stop
-from ._files import check_outputs, stderr_closed
+from ._files import atomic_path, check_outputs, stderr_closed
 from .errors import InputError
 
 __all__ = ["main"]
@@ -43,6 +43,13 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
 
 
+def _table(spec) -> str:
+    """The table file a --table argument names (a built-in recipe's: built on first use)."""
+    from .table import table_path
+
+    return str(table_path(spec, echo=lambda *a: print(*a, file=sys.stderr)))
+
+
 def _optics(path):
     from .optics import OpticalSystem
     return OpticalSystem() if path is None else OpticalSystem.from_toml(path)
@@ -54,13 +61,14 @@ def _cmd_simulate(args) -> int:
 
     check_outputs({"ROI file": args.output}, {"optics file": args.optics}, args.overwrite)
     optics = _optics(args.optics)
+    args.background = _background(args, 0.0)
     rois, truth = simulate_rois(
-        optics, args.n, args.theta, args.phi, args.defocus_nm, args.photons, args.b,
-        roi=args.roi, oversampling=args.oversampling, rng=args.seed,
+        optics, args.n, args.theta, args.phi, args.defocus_nm, args.photons,
+        background=args.background, roi=args.roi, oversampling=args.oversampling, rng=args.seed,
         reduced_excitation=args.reduced_excitation, angle_noise_deg=tuple(args.angle_noise_deg),
         axial_term=args.axial_term, photons_in_roi=args.photons_in_roi)
     settings = {k: v for k, v in vars(args).items()
-                if k not in ("func", "output", "optics", "overwrite")}
+                if k not in ("func", "output", "optics", "overwrite", "b")}
     write_rois(args.output, rois, truth, optics, args.axial_term, settings)
     print(f"wrote {args.n} ROIs of {args.roi}x{args.roi} px to {args.output}")
     return 0
@@ -68,8 +76,19 @@ def _cmd_simulate(args) -> int:
 
 def _cmd_demo(args) -> int:
     from .demo import run_demo
-    return run_demo(n_per_point=args.n, b=args.b, out_dir=args.out_dir, seed=args.seed,
-                    table_path=args.table)
+    return run_demo(n_per_point=args.n, background=_background(args, 1e4),
+                    out_dir=args.out_dir, seed=args.seed, table=args.table, quick=args.quick)
+
+
+def _background(args, default: float) -> float:
+    """--background (photons/px), or the deprecated --b (its square root), with a note."""
+    if args.b is None:
+        return default if args.background is None else args.background
+    if args.background is not None:
+        raise InputError("give --background (photons per pixel), not also --b")
+    print(f"note: --b is deprecated: it is the square root of the background; use "
+          f"--background {args.b * args.b:g}", file=sys.stderr)
+    return args.b * args.b
 
 
 def _cmd_study_table_resolution(args) -> int:
@@ -144,21 +163,33 @@ def _cmd_localize(args) -> int:
 def _cmd_build_tables(args) -> int:
     import time
 
+    from . import recipes
     from .recipe import Recipe
-    from .table import PSFTable, TableGrid, build_table, table_nbytes, update_manifest
+    from .table import (PSFTable, TableGrid, build_table, cached_table_path, table_nbytes,
+                        update_manifest)
 
     if args.validate_n < 0:
         raise InputError(f"--validate-n must be >= 0, got {args.validate_n}")
     src = Path(args.recipe)
-    recipe = Recipe.from_toml(src)
+    builtin = recipes.canonical(args.recipe) if not src.exists() else None
+    recipe = Recipe.from_toml(args.recipe)
+    label = f"built-in recipe {builtin}" if builtin else str(src)
     suffix = ""
     if args.layout and args.layout != recipe.table.layout:
         recipe = recipe.replace_table(layout=args.layout)
         suffix = f"-{args.layout}"
-    out = Path(args.output) if args.output else src.with_name(src.stem + suffix + ".h5")
+    if args.output:
+        out = Path(args.output)
+    elif builtin:  # the cached table that --table NAME and psflut demo use
+        out = cached_table_path(builtin, recipe, suffix)
+        out.parent.mkdir(parents=True, exist_ok=True)
+    else:
+        out = src.with_name(src.stem + suffix + ".h5")
+    if out.suffix.lower() == ".toml":
+        raise InputError(f"{out}: the output is the table (HDF5, .h5), not a recipe")
     if not out.parent.is_dir():
         raise InputError(f"{out}: folder {out.parent} does not exist")
-    check_outputs({"table": out}, {"recipe": src}, overwrite=True)
+    check_outputs({"table": out}, {"recipe": None if builtin else src}, overwrite=True)
     if out.exists() and not args.overwrite:
         # rebuilding a table of the same recipe replaces it with the same; anything else
         # there (another recipe's table, another file) is kept unless --overwrite
@@ -172,8 +203,9 @@ def _cmd_build_tables(args) -> int:
     grid = TableGrid.from_config(recipe.table)
     size = table_nbytes(recipe.table)
     n_banks = size // (4 * grid.nd * grid.nu ** 2)
-    print(f"building {recipe.table.layout} table from {src}: {n_banks} banks x {grid.nd} "
+    print(f"building {recipe.table.layout} table from {label}: {n_banks} banks x {grid.nd} "
           f"defocus planes x {grid.nu}x{grid.nu} nodes ({size / 1e6:.1f} MB) -> {out}")
+    _warm_up(fit=False)
     t0 = time.perf_counter()
     table = build_table(recipe, progress=True)
     t_build = time.perf_counter() - t0
@@ -182,13 +214,59 @@ def _cmd_build_tables(args) -> int:
         table.validate(n=args.validate_n, seed=args.seed, progress=True)
         t_val = time.perf_counter() - t1
     table.save(out)
-    manifest = update_manifest(table, str(src))
+    manifest = update_manifest(table, label)
     print(f"wrote {out}: {out.stat().st_size / 1e6:.1f} MB, built in {t_build:.1f} s; "
           f"listed in {manifest}")
     if args.validate_n > 0:
         print(f"validated in {t_val:.1f} s")
         print(table.validation_summary())
         return 0 if table.validation["passed"] else 1
+    return 0
+
+
+def _cmd_recipe(args) -> int:
+    from . import recipes
+
+    if args.list:
+        if args.name or args.output:
+            raise InputError("--list takes no recipe name or -o")
+        width = max(map(len, recipes.names()))
+        for name in recipes.names():
+            alias = [a for a, n in recipes.ALIASES.items() if n == name]
+            tag = f" (= {', '.join(alias)})" if alias else ""
+            print(f"{name:<{width}}  {recipes.describe(name)}{tag}")
+        return 0
+    if not args.name:
+        raise InputError("give a built-in recipe name (psflut recipe --list) or --list")
+    text = recipes.text(args.name)
+    if args.output is None:
+        sys.stdout.write(text)
+        return 0
+    out = Path(args.output)
+    if out.suffix.lower() != ".toml":
+        raise InputError(f"{out}: a recipe file ends in .toml")
+    check_outputs({"recipe": out}, {}, args.overwrite)
+    with atomic_path(out) as tmp:
+        tmp.write_text(text, encoding="utf-8")
+    print(f"wrote {out}: the built-in recipe {recipes.canonical(args.name)}; edit it and "
+          f"build its table with psflut build-tables {out}")
+    return 0
+
+
+def _warm_up(**kwargs) -> None:
+    """Compile or load the kernels before anything is timed, on a line of its own
+    (stderr, as progress is)."""
+    from ._warmup import warm_up_all
+
+    warm_up_all(echo=lambda *a: print(*a, file=sys.stderr), **kwargs)
+
+
+def _cmd_warm_up(args) -> int:
+    from ._warmup import warm_up_all
+
+    out = warm_up_all(None)
+    if not (out["compiled"] or out["loaded"]):
+        print("the kernels were already in memory")
     return 0
 
 
@@ -219,6 +297,7 @@ def _cmd_calibrate(args) -> int:
 def _cmd_validate(args) -> int:
     from .table import PSFTable
 
+    args.table = _table(args.table)
     table = PSFTable.open(args.table)
     print(f"{args.table}: {table!r}")
     table.validate(n=args.n, seed=args.seed, roi=args.roi, progress=True)
@@ -236,11 +315,13 @@ def _cmd_fit(args) -> int:
     import numpy as np
 
     from ._version import __version__
+    from ._warmup import one_time, warm_up_fit
     from .fit import fit_orientation, fit_rois
     from .io import read_orientations, read_rois, write_fits
     from .status import FitStatus
     from .table import PSFTable
 
+    args.table = _table(args.table)
     check_outputs({"fit file": args.output}, {"ROI file": args.rois, "table": args.table,
                                               "orientation file": args.orientation},
                   args.overwrite)
@@ -270,6 +351,8 @@ def _cmd_fit(args) -> int:
     else:
         raise InputError("give the orientation: --theta and --phi (rad) or --orientation FILE")
     kw = dict(params=args.params, background=args.background, max_iter=args.max_iter)
+    with one_time(lambda *a: print(*a, file=sys.stderr)):
+        warm_up_fit(table, args.params, orientation=free)
     t0 = time.perf_counter()
     res = (fit_orientation(table, rois, **kw)[0] if free
            else fit_rois(table, rois, theta, phi, **kw))
@@ -291,6 +374,7 @@ def _cmd_export_spline(args) -> int:
     from .export import export_spline, read_picasso_spline
     from .table import PSFTable
 
+    args.table = _table(args.table)
     check_outputs({"spline calibration": args.output}, {"table": args.table}, args.overwrite)
     table = PSFTable.open(args.table)
     path = export_spline(table, args.theta, args.phi, args.output, format=args.format)
@@ -334,8 +418,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--defocus-nm", type=float, default=0.0, help="defocus, nm (default 0)")
     s.add_argument("--photons", type=float, default=5e5,
                    help="photons N (N_max with --reduced-excitation; default 5e5)")
-    s.add_argument("--b", type=float, default=0.0,
-                   help="background std b; mean background per pixel is b^2 (default 0)")
+    s.add_argument("--background", type=float,
+                   help="mean Poisson background, photons per pixel (default 0)")
+    s.add_argument("--b", type=float, help=argparse.SUPPRESS)  # deprecated: √background
     s.add_argument("--roi", type=int, default=17, help="odd ROI size, px (default 17)")
     s.add_argument("--oversampling", type=int, default=9,
                    help="sub-samples per pixel and axis (default 9)")
@@ -344,7 +429,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="polarised excitation: N = photons * sin^2(theta)")
     s.add_argument("--angle-noise-deg", type=float, nargs=2, default=(0.0, 0.0),
                    metavar=("SIGMA_THETA", "SIGMA_PHI"),
-                   help="std of the orientation error handed to the fitter, degrees")
+                   help="std of the orientation error handed to the fitter, degrees "
+                   "(default 0 0)")
     s.add_argument("--axial-term", choices=("exact", "hinterer2022"), default="exact",
                    help="dipole axial term: exact (default) or the published code's")
     s.add_argument("--photons-in-roi", action="store_true",
@@ -356,9 +442,11 @@ def build_parser() -> argparse.ArgumentParser:
                        "[table] grid), validate it against the direct model, write it "
                        "atomically and list it in MANIFEST beside it. Exit 1 if the "
                        "validation is out of tolerance (the table is still written).")
-    b.add_argument("recipe", help="recipe TOML ([optics] and [table] sections)")
-    b.add_argument("-o", "--output", help="output table (default: the recipe's name with "
-                   ".h5, plus -LAYOUT when --layout differs from the recipe's)")
+    b.add_argument("recipe", help="recipe TOML ([optics] and [table] sections) or a "
+                   "built-in recipe's name (default, tirf-na149-oil, …: psflut recipe --list)")
+    b.add_argument("-o", "--output", help="output table (default: the recipe file's name "
+                   "with .h5, plus -LAYOUT when --layout differs from the recipe's; for a "
+                   "built-in recipe its cached table in the user cache folder, $PSFLUT_CACHE)")
     b.add_argument("--layout", choices=tuple(LAYOUTS),
                    help="override the recipe's layout")
     b.add_argument("--validate-n", type=int, default=500, metavar="N",
@@ -374,7 +462,9 @@ def build_parser() -> argparse.ArgumentParser:
                        "likelihood) and write the base recipe with the fitted "
                        "[optics.zernike], ready for build-tables (docs/calibration.md).")
     c.add_argument("beads", help="bead z-stack (TIFF, OME-TIFF, .npy, HDF5)")
-    c.add_argument("--recipe", required=True, help="base recipe TOML (optics and table)")
+    c.add_argument("--recipe", default="default", help="base recipe: a TOML file (optics "
+                   "and table) or a built-in recipe's name (default: default, the paper's "
+                   "NA 0.7 system)")
     c.add_argument("--z-first-nm", type=float, required=True,
                    help="defocus of the first plane, nm (psflut's convention: negative "
                    "moves the focus into the sample)")
@@ -389,6 +479,26 @@ def build_parser() -> argparse.ArgumentParser:
                    "coefficients with error bars")
     c.add_argument("--overwrite", action="store_true", help="replace existing outputs")
     c.set_defaults(func=_cmd_calibrate)
+
+    r = sub.add_parser("recipe", help="list the built-in recipes, or write one to edit",
+                       description="The recipes that come with psflut, usable by name "
+                       "wherever a recipe file is (build-tables, calibrate --recipe, "
+                       "simulate --optics) and as --table NAME (their table built once into "
+                       "the user cache folder, $PSFLUT_CACHE). psflut recipe NAME -o "
+                       "FILE.toml writes one to edit; without -o it is printed.")
+    r.add_argument("name", nargs="?", help="built-in recipe name (default, …)")
+    r.add_argument("-o", "--output", help="write the recipe to this .toml file (default: "
+                   "print it)")
+    r.add_argument("--list", action="store_true", help="list the built-in recipes")
+    r.add_argument("--overwrite", action="store_true", help="replace an existing file")
+    r.set_defaults(func=_cmd_recipe)
+
+    w = sub.add_parser("warm-up", help="compile the numba kernels now (once per "
+                       "installation)", description="Compile every numba kernel psflut "
+                       "uses (or load them from numba's cache) and say how long it took; "
+                       "other commands do it on first use, reported on a line of its own "
+                       "and kept out of every speed they print.")
+    w.set_defaults(func=_cmd_warm_up)
 
     v = sub.add_parser("validate", help="compare a table with the direct model",
                        description="Report the table's error against the direct model "
@@ -405,7 +515,9 @@ def build_parser() -> argparse.ArgumentParser:
                        "with a table (defocus-scan start), writing estimates, CRBs, "
                        "log-likelihoods and status codes to HDF5.")
     f.add_argument("rois", help="ROI file (psflut simulate; photons)")
-    f.add_argument("--table", required=True, help="PSF table (psflut build-tables)")
+    f.add_argument("--table", required=True,
+                   help="PSF table file (psflut build-tables), or a built-in recipe's "
+                   "name: its table, built once into the user cache folder")
     f.add_argument("--theta", type=angle, help="inclination for every ROI, rad")
     f.add_argument("--phi", type=angle, help="azimuth for every ROI, rad")
     f.add_argument("--orientation", metavar="FILE", help="per-ROI theta, phi (rad): CSV with "
@@ -453,7 +565,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "goes in chunks of frames, each saved as it finishes beside the "
                         "output: --resume continues an interrupted run.")
     lo.add_argument("movie", help="TIFF / OME-TIFF, .npy or HDF5 stack of frames (ADU)")
-    lo.add_argument("--table", required=True, help="PSF table (psflut build-tables)")
+    lo.add_argument("--table", required=True,
+                    help="PSF table file (psflut build-tables), or a built-in recipe's "
+                    "name: its table, built once into the user cache folder")
     lo.add_argument("--camera", metavar="TOML", help="[camera]: baseline (ADU), sensitivity "
                     "(electrons/ADU), em_gain, quantum_efficiency; optional sCMOS maps "
                     "offset (ADU), variance (ADU^2), gain (ADU per electron!) as .npy/HDF5 "
@@ -479,16 +593,20 @@ def build_parser() -> argparse.ArgumentParser:
                     help="fit theta, phi and the rotational constraint gamma (1 fixed, 0 "
                     "freely rotating; implies --fit-orientation)")
     lo.add_argument("-o", "--output", required=True, help="native localization HDF5")
-    lo.add_argument("--format", default="native", help="comma-separated: native (always), "
+    lo.add_argument("--format", default="native", help="comma-separated (default native): "
+                    "native (always), "
                     + ", ".join(f"{f.name} ({f.description})" for f in OUTPUT_FORMATS.values()))
     lo.add_argument("--picasso-all-rows", action="store_true", help="the Picasso file keeps "
                     "every fit with its status column (default: CONVERGED fits only)")
-    lo.add_argument("--chunk-frames", type=int, default=200, help="frames per work unit")
+    lo.add_argument("--chunk-frames", type=int, default=200,
+                    help="frames per work unit (default 200)")
     lo.add_argument("--threshold", type=float, default=6.0,
-                    help="detection threshold, in units of the filtered image's noise")
+                    help="detection threshold, in units of the filtered image's noise "
+                    "(default 6)")
     lo.add_argument("--min-net-gradient", type=float, metavar="G",
                     help="detect with Picasso's box / net-gradient rule instead (photons)")
-    lo.add_argument("--box", type=int, default=7, help="box size for --min-net-gradient, px")
+    lo.add_argument("--box", type=int, default=7,
+                    help="box size for --min-net-gradient, px (default 7)")
     lo.add_argument("--background", choices=("rim", "median"), default="rim",
                     help="each ROI's background start: its rim (default) or the chunk's "
                     "temporal median")
@@ -534,15 +652,18 @@ def build_parser() -> argparse.ArgumentParser:
                        "and precision against the CRB and the speed (against the direct-model "
                        "fitter), and save a figure of example PSFs.")
     d.add_argument("--n", type=int, default=1000, help="fits per (orientation, defocus) point "
-                   "(default 1000)")
-    d.add_argument("--b", type=float, default=100.0,
-                   help="background std b, mean b^2 photons/pixel (default 100)")
-    d.add_argument("--out-dir", default="psflut-demo", help="folder for the figure "
-                   "(default ./psflut-demo)")
+                   "(default 1000; --quick: 50)")
+    d.add_argument("--background", type=float,
+                   help="mean background, photons per pixel (default 10000)")
+    d.add_argument("--b", type=float, help=argparse.SUPPRESS)  # deprecated: √background
+    d.add_argument("--quick", action="store_true", help="fewer fits and a shorter movie "
+                   "(a minute once the kernels are compiled; checks an installation)")
+    d.add_argument("--out-dir", default="psflut-demo", help="folder for the figures and the "
+                   "movie, the only place the demo writes to (default ./psflut-demo)")
     d.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    d.add_argument("--table", default="tables/paper-na07-astig75.h5",
-                   help="the default table, built here if missing or stale "
-                   "(default tables/paper-na07-astig75.h5)")
+    d.add_argument("--table", default="default",
+                   help="the table: default (the built-in recipe's, built once into the user "
+                   "cache folder, $PSFLUT_CACHE) or a table file of the default optics")
     d.set_defaults(func=_cmd_demo)
     return p
 

@@ -1,7 +1,8 @@
 """``psflut demo``: the main job as it stands.
 
-Builds (or reuses) the default PSF table, ``tables/paper-na07-astig75.h5``, and reports its
-accuracy against the direct model and its evaluation speed. Then simulates the paper's
+Compiles the kernels (or loads them from numba's cache), on a line of its own and outside
+every timing; builds (or reuses) the default PSF table in the user cache folder and
+reports its accuracy against the direct model and its evaluation speed. Then simulates the paper's
 system (NA 0.7, Z6 = 0.7 rad, N = 5·10⁵, φ = π/4) with the direct model for the four
 inclinations at three defocus values, localizes every ROI with the table fitter
 (``fit_rois``, ``xydNb``, defocus-scan start), and prints bias and precision against the
@@ -10,8 +11,9 @@ the same ROIs. Then the case most real data are in, molecules of unknown orienta
 direct-model ROIs at random orientations fitted with ``fit_orientation`` (θ, φ free,
 the moment start), precision against the 7-parameter CRB and the speed against the
 known-orientation fit of the same ROIs. Writes a figure of example PSFs like the paper's
-Fig. 1. Finally runs the movie pipeline (``psflut localize``) on a small simulated sCMOS movie and prints recall,
-Jaccard, lateral RMSE against the CRB and the speed.
+Fig. 1. Finally runs the movie pipeline (``psflut localize``) on a small simulated sCMOS
+movie and prints recall, Jaccard, lateral RMSE against the CRB and the speed. Writes only
+into its output folder (and, once, the cached table).
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from .camera import Camera
 from .crb import crb_table
 from .direct import DirectPSF
 from .errors import InputError
+from ._warmup import warm_up_all
 from .fit import fit_direct, fit_orientation, fit_rois
 from .io import read_localizations, write_movie_scene
 from .localize import LocalizeSettings, localize, match_localizations
@@ -35,7 +38,7 @@ from .optics import OpticalSystem
 from .plots import THETAS, plot_example_psfs, plot_localizations
 from .simulate import scmos_camera, simulate_movie, simulate_rois
 from .status import FitStatus
-from .table import TOLERANCES, build_or_open
+from .table import TOLERANCES, PSFTable, table_path
 
 DEFOCUS_NM = (-500.0, 0.0, 500.0)
 #: ROIs per point that the slow direct-model fitter also fits, for the speed comparison.
@@ -44,32 +47,47 @@ PHOTONS = 5e5
 PHI = math.pi / 4
 
 
-def run_demo(n_per_point: int = 1000, b: float = 100.0, out_dir="psflut-demo", seed: int = 0,
-             table_path="tables/paper-na07-astig75.h5", echo=print) -> int:
-    """Run the demo; returns the exit status (0 when every fit converged)."""
+def run_demo(n_per_point: int = 1000, background: float = 1e4, out_dir="psflut-demo",
+             seed: int = 0, table="default", quick: bool = False, echo=print) -> int:
+    """Run the demo; returns the exit status (0 when every fit converged).
+
+    Parameters
+    ----------
+    n_per_point : int
+        Fits per (inclination, defocus) point (``quick``: at most 50).
+    background : float
+        Mean background, photons per pixel.
+    out_dir : path
+        Folder for the figures and the movie; nothing else is written, but the default
+        table's first build into the user cache folder.
+    table : str or path
+        ``default`` (the built-in recipe's table, built once into the user cache folder)
+        or a table file of the default optics.
+    quick : bool
+        Fewer fits and a shorter movie (a smoke test of an installation).
+    """
     if n_per_point < 2:
         raise InputError(f"--n must be >= 2 (fits per point), got {n_per_point}")
-    if not (math.isfinite(b) and b >= 0):
-        raise InputError(f"--b must be >= 0, got {b}")
+    if not (math.isfinite(background) and background >= 0):
+        raise InputError(f"--background must be >= 0 photons/px, got {background}")
+    if quick:
+        n_per_point = min(n_per_point, 50)
     optics = OpticalSystem()
     model = DirectPSF(optics)
     rng = np.random.default_rng(seed)
     echo(f"psflut demo: NA {optics.na}, λ {optics.wavelength_nm:g} nm, pixel "
          f"{optics.pixel_size_nm:g} nm, Z6 = {optics.zernike.get(6, 0):g} rad, "
-         f"N = {PHOTONS:.0e}, b = {b:g} (bg {b * b:g} photons/px), φ = π/4")
-    table = _table_report(table_path, model, rng, echo)
+         f"N = {PHOTONS:.0e}, background {background:g} photons/px, φ = π/4")
+    table, table_file = _table_report(table, model, rng, echo)
     echo(f"table fitter (fit_rois, xydNb, defocus-scan start) on {n_per_point} direct-model "
          "ROIs per point; CRB from the table\n")
     rows = []
     fit_time = direct_time = 0.0
     n_fits = n_direct = 0
-    # JIT warm-up of the parallel fit kernel (batches of <= 8 ROIs take its serial twin)
-    fit_rois(table, simulate_rois(optics, 16, 1.0, PHI, 0.0, PHOTONS, b, rng=rng,
-                                  model=model)[0], 1.0, PHI)
     points = [(t, d) for t in THETAS for d in DEFOCUS_NM]
     for (tlabel, theta), d in tqdm(points, desc="simulate + fit", unit="point", leave=False):
-        rois, truth = simulate_rois(optics, n_per_point, theta, PHI, d, PHOTONS, b,
-                                    rng=rng, model=model)
+        rois, truth = simulate_rois(optics, n_per_point, theta, PHI, d, PHOTONS,
+                                    background=background, rng=rng, model=model)
         t0 = time.perf_counter()
         res = fit_rois(table, rois, theta, PHI, params="xydNb")
         fit_time += time.perf_counter() - t0
@@ -78,7 +96,7 @@ def run_demo(n_per_point: int = 1000, b: float = 100.0, out_dir="psflut-demo", s
         fit_direct(model, rois[:N_DIRECT], theta, PHI, params="xydNb")
         direct_time += time.perf_counter() - t0
         n_direct += min(N_DIRECT, n_per_point)
-        crb = crb_table(table, theta, PHI, 0.0, 0.0, d, PHOTONS, b * b, params="xydNb")
+        crb = crb_table(table, theta, PHI, 0.0, 0.0, d, PHOTONS, background)
         ok = res.status == FitStatus.CONVERGED
         conv = ok.mean()
         if ok.sum() < 2:  # too few converged to summarise: use all, the conv column warns
@@ -112,7 +130,7 @@ def run_demo(n_per_point: int = 1000, b: float = 100.0, out_dir="psflut-demo", s
     plot_example_psfs(png, {"no astigmatism": DirectPSF(optics.replace(zernike={})),
                             "astigmatism Z6 0.7 rad": model})
     echo(f"figure: {png}")
-    _movie_report(table_path, out, rng, model, echo)
+    _movie_report(table_file, out, rng, model, echo, n_frames=20 if quick else 50)
     return 0 if all(r[11] == 1.0 for r in rows) else 1
 
 
@@ -122,9 +140,8 @@ def _orientation_report(table, model, rng, n, echo, photons=5e4, bg=20.0, d=-300
     orientations on the same ROIs."""
     theta = np.arccos(rng.uniform(0, 1, n))
     phi = rng.uniform(0, 2 * math.pi, n)
-    rois, truth = simulate_rois(model.optics, n, theta, phi, d, photons, math.sqrt(bg),
+    rois, truth = simulate_rois(model.optics, n, theta, phi, d, photons, background=bg,
                                 rng=rng, model=model)
-    fit_orientation(table, rois[:16])  # JIT warm-up
     t0 = time.perf_counter()
     known = fit_rois(table, rois, theta, phi)
     t_known = time.perf_counter() - t0
@@ -186,12 +203,20 @@ def _movie_report(table_path, out, rng, model, echo, n_frames=50, shape=(128, 12
     echo(f"files: {locs}, {png}")
 
 
-def _table_report(path, model, rng, echo):
-    """Build or reuse the default table; print its accuracy and speed against the direct model."""
+def _table_report(spec, model, rng, echo):
+    """Compile (or load) the kernels, on a line of their own; build or reuse the default
+    table; print its accuracy and speed against the direct model."""
+    path = table_path(spec, build=False)
+    # the kernels, on a small table of its own when the default is not built yet
+    warm_up_all(PSFTable.open(path) if path.is_file() else None, echo=echo)
     t0 = time.perf_counter()
-    table, built = build_or_open(None, path, echo=echo)
+    existed = path.is_file()
+    path = table_path(spec, echo=echo)
+    table = PSFTable.open(path)
+    if table.optics != model.optics:
+        raise InputError(f"{path}: a table of other optics than the demo's default")
     v = table.validation
-    echo(f"table {path}: {'built' if built else 'reused'} in {time.perf_counter() - t0:.1f} s, "
+    echo(f"table {path}: {'reused' if existed else 'built'} in {time.perf_counter() - t0:.1f} s, "
          f"{table.nbytes / 1e6:.1f} MB, {table.layout}")
     if all(k in v for k in (*TOLERANCES, "n", "passed")):
         deriv = max(v[f"deriv_{k}_max_rel"] for k in "xyd")
@@ -203,7 +228,6 @@ def _table_report(path, model, rng, echo):
     lim = table.max_offset_nm(17)
     q = (np.arccos(rng.uniform(-1, 1, n)), rng.uniform(0, 2 * math.pi, n),
          *rng.uniform(-lim, lim, (2, n)), rng.uniform(-500, 500, n))
-    table.roi(*(a[:2] for a in q), derivatives=True)  # JIT warm-up
     t0 = time.perf_counter()
     table.roi(*q, derivatives=True)
     t_table = (time.perf_counter() - t0) / n
@@ -212,4 +236,4 @@ def _table_report(path, model, rng, echo):
     t_direct = (time.perf_counter() - t0) / 10
     echo(f"  17x17 ROI with all derivatives: table {1e6 * t_table:.0f} µs, direct model "
          f"{1e3 * t_direct:.1f} ms (same pixel integration): {t_direct / t_table:.0f}x\n")
-    return table
+    return table, path

@@ -20,8 +20,11 @@ import hashlib
 import json
 import math
 import shutil
+import sys
+import tempfile
 import threading
 import time
+import types
 import warnings
 from concurrent.futures import FIRST_COMPLETED, Executor, ThreadPoolExecutor, wait
 from pathlib import Path
@@ -37,6 +40,7 @@ from ._kernels import detect as _detect
 from ._checks import check_choice, check_int, check_number, check_roi_size
 from ._files import atomic_path, check_outputs, fingerprint
 from ._roi import cut_out
+from ._warmup import one_time, warm_up_fit
 from .camera import Camera, CameraMaps
 from .errors import InputError
 from .fit import best_of, fit_orientation, fit_rois
@@ -46,6 +50,7 @@ from .io import (
     format_paths,
     psf_sigma_nm,
     read_columns,
+    read_localizations,
     read_part,
     write_formats,
     write_localizations,
@@ -55,10 +60,10 @@ from .movie import open_movie
 from .params import PARAM_SETS
 from .plots import plot_localizations
 from .status import FitStatus
-from .table import PSFTable
+from .table import PSFTable, table_path as table_path_of
 
 __all__ = ["LocalizeSettings", "detect", "extract_rois", "process_chunk", "localize",
-           "dask_executor", "match_localizations", "COLUMNS"]
+           "localize_movie", "dask_executor", "match_localizations", "COLUMNS"]
 
 #: Native columns: name -> unit / meaning.
 COLUMNS = {
@@ -684,7 +689,10 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
 
     Parameters
     ----------
-    movie_path, table_path : path
+    movie_path : path
+    table_path : path or str
+        A table file, or a built-in recipe's name (its cached table: see
+        :func:`psflut.table.table_path`).
     output : path
         Native HDF5 localization file (written at the end, atomically).
     camera : Camera, optional
@@ -730,6 +738,7 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
         check_number(radius_px, "radius_px (--match-radius, px)", 0.0, low_open=True)
     formats = check_formats(formats)
     movie = open_movie(movie_path)            # one-line errors before any work
+    table_path = table_path_of(table_path, echo=echo, progress=progress)
     table = _open_table(table_path)
     if radius_px is None:
         radius_px = default_match_radius_px(table.optics)
@@ -757,7 +766,8 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
     elif orientation_path is not None:
         _open_orientations(orientation_path, radius_px)  # missing columns fail here
     elif not orient_free and (settings.theta is None or settings.phi is None):
-        raise InputError("give --theta and --phi, an orientation file, or fit the orientation")
+        raise InputError("give --theta and --phi (rad), --orientation FILE, or --fit-orientation "
+                         "(the orientation fitted per molecule)")
     if not camera_given:
         _warn_dark_level(movie, echo)
 
@@ -833,13 +843,17 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
         executor = ThreadPoolExecutor(max_workers=workers, initializer=_flags.set_threads,
                                       initargs=(fit_threads,))
     # The kernels compile (once per installation) or load from the cache here, outside
-    # the timed run: a 2-frame chunk of the movie itself, so every kernel the run needs.
+    # the timed run: a 2-frame chunk of the movie itself, so every kernel the run needs,
+    # and the fitter's serial and parallel twins on ROIs of the table's own.
+    def warm_up():
+        warm_up_fit(table, settings.params, orientation=orient_free)
+        process_chunk(str(movie_path), str(table_path), camera, settings, 0,
+                      min(2, movie.n_frames),
+                      None if orientation_path is None else str(orientation_path), radius_px,
+                      None if polarization is None else tuple(map(str, polarization)))
     try:
-        warm_up_s = prepare_kernels(lambda: process_chunk(
-            str(movie_path), str(table_path), camera, settings, 0, min(2, movie.n_frames),
-            None if orientation_path is None else str(orientation_path), radius_px,
-            None if polarization is None else tuple(map(str, polarization))),
-            echo if progress else (lambda *_: None)) if todo else 0.0
+        warm_up_s = prepare_kernels(warm_up, echo if progress else (lambda *_: None),
+                                    echo) if todo else 0.0
     except InputError as exc:
         if own:
             executor.shutdown(wait=False)
@@ -938,22 +952,24 @@ def pipeline_threads(n_chunks: int, cores: int | None = None,
 COMPILE_NOTE_AFTER_S = 3.0
 
 
-def prepare_kernels(work, echo=print) -> float:
+def prepare_kernels(work, echo=print, report=None) -> float:
     """Run ``work()`` (a small job that calls every kernel a run needs) and return its
     seconds; when it takes longer than :data:`COMPILE_NOTE_AFTER_S`, numba is compiling
-    (the first run after installing or upgrading) and ``echo`` says so meanwhile."""
+    (the first run after installing or upgrading) and ``echo`` says so meanwhile.
+    ``report`` (default ``echo``) gets the line saying what was compiled or loaded
+    (:func:`psflut._warmup.one_time`)."""
     done = threading.Event()
 
     def note():
         if not done.wait(COMPILE_NOTE_AFTER_S):
             echo("compiling the numba kernels (once per installation; about a minute)...")
     threading.Thread(target=note, daemon=True).start()
-    t0 = time.perf_counter()
     try:
-        work()
+        with one_time(echo if report is None else report) as out:
+            work()
     finally:
         done.set()
-    return time.perf_counter() - t0
+    return out["seconds"]
 
 
 def _as_completed(futures, poll_s: float = 0.2):
@@ -1053,3 +1069,75 @@ def match_localizations(truth_frame, truth_x, truth_y, frame, x, y, radius: floa
                 used_b.add(j)
                 pairs.append((a[i], b[j]))
     return np.array(pairs, dtype=int).reshape(-1, 2)
+
+
+def localize_movie(movie, table, output=None, camera: Camera | None = None,
+                   settings: LocalizeSettings | None = None, **kwargs):
+    """Localize a movie given as an array or a file; what ``psflut.localize(...)`` calls.
+
+    Parameters
+    ----------
+    movie : (frames, height, width) array_like or path
+        Camera counts (ADU), or a movie file as for :func:`localize`.
+    table : PSFTable, path or str
+        The table: an opened table's file, a table file, or a built-in recipe's name
+        (``"default"``: its table, built once into the user cache folder).
+    output : path, optional
+        Native localization file (plus ``formats``); with None nothing is written (the
+        run works in a temporary folder, removed afterwards).
+    camera, settings, **kwargs
+        As for :func:`localize` (``orientation_path``, ``formats``, ``progress``, …).
+
+    Returns
+    -------
+    dict
+        With ``output`` None: the localization columns (:data:`COLUMNS`, name -> (m,)
+        array, sorted by frame, y, x). Otherwise :func:`localize`'s summary.
+
+    Examples
+    --------
+    >>> import numpy as np, psflut
+    >>> movie = np.random.default_rng(0).poisson(20, (2, 32, 32))
+    >>> cols = psflut.localize(movie, "default", theta=1.0, phi=0.5)  # doctest: +SKIP
+    """
+    settings = LocalizeSettings() if settings is None else settings
+    for key in ("theta", "phi"):  # the two settings a quick call most often needs
+        if key in kwargs:
+            settings = dataclasses.replace(settings, **{key: kwargs.pop(key)})
+    if isinstance(table, PSFTable):
+        if table.path is None:
+            raise InputError("table: save the table first (PSFTable.save); the pipeline's "
+                             "workers open it from its file")
+        table = table.path
+    kwargs.setdefault("progress", False)
+    if not kwargs["progress"]:
+        kwargs.setdefault("echo", lambda *a: None)
+    if isinstance(movie, (str, Path)):
+        if output is not None:
+            return localize(movie, table, output, camera, settings, **kwargs)
+        with tempfile.TemporaryDirectory(prefix="psflut-") as tmp:
+            localize(movie, table, Path(tmp) / "locs.h5", camera, settings, **kwargs)
+            return read_localizations(Path(tmp) / "locs.h5")[0]
+    arr = np.asarray(movie)
+    if arr.ndim != 3 or not arr.size:
+        raise InputError(f"movie: an array of (frames, height, width) counts, got shape "
+                         f"{arr.shape}")
+    if not (np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)):
+        raise InputError(f"movie: numbers needed, got dtype {arr.dtype}")
+    with tempfile.TemporaryDirectory(prefix="psflut-") as tmp:
+        path = Path(tmp) / "movie.npy"
+        np.save(path, arr)
+        if output is not None:
+            return localize(path, table, output, camera, settings, **kwargs)
+        localize(path, table, Path(tmp) / "locs.h5", camera, settings, **kwargs)
+        return read_localizations(Path(tmp) / "locs.h5")[0]
+
+
+class _CallableModule(types.ModuleType):
+    """``psflut.localize`` is this module and, called, :func:`localize_movie`."""
+
+    def __call__(self, *args, **kwargs):
+        return localize_movie(*args, **kwargs)
+
+
+sys.modules[__name__].__class__ = _CallableModule

@@ -36,8 +36,7 @@ ap.add_argument("--frames", type=int, default=40, help="movie frames (default 40
 ap.add_argument("--size", type=int, default=96, help="frame size, px (default 96)")
 ap.add_argument("--per-frame", type=int, default=4, help="emitters per frame (default 4)")
 ap.add_argument("--n", type=int, default=2000, help="ROIs per spline-fit case (default 2000)")
-ap.add_argument("--recipe", default=str(ROOT / "tables" / "paper-na07-astig75.toml"))
-ap.add_argument("--table", default=str(ROOT / "tables" / "paper-na07-astig75.h5"))
+ap.add_argument("--table", default="default", help="table file or built-in recipe name")
 ap.add_argument("--keep", metavar="DIR", help="work in DIR (new or empty) and keep the files")
 ap.add_argument("--seed", type=int, default=0)
 args = ap.parse_args()
@@ -189,7 +188,7 @@ def spline_fits(work, table, ok):
                   f"resampling error {cal['resampling_max_error_rel_peak']:.2e} of the peak")
         box = int(cal["box"])
         rois, truth = simulate_rois(table.optics, args.n, theta, phi, d, n_photons,
-                                    math.sqrt(bg), roi=box, rng=args.seed + k)
+                                    background=bg, roi=box, rng=args.seed + k)
         t0 = time.perf_counter()
         fit, loglik, iters, _ = ploc.fit_spots_spline(rois.astype(np.float32), cal, mle=True,
                                                       return_stats=True, use_gpu=False)
@@ -247,12 +246,13 @@ def main():
     import picasso
 
     import psflut
-    from psflut.table import build_or_open
+    from psflut.table import PSFTable, table_path
 
     print(f"Picasso {picasso.__version__}, psflut {psflut.__version__}, "
           f"Python {sys.version.split()[0]}")
-    table, built = build_or_open(args.recipe, args.table, progress=False)
-    print(f"table: {args.table}{' (built now)' if built else ''}")
+    args.table = str(table_path(args.table, progress=False))
+    table = PSFTable.open(args.table)
+    print(f"table: {args.table}")
     ok = {}
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(args.keep) if args.keep else Path(tmp)

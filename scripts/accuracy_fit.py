@@ -25,7 +25,7 @@ from psflut import DirectPSF
 from psflut.crb import crb_table
 from psflut.fit import fit_rois
 from psflut.simulate import simulate_rois
-from psflut.table import build_or_open
+from psflut.table import open_table
 
 ap = argparse.ArgumentParser(description=__doc__,
                              formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -33,7 +33,7 @@ ap.add_argument("--n", type=int, default=1000, help="fits per point (default 100
 ap.add_argument("--defocus-step", type=float, default=100.0, help="nm (default 100)")
 ap.add_argument("--cases", default="b0,b100,b316,N5e4,noise2",
                 help="comma-separated subset of b0,b100,b316,N5e4,noise2")
-ap.add_argument("--table", default="tables/paper-na07-astig75.h5")
+ap.add_argument("--table", default="default")
 ap.add_argument("--out-dir", default="accuracy-fit")
 ap.add_argument("--seed", type=int, default=0)
 args = ap.parse_args()
@@ -45,7 +45,7 @@ PHI = math.pi / 4
 
 
 def main():
-    table, _ = build_or_open(None, args.table, progress=False)
+    table = open_table(args.table, progress=False)
     model = DirectPSF(table.optics)
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -60,7 +60,7 @@ def main():
     for case, tl, d in tqdm(jobs, desc="accuracy", unit="point"):
         photons, b, noise = CASES[case]
         theta = THETAS[tl]
-        rois, truth = simulate_rois(table.optics, args.n, theta, PHI, d, photons, b,
+        rois, truth = simulate_rois(table.optics, args.n, theta, PHI, d, photons, background=b ** 2,
                                     rng=rng, model=model, angle_noise_deg=(noise, noise))
         for params in ("xydNb", "xyd"):
             # xyd: the paper's procedure, background known, N = sum(ROI − bg); its CRB

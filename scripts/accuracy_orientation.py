@@ -35,12 +35,12 @@ from psflut.crb import crb_table
 from psflut.fit import ORIENTATION_STARTS, fit_orientation
 from psflut.orientation import cone_gamma
 from psflut.simulate import simulate_rois
-from psflut.table import build_or_open
+from psflut.table import open_table
 
 ap = argparse.ArgumentParser(description=__doc__,
                              formatter_class=argparse.RawDescriptionHelpFormatter)
 ap.add_argument("--n", type=int, default=500, help="fits per point and defocus (default 500)")
-ap.add_argument("--table", default="tables/paper-na07-astig75.h5")
+ap.add_argument("--table", default="default")
 ap.add_argument("--out-dir", default="accuracy-orientation")
 ap.add_argument("--wobble", action="store_true", help="the wobbling-dipole study instead")
 ap.add_argument("--no-old", action="store_true", help="skip the four-start comparison")
@@ -86,7 +86,7 @@ def fixed_study(table, model, rng):
         for d in DEFOCUS:
             phi = rng.uniform(0, 2 * math.pi, args.n)
             parts.append(simulate_rois(table.optics, args.n, np.full(args.n, theta), phi, d,
-                                       photons, math.sqrt(b2), rng=rng, model=model))
+                                       photons, background=b2, rng=rng, model=model))
         rois = np.concatenate([p[0] for p in parts])
         truth = type(parts[0][1])(**{k: np.concatenate([getattr(p[1], k) for p in parts])
                                      for k in parts[0][1].to_dict()})
@@ -129,7 +129,7 @@ def wobble_study(table, model, rng):
         gamma = float(cone_gamma(math.radians(alpha)))
         for d in DEFOCUS:
             rois, truth = simulate_rois(table.optics, args.n, theta0, phi0, d, photons,
-                                        math.sqrt(20.0), rng=rng, model=model, gamma=gamma)
+                                        background=20.0, rng=rng, model=model, gamma=gamma)
             crb = crb_table(table, theta0, phi0, 0.0, 0.0, d, photons, 20.0,
                             params="xydNb+thetaphi+gamma", gamma=gamma)
             for label, params in (("+gamma", "xydNb+thetaphi+gamma"),
@@ -160,13 +160,14 @@ def write(rows, path):
 
 
 def main():
-    table, _ = build_or_open(None, args.table, progress=False)
+    table = open_table(args.table, progress=False)
     model = DirectPSF(table.optics)
     rng = np.random.default_rng(args.seed)
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     # warm-up: compile the kernels before anything is timed
-    warm, _ = simulate_rois(table.optics, 16, 1.0, 0.5, 0.0, 1e5, 3.0, rng=1, model=model)
+    warm, _ = simulate_rois(table.optics, 16, 1.0, 0.5, 0.0, 1e5, background=9.0, rng=1,
+                            model=model)
     fit_orientation(table, warm)
     fit_orientation(table, warm, starts=ORIENTATION_STARTS)
     if args.wobble:

@@ -29,7 +29,7 @@ ap = argparse.ArgumentParser(description=__doc__,
                              formatter_class=argparse.RawDescriptionHelpFormatter)
 ap.add_argument("--n", type=int, default=100_000, help="ROIs (default 100000)")
 ap.add_argument("--n-direct", type=int, default=40, help="ROIs for fit_direct (default 40)")
-ap.add_argument("--table", default="tables/paper-na07-astig75.h5",
+ap.add_argument("--table", default="default",
                 help="the default table (built if missing)")
 args = ap.parse_args()
 
@@ -39,7 +39,7 @@ THETA, PHI, N, B = math.pi / 3, math.pi / 4, 5e5, 100.0
 def simulate(optics, model, n, roi, seed):
     ds = np.arange(-500.0, 501.0, 100.0)
     per = -(-n // ds.size)
-    parts = [simulate_rois(optics, per, THETA, PHI, d, N, B, roi=roi, rng=seed + k,
+    parts = [simulate_rois(optics, per, THETA, PHI, d, N, background=B ** 2, roi=roi, rng=seed + k,
                            model=model) for k, d in enumerate(ds)]
     rois = np.concatenate([p[0] for p in parts])[:n]
     return np.ascontiguousarray(rois)
@@ -52,9 +52,9 @@ def timed(fn):
 
 
 def main():
-    from psflut.table import build_or_open
+    from psflut.table import open_table
 
-    table, _ = build_or_open(None, args.table, progress=False)
+    table = open_table(args.table, progress=False)
     model = DirectPSF(table.optics)
     report = {"psflut": __version__, "python": platform.python_version(),
               "cpus": os.cpu_count(), "numba_threads": numba.get_num_threads(),

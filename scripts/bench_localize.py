@@ -47,7 +47,7 @@ from psflut.io import read_localizations, write_movie_scene
 from psflut.localize import (LocalizeSettings, dask_executor, localize,
                              match_localizations, process_chunk)
 from psflut.simulate import MovieTruth, scmos_camera, simulate_movie
-from psflut.table import build_or_open
+from psflut.table import PSFTable, table_path
 
 ap = argparse.ArgumentParser(description=__doc__,
                              formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -55,7 +55,7 @@ ap.add_argument("--frames", type=int, default=1000)
 ap.add_argument("--per-frame", type=int, default=20)
 ap.add_argument("--angle-noise", type=float, default=2.0, help="degrees (default 2)")
 ap.add_argument("--workers", type=int, default=0, help="also time a local Dask cluster")
-ap.add_argument("--table", default="tables/paper-na07-astig75.h5")
+ap.add_argument("--table", default="default")
 ap.add_argument("--seed", type=int, default=0)
 ap.add_argument("--scene-cache", metavar="DIR", help="keep the simulated movie in DIR and "
                 "reuse it in later runs with the same arguments (the camera maps are "
@@ -184,7 +184,8 @@ def predicted_lateral_rmse(table, truth, idx, background, sigma_deg):
 
 
 def main():
-    table, _ = build_or_open(None, args.table, progress=False)
+    args.table = str(table_path(args.table, progress=False))
+    table = PSFTable.open(args.table)
     pix = table.optics.pixel_size_nm
     rng = np.random.default_rng(args.seed)
     shape = (256, 256)

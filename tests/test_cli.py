@@ -23,14 +23,19 @@ def test_help_lists_commands():
 
 def test_simulate_writes_rois_and_truth(tmp_path):
     path = tmp_path / "sim.h5"
-    assert main(["simulate", "-o", str(path), "--n", "7", "--theta", "pi/3", "--b", "10",
-                 "--defocus-nm", "-200", "--roi", "11", "--seed", "3"]) == 0
+    assert main(["simulate", "-o", str(path), "--n", "7", "--theta", "pi/3", "--background",
+                 "100", "--defocus-nm", "-200", "--roi", "11", "--seed", "3"]) == 0
     rois, truth, attrs = read_rois(path)
     assert rois.shape == (7, 11, 11)
     assert np.allclose(truth["theta"], math.pi / 3) and np.allclose(truth["d_nm"], -200)
     assert np.allclose(truth["background"], 100.0)
     assert attrs["axial_term"] == "exact" and len(attrs["optics_sha256"]) == 64
     assert not list(tmp_path.glob(".*.part"))
+    # the deprecated --b (the background's square root) gives the same file's draws
+    old = tmp_path / "old.h5"
+    assert main(["simulate", "-o", str(old), "--n", "7", "--theta", "pi/3", "--b", "10",
+                 "--defocus-nm", "-200", "--roi", "11", "--seed", "3"]) == 0
+    np.testing.assert_array_equal(read_rois(old)[0], rois)
 
 
 @pytest.mark.parametrize("args, message", [
@@ -115,10 +120,13 @@ def test_build_tables_reports_a_failing_table(tmp_path):
     (["build-tables", "missing.toml"], "no such file"),
     (["validate", "missing.h5"], "no such table file"),
     (["build-tables", "bad.toml"], "defocus_step_nm must be > 0"),
-    (["validate", "bad.toml"], "not a readable HDF5"),
+    (["validate", "bad.toml"], "a recipe, not a table; build its table with psflut "
+                               "build-tables bad.toml"),
+    (["validate", "notes.txt"], "not a readable HDF5"),
 ])
 def test_table_commands_bad_input(tmp_path, args, message):
     (tmp_path / "bad.toml").write_text("[table]\ndefocus_step_nm = -5.0\n")
+    (tmp_path / "notes.txt").write_text("not a table\n")
     out = subprocess.run([sys.executable, "-m", "psflut.cli", *args], capture_output=True,
                          text=True, timeout=300, cwd=tmp_path)
     assert out.returncode == 2
@@ -127,8 +135,8 @@ def test_table_commands_bad_input(tmp_path, args, message):
 
 def test_fit_command(tmp_path, default_table_file):
     rois = tmp_path / "sim.h5"
-    assert main(["simulate", "-o", str(rois), "--n", "30", "--theta", "pi/3", "--b", "100",
-                 "--defocus-nm", "-300", "--seed", "2"]) == 0
+    assert main(["simulate", "-o", str(rois), "--n", "30", "--theta", "pi/3",
+                 "--background", "1e4", "--defocus-nm", "-300", "--seed", "2"]) == 0
     out = tmp_path / "fits.h5"
     res = run("fit", str(rois), "--table", str(default_table_file), "-o", str(out))
     assert res.returncode == 0, res.stderr

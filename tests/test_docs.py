@@ -2,8 +2,8 @@
 camera block parses, every relative link and anchor resolves inside the repository, and
 no file points outside it.
 
-Blocks run page by page, in order, in a fresh folder holding copies of the recipes in
-``tables/`` and of the default table (built once per session), a link to ``scripts/``
+Blocks run page by page, in order, in a fresh folder holding a link to ``scripts/``, with
+a user cache folder holding the default table (built once per session)
 and, for the README's movie example, the files ``psflut demo`` writes in
 ``psflut-demo/movie/`` (a small simulated scene of the same form). ``python`` blocks
 share one namespace per page; in ``console`` blocks every ``$ `` line is a command
@@ -27,7 +27,7 @@ from psflut.io import write_movie_scene
 from psflut.simulate import scmos_camera, simulate_movie
 
 ROOT = Path(__file__).resolve().parents[1]
-PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+PAGES = [ROOT / "README.md", ROOT / "PYPI.md", *sorted((ROOT / "docs").glob("*.md"))]
 FENCE = re.compile(r"^```([^\n`]*)\n(.*?)^```\s*$", re.S | re.M)
 LANGUAGES = ("python", "console", "toml", "text")
 
@@ -43,14 +43,19 @@ QUICK = {
     "python scripts/paper/run_all.py": "--n 3 --coarse --only fig4",
     "python scripts/paper/fig3_cause.py": "--n 5 --coarse --bfgs-defocus 0",
     "psflut study table-resolution": "--quick --axes defocus_step_nm",
-    "psflut build-tables tables/tirf-na149-oil.toml": "--validate-n 10",
+    "psflut build-tables tirf-na149-oil": "--validate-n 10",
+    "psflut build-tables scope.toml": "--validate-n 10",
 }
 #: Commands not run here, and why.
 NOT_RUN = {
     "scripts/demo.sh": "creates .venv and installs psflut, then runs psflut demo (run here)",
     "scripts/test.sh": "runs this suite",
+    "pip install psflut": "installs from a package index; tests/test_packaging.py installs "
+                          "the wheel into a fresh venv",
+    "psflut demo --quick": "the first thing after the install above: run by "
+                           "tests/test_packaging.py from the installed wheel",
     "scripts/check_picasso.sh": "installs Picasso from PyPI into .venv-picasso; run by hand",
-    "psflut calibrate beads.tif --recipe tables/paper-na07-astig75.toml --z-first-nm -750 "
+    "psflut calibrate beads.tif --recipe default --z-first-nm -750 "
     "--z-step-nm 50 --camera camera.toml -o my-scope.toml --report my-scope.png":
         "needs a real bead stack; docs/calibration.md's Python block runs the same on a "
         "simulated one, tests/test_calibrate.py the command",
@@ -107,11 +112,7 @@ def demo_scene(tmp_path_factory):
 
 
 @pytest.fixture
-def workdir(tmp_path, default_table_file, demo_scene, monkeypatch):
-    (tmp_path / "tables").mkdir()
-    for recipe in (ROOT / "tables").glob("*.toml"):
-        shutil.copy(recipe, tmp_path / "tables")
-    shutil.copy(default_table_file, tmp_path / "tables" / "paper-na07-astig75.h5")
+def workdir(tmp_path, default_cache, demo_scene, monkeypatch):
     (tmp_path / "scripts").symlink_to(ROOT / "scripts")
     shutil.copytree(demo_scene, tmp_path / "psflut-demo")
     monkeypatch.chdir(tmp_path)

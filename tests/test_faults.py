@@ -282,7 +282,7 @@ def test_a_full_disk_gives_one_line_and_no_half_file(world, tmp_path):
     _assert_one_error_line(res.stderr)
     assert "File too large" in res.stderr or "No space" in res.stderr, res.stderr
     assert not out.exists() and not list(tmp_path.glob(".*.part"))
-    res = _cli("build-tables", Path(__file__).parents[1] / "tables" / "paper-na07-astig75.toml",
+    res = _cli("build-tables", "default",
                "-o", tmp_path / "t.h5", "--validate-n", "0",
                preexec_fn=_file_size_limit(200_000))
     assert res.returncode == 2, res.stderr

@@ -14,7 +14,7 @@ from psflut.status import FitStatus
 from tolerances import BIAS_SIGMAS
 
 # The built-in TIRF recipe, with a smaller ROI and defocus range so it builds in the suite.
-RECIPE = Recipe.from_toml("tables/tirf-na149-oil.toml").replace_table(
+RECIPE = Recipe.from_toml("tirf-na149-oil").replace_table(
     roi_max_px=13, emitter_max_px=1.5, defocus_min_nm=-200.0, defocus_max_nm=200.0)
 PHI = 0.9
 #: σ/CRB window of the issue (0.9–1.1): 400 fits estimate σ to ±3.5 % (1 s.e.).
@@ -46,7 +46,7 @@ def test_table_matches_direct_model_at_na_149(tirf):
 def test_fits_reach_the_crb_at_na_149(tirf, theta, d):
     table, model = tirf
     n = 400
-    rois, truth = simulate_rois(RECIPE.optics, n, theta, PHI, d, 1e5, 3.0, roi=13,
+    rois, truth = simulate_rois(RECIPE.optics, n, theta, PHI, d, 1e5, background=9.0, roi=13,
                                 rng=11, model=model)
     res = fit_rois(table, rois, theta, PHI, params="xydNb")
     ok = res.status == FitStatus.CONVERGED

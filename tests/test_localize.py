@@ -553,3 +553,22 @@ def test_pipeline_threads_keep_every_core_busy():
     assert pipeline_threads(100, cores=16, chunk_bytes=MAX_PIPELINE_BYTES) == (2, 8)
     assert pipeline_threads(100, cores=16, chunk_bytes=MAX_PIPELINE_BYTES // 5) == (5, 3)
     assert pipeline_threads(100, cores=2, chunk_bytes=10 * MAX_PIPELINE_BYTES) == (2, 1)
+
+
+def test_an_array_movie_gives_the_columns_of_the_file_run(scene, tmp_path):
+    """``psflut.localize(array, table)``: the same localizations as the file pipeline on
+    the same frames, returned as columns, with no file left behind."""
+    import psflut
+
+    d, _, table = scene
+    _run(scene, tmp_path / "file.h5")
+    from_file, _ = read_localizations(tmp_path / "file.h5")
+    movie = np.load(d / "movie.npy")
+    before = set(tmp_path.iterdir())
+    cols = psflut.localize(movie, table, camera=Camera.from_toml(d / "camera.toml"),
+                           settings=LocalizeSettings(chunk_frames=8),
+                           orientation_path=d / "orientations.csv")
+    assert set(tmp_path.iterdir()) == before
+    _assert_same_localizations(from_file, cols)
+    with pytest.raises(InputError, match="frames, height, width"):
+        psflut.localize(movie[0], table)

@@ -6,7 +6,7 @@ import pytest
 from psflut import ConfigError, OpticalSystem
 from psflut.pupil import noll_to_nm, zernike_noll
 
-RECIPE = Path(__file__).parent.parent / "tables" / "paper-na07-astig75.toml"
+RECIPE = Path(__file__).parent.parent / "psflut" / "recipes" / "paper-na07-astig75.toml"
 
 
 def test_defaults_are_the_papers_system():

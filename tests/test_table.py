@@ -599,14 +599,6 @@ def test_recipe_rejects_bad_optics(tmp_path):
         Recipe.from_toml(path)
 
 
-def test_default_recipe_file_is_the_builtin_default():
-    from pathlib import Path
-    root = Path(__file__).resolve().parents[1]
-    assert Recipe.from_toml(root / "tables" / "paper-na07-astig75.toml") == Recipe()
-    wide = Recipe.from_toml(root / "tables" / "paper-na07-astig75-roi41.toml")
-    assert wide.table.roi_max_px == 41 and wide.optics == Recipe().optics
-
-
 def test_wide_roi_table_works():
     """ROIs up to 41 px (the paper's ROI-size study), on a short defocus range."""
     t = build_table(progress=False, roi_max_px=41, defocus_min_nm=-100.0,
