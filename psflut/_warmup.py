@@ -93,8 +93,8 @@ def _sample_rois(table, n: int, rng, photons: float = 2e4, bg: float = 20.0):
 
 
 def warm_up_table(table) -> None:
-    """Evaluate the table's ROIs (serial and parallel, with derivatives) and a CRB, as
-    simulations, CRBs and the table's own checks do."""
+    """Evaluate the table's ROIs (one and a parallel batch, with and without
+    derivatives) and a CRB, as simulations, CRBs and the table's own checks do."""
     from ._kernels import spline
     from .crb import crb_table
 
@@ -111,13 +111,13 @@ def warm_up_table(table) -> None:
 
 
 def warm_up_fit(table, params: str = "xydNb", orientation: bool = False) -> None:
-    """Fit a few ROIs of the table's own with the serial and the parallel fit kernel, as
-    :func:`psflut.fit.fit_rois` (known orientation) or, with ``orientation``,
-    :func:`psflut.fit.fit_orientation` will."""
+    """Fit one ROI (on one thread) and a parallel batch of the table's own, with and
+    without camera maps, as :func:`psflut.fit.fit_rois` (known orientation: one combined
+    bank for a scalar orientation, the banks for per-ROI ones) or, with
+    ``orientation``, :func:`psflut.fit.fit_orientation` will."""
     from ._kernels import spline
-    from .fit import fit_orientation, fit_rois
-
     from .camera import CameraMaps
+    from .fit import fit_orientation, fit_rois
 
     rng = np.random.default_rng(0)
     rois, theta, phi = _sample_rois(table, spline.SERIAL_MAX + 1, rng)

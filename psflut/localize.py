@@ -844,7 +844,7 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
                                       initargs=(fit_threads,))
     # The kernels compile (once per installation) or load from the cache here, outside
     # the timed run: a 2-frame chunk of the movie itself, so every kernel the run needs,
-    # and the fitter's serial and parallel twins on ROIs of the table's own.
+    # and the fitter on one ROI and on a parallel batch of the table's own.
     def warm_up():
         warm_up_fit(table, settings.params, orientation=orient_free)
         process_chunk(str(movie_path), str(table_path), camera, settings, 0,
@@ -962,7 +962,7 @@ def prepare_kernels(work, echo=print, report=None) -> float:
 
     def note():
         if not done.wait(COMPILE_NOTE_AFTER_S):
-            echo("compiling the numba kernels (once per installation; about a minute)...")
+            echo("compiling the numba kernels (once per installation; a few minutes)...")
     threading.Thread(target=note, daemon=True).start()
     try:
         with one_time(echo if report is None else report) as out:
