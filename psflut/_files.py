@@ -16,10 +16,46 @@ from pathlib import Path
 from .errors import InputError
 
 __all__ = ["atomic_path", "atomic_hdf5", "stderr_closed", "one_line", "check_outputs",
-           "fingerprint", "cache_dir"]
+           "fingerprint", "cache_dir", "read_hdf5"]
 
 _UMASK = os.umask(0o022)  # read once at import (os.umask only reads by setting)
 os.umask(_UMASK)
+
+
+def read_hdf5(path, **kwargs):
+    """An HDF5 file opened read-only (``h5py.File(path, "r", **kwargs)``), refused with
+    one line (:class:`InputError`) when it is not self-contained: an external link, a
+    dataset stored in other files (external raw storage) or a virtual dataset (data
+    mapped from other files) would make psflut read files the user never named."""
+    import h5py
+
+    f = h5py.File(path, "r", **kwargs)
+    problems = []
+
+    def link(name, lnk):
+        if isinstance(lnk, h5py.ExternalLink):
+            problems.append(f"{name!r} is an external link to {lnk.filename}")
+
+    def dataset(name, obj):
+        if isinstance(obj, h5py.Dataset):
+            if obj.is_virtual:
+                problems.append(f"dataset {name!r} is virtual (mapped from other files)")
+            elif obj.external:
+                where = obj.external[0][0]
+                where = where.decode(errors="replace") if isinstance(where, bytes) else where
+                problems.append(f"dataset {name!r} is stored outside the file ({where})")
+    try:
+        f.visititems_links(link)
+        if not problems:
+            f.visititems(dataset)
+    except Exception as exc:  # noqa: BLE001 - an object that cannot be opened: damaged
+        f.close()
+        raise OSError(f"damaged or truncated ({type(exc).__name__}: {exc})") from None
+    if problems:
+        f.close()
+        raise InputError(f"{path}: {problems[0]}; psflut reads only self-contained files "
+                         "(copy the data into the file, e.g. with h5copy or h5repack)")
+    return f
 
 
 def cache_dir() -> Path:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import stat
 import tomllib
 from numbers import Integral
 from pathlib import Path
@@ -12,20 +13,39 @@ from .errors import ConfigError
 __all__ = ["read_toml", "section", "toml_value", "reject_unknown"]
 
 
+#: Largest configuration file read (bytes): recipes and camera files are a few kB.
+MAX_TOML_BYTES = 1 << 20
+
+
 def read_toml(path: str | Path, text: str | None = None) -> dict[str, Any]:
-    """Parse a TOML file (or ``text``, reported as coming from ``path``)."""
+    """Parse a TOML file (or ``text``, reported as coming from ``path``).
+
+    Only a regular file of at most :data:`MAX_TOML_BYTES` is read: a pipe or a device
+    (a link to ``/dev/zero``) would block or never end."""
     path = Path(path)
     try:
         if text is not None:
             return tomllib.loads(text)
+        mode = path.stat().st_mode
+        if stat.S_ISDIR(mode):
+            raise IsADirectoryError
+        if not stat.S_ISREG(mode):
+            raise ConfigError(f"{path}: not a regular file (a pipe, device or socket cannot "
+                              "be a configuration file)")
         with path.open("rb") as fh:
-            return tomllib.load(fh)
+            raw = fh.read(MAX_TOML_BYTES + 1)
+        if len(raw) > MAX_TOML_BYTES:
+            raise ConfigError(f"{path}: larger than {MAX_TOML_BYTES >> 20} MiB, not a "
+                              "configuration file")
+        return tomllib.loads(raw.decode("utf-8"))
     except FileNotFoundError:
         raise ConfigError(f"{path}: no such file") from None
     except IsADirectoryError:
         raise ConfigError(f"{path}: is a directory, not a TOML file") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot be read ({exc.strerror or exc})") from None
 
 
 def section(data: Mapping[str, Any], name: str, path, known) -> dict[str, Any]:

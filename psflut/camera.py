@@ -31,6 +31,7 @@ from typing import Any, Mapping
 import h5py
 import numpy as np
 
+from ._files import read_hdf5
 from ._roi import cut_out
 from ._toml import read_toml, reject_unknown
 from .errors import ConfigError, InputError
@@ -41,6 +42,13 @@ __all__ = ["Camera", "CameraMaps", "MAP_KEYS"]
 MAP_KEYS = {"offset": "ADU", "variance": "ADU²", "adu_per_electron": "ADU per electron"}
 _UNITS_HINT = (" (units: baseline ADU, sensitivity electrons/ADU, maps offset ADU, "
                "variance ADU², adu_per_electron ADU/electron)")
+
+
+#: Plausible ranges (inclusive) of the per-pixel maps and of the camera file's numbers:
+#: beyond them the photons would overflow or vanish, so a value there is a unit mistake.
+MAP_RANGES = {"offset_adu": (-1e6, 1e6), "adu_per_photon": (1e-4, 1e4),
+              "variance_adu2": (0.0, 1e10)}
+SCALAR_RANGES = {"baseline": (-1e6, 1e6), "sensitivity": (1e-4, 1e4), "em_gain": (1.0, 1e4)}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -90,6 +98,10 @@ class CameraMaps:
                 from None
         if np.any(arrays[1] <= 0) or np.any(arrays[2] < 0):
             raise InputError("camera adu_per_photon must be > 0 and variance_adu2 >= 0")
+        for (name, (low, high)), arr in zip(MAP_RANGES.items(), arrays):
+            if arr.size and not (low <= arr.min() and arr.max() <= high):
+                raise InputError(f"camera {name} spans {arr.min():g} .. {arr.max():g}, outside "
+                                 f"the plausible {low:g} .. {high:g} (a unit mistake?)")
         for name, arr in zip(("offset_adu", "adu_per_photon", "variance_adu2"), arrays):
             arr.flags.writeable = False  # views (broadcasts) of the caller's arrays
             object.__setattr__(self, name, arr)
@@ -210,6 +222,12 @@ class Camera:
     source: str = dataclasses.field(default="camera", compare=False)
 
     def __post_init__(self):
+        for name, (low, high) in SCALAR_RANGES.items():
+            v = getattr(self, name)
+            if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) \
+                    and not low <= v <= high:
+                raise ConfigError(f"{self.source}: {name} = {v:g} is outside the plausible "
+                                  f"range {low:g} .. {high:g}")
         for name, lo, strict in (("baseline", -math.inf, False), ("sensitivity", 0.0, True),
                                  ("em_gain", 1.0, False), ("quantum_efficiency", 0.0, True)):
             v = getattr(self, name)
@@ -315,7 +333,7 @@ def _read_map(path: str, key: str, shape) -> np.ndarray:
             arr = np.load(p, mmap_mode="r", allow_pickle=False)
             _check_map(p, key, arr.shape, arr.dtype, shape)
         else:
-            with h5py.File(p, "r") as f:
+            with read_hdf5(p) as f:
                 if key not in f or not isinstance(f[key], h5py.Dataset):
                     raise InputError(f"{p}: no dataset {key!r} ({MAP_KEYS[key]})")
                 ds = f[key]

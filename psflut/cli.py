@@ -26,16 +26,26 @@ _ANGLE = re.compile(r"^\s*([+-]?\d*\.?\d*)\s*\*?\s*pi\s*(?:/\s*(\d+\.?\d*))?\s*$
 def angle(text: str) -> float:
     """Parse an angle in radians: a number, or a multiple of pi such as ``pi/4``, ``2pi/3``."""
     try:
-        return float(text)
+        value = float(text)
     except ValueError:
         pass
+    else:
+        if not math.isfinite(value):
+            raise argparse.ArgumentTypeError(f"not a finite angle: {text!r}")
+        return value
     m = _ANGLE.match(text)
     if not m:
         raise argparse.ArgumentTypeError(f"not an angle in radians: {text!r} "
                                          "(use a number or a form like pi/4, 2pi/3)")
     k = m.group(1)
-    k = 1.0 if k in ("", "+") else -1.0 if k == "-" else float(k)
-    return k * math.pi / (float(m.group(2)) if m.group(2) else 1.0)
+    try:
+        k = 1.0 if k in ("", "+") else -1.0 if k == "-" else float(k)
+        value = k * math.pi / (float(m.group(2)) if m.group(2) else 1.0)
+    except (ValueError, ZeroDivisionError):
+        raise argparse.ArgumentTypeError(f"not an angle in radians: {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"not a finite angle: {text!r}")
+    return value
 
 
 class _Parser(argparse.ArgumentParser):
@@ -147,10 +157,14 @@ def _cmd_localize(args) -> int:
     amb = f", {amb} with an ambiguous orientation" if amb else ""
     missing = (f"; {s['missing_pixels']} NaN/inf pixels, {s['rois_with_missing_pixels']} "
                "ROIs with them (BAD_INPUT)" if s.get("missing_pixels") else "")
+    unmatched = (f", {s['no_orientation']} without an orientation dropped"
+                 if args.orientation or s["no_orientation"] else "")
+    fitted = sum(v for k, v in s["fits"].items() if k != "BAD_INPUT")
+    crb = (f"median CRB x {s['median_crb_x_nm']:.2f} nm" if fitted
+           else "no ROI could be fitted")
     print(f"{s['frames']} frames, {s['candidates']} candidates ({s['dropped_border']} at the "
-          f"border, {s['dropped_close']} too close to another, {s['no_orientation']} without "
-          f"an orientation dropped{amb}); fits: {fits or 'none'}{missing}; median CRB x "
-          f"{s['median_crb_x_nm']:.2f} nm; {s['localizations']} localizations in "
+          f"border, {s['dropped_close']} too close to another{unmatched}{amb}); fits: "
+          f"{fits or 'none'}{missing}; {crb}; {s['localizations']} localizations in "
           f"{s['seconds']:.1f} s ({s['per_second']:.0f}/s)")
     hint = poor_fit_hint(s)
     if hint:
@@ -570,7 +584,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "name: its table, built once into the user cache folder")
     lo.add_argument("--camera", metavar="TOML", help="[camera]: baseline (ADU), sensitivity "
                     "(electrons/ADU), em_gain, quantum_efficiency; optional sCMOS maps "
-                    "offset (ADU), variance (ADU^2), gain (ADU per electron!) as .npy/HDF5 "
+                    "offset (ADU), variance (ADU^2), adu_per_electron (ADU per electron) as "
+                    ".npy/HDF5 "
                     "(default: ADU = photons)")
     lo.add_argument("--theta", type=angle, help="inclination of every emitter, rad")
     lo.add_argument("--phi", type=angle, help="azimuth of every emitter, rad")

@@ -59,7 +59,7 @@ import h5py
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
-from ._files import atomic_hdf5
+from ._files import atomic_hdf5, read_hdf5
 from ._version import __version__
 from .errors import InputError
 
@@ -326,7 +326,7 @@ def read_picasso_spline(path) -> dict:
     dataset and the JSON ``metadata`` attribute, as one dictionary."""
     path = Path(path)
     try:
-        with h5py.File(path, "r") as f:
+        with read_hdf5(path) as f:
             cal = json.loads(f.attrs["metadata"])
             cal["coefficients"] = f["coefficients"][...].astype(np.float32)
     except (OSError, KeyError, TypeError, ValueError) as exc:
@@ -338,7 +338,7 @@ def read_spline(path) -> tuple[np.ndarray, dict]:
     """Read a file written by :func:`export_spline`: (coeff, attributes)."""
     path = Path(path)
     try:
-        with h5py.File(path, "r") as f:
+        with read_hdf5(path) as f:
             return f["coeff"][...], dict(f.attrs)
     except (OSError, KeyError) as exc:
         raise InputError(f"{path}: not a spline calibration ({exc})") from None

@@ -25,7 +25,7 @@ from typing import Callable
 import h5py
 import numpy as np
 
-from ._files import atomic_hdf5, atomic_path
+from ._files import atomic_hdf5, atomic_path, read_hdf5
 from ._version import __version__
 from .camera import MAP_KEYS, CameraMaps
 from .errors import InputError
@@ -94,7 +94,7 @@ def read_rois(path):
     """
     path = Path(path)
     try:
-        f = h5py.File(path, "r")
+        f = read_hdf5(path)
     except FileNotFoundError:
         raise InputError(f"{path}: no such file") from None
     except OSError as exc:
@@ -174,7 +174,7 @@ def read_columns(path, required, max_rows=None, optional=()) -> dict:
     cols = {}
     if path.suffix.lower() in (".h5", ".hdf5"):
         try:
-            with h5py.File(path, "r") as f:
+            with read_hdf5(path) as f:
                 for k in (*required, *optional):
                     ds = f.get(k)
                     if not isinstance(ds, h5py.Dataset) or ds.ndim != 1:
@@ -296,7 +296,7 @@ def _part_columns(f) -> dict:
 
 def read_part(path, names) -> tuple[dict, dict]:
     """Columns ``names`` and counts of a part written by :func:`write_part`."""
-    with h5py.File(path, "r") as f:
+    with read_hdf5(path) as f:
         data = {name: f[name][()] for name in (_PART_FLOATS, _PART_INTS)}
         where = {k: (ds.name.lstrip("/"), row) for k, (ds, row) in _part_columns(f).items()}
         counts = {k: int(v) for k, v in f.attrs.items() if k != _PART_IDENT}
@@ -307,7 +307,7 @@ def check_part(path, names, run: str, chunk: int, start: int, stop: int) -> str 
     """Why the part at ``path`` cannot be used for chunk ``chunk`` (frames ``start`` …
     ``stop − 1``) of run ``run``, or None: unreadable, foreign, incomplete."""
     try:
-        with h5py.File(path, "r") as f:
+        with read_hdf5(path) as f:
             ident = json.loads(f.attrs[_PART_IDENT])
             if ident != {"run": run, "chunk": chunk, "start": start, "stop": stop}:
                 return "written by another run or for other frames"
@@ -343,7 +343,7 @@ def read_localizations(path) -> tuple[dict, dict]:
     """Columns and provenance of a native localization file."""
     path = Path(path)
     try:
-        with h5py.File(path, "r") as f:
+        with read_hdf5(path) as f:
             if f.attrs.get("format") != LOCS_FORMAT:
                 raise InputError(f"{path}: not a psflut localization file")
             cols = {k: v[()] for k, v in f["localizations"].items()}

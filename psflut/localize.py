@@ -904,8 +904,9 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
                "fits": {s.name: int(np.sum(all_cols["status"] == s)) for s in FitStatus},
                "poor_fits": int(np.sum(fitted & (all_cols["p_value"] < POOR_FIT_P))),
                "localizations": int(all_cols["frame"].size),
-               "median_crb_x_nm": float(np.median(all_cols["crb_x_nm"]))
-               if all_cols["frame"].size else 0.0,
+               # over the fits that ran (a BAD_INPUT row has no CRB); 0 when none did
+               "median_crb_x_nm": float(np.median(all_cols["crb_x_nm"][fitted]))
+               if fitted.any() else 0.0,
                "seconds": seconds, "kernel_warm_up_s": warm_up_s,
                "per_second": float(all_cols["frame"].size / seconds) if todo and seconds > 0
                else 0.0}

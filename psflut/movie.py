@@ -17,6 +17,7 @@ import h5py
 import numpy as np
 import tifffile
 
+from ._files import read_hdf5
 from .errors import InputError
 
 __all__ = ["Movie", "open_movie", "MAX_FRAME_PIXELS"]
@@ -44,7 +45,8 @@ class Movie:
 
     def read(self, start: int, stop: int, dtype=float) -> np.ndarray:
         """Frames ``start`` … ``stop − 1`` as a (k, height, width) array of ``dtype``
-        (None: the file's own numeric type, native byte order, C-contiguous)."""
+        (None: the file's own numeric type, native byte order, C-contiguous; float16
+        becomes float32, which holds every float16 value exactly)."""
         if not 0 <= start <= stop <= self.n_frames:
             raise InputError(f"{self.path}: frames {start}..{stop} outside 0..{self.n_frames}")
         try:
@@ -52,6 +54,8 @@ class Movie:
                 frames = np.asarray(self._reader(start, stop), dtype=dtype)
                 if dtype is None:
                     native = frames.dtype.newbyteorder("=")
+                    if native == np.float16:  # no kernel takes half floats
+                        native = np.dtype(np.float32)
                     frames = np.ascontiguousarray(frames, dtype=native if native.kind in "iuf"
                                                   else float)
         except Exception as exc:  # noqa: BLE001 - any reader failure is the file's fault
@@ -170,7 +174,7 @@ def _quiet_tifffile():
 
 
 def _hdf5(p):
-    with h5py.File(p, "r") as f:
+    with read_hdf5(p) as f:
         if "movie" in f:
             name = "movie"
         else:
@@ -187,7 +191,7 @@ def _hdf5(p):
         _check_shape(p, (n, *shape))
 
     def read(a, b):
-        with h5py.File(p, "r") as f:
+        with read_hdf5(p) as f:
             return f[name][a:b]
     return Movie(p, "hdf5", n, shape, read)
 

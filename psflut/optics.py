@@ -22,6 +22,19 @@ from .recipes import read_recipe
 
 __all__ = ["OpticalSystem", "RECIPE_SECTIONS", "MAX_PUPIL_SAMPLES", "default_pupil_samples"]
 
+#: Plausible ranges of the optics' numbers (inclusive): anything outside is a typo or a
+#: unit mistake, refused with one line (docs/tables.md, "Plausibility bounds").
+PLAUSIBLE = {"wavelength_nm": (200.0, 2000.0), "na": (0.05, 1.7),
+             "n_sample": (1.0, 2.5), "n_intermediate": (1.0, 2.5), "n_immersion": (1.0, 2.5),
+             "pixel_size_nm": (10.0, 1000.0), "d_intermediate_nm": (0.0, 1e6),
+             "z_dipole_nm": (0.0, 1e6)}
+#: Highest Noll index (radial order 10): its radial polynomial is exact to 1e-12 in
+#: float64 (tests/test_optics.py, against exact rational arithmetic); far beyond it the
+#: alternating factorial sums cancel into noise.
+MAX_NOLL = 66
+#: Largest |Zernike coefficient|, rad RMS (3 waves: no objective is that aberrated).
+MAX_ZERNIKE_RAD = 20.0
+
 #: Finest pupil sampling accepted (the direct model holds 6 complex fields of this
 #: size squared: 0.4 GB at 2049).
 MAX_PUPIL_SAMPLES = 2049
@@ -126,6 +139,10 @@ class OpticalSystem:
                 f"optics: na ({self.na}) must not exceed n_intermediate "
                 f"({self.n_intermediate}) when d_intermediate_nm > 0 (light beyond it only "
                 "tunnels through the layer); set d_intermediate_nm = 0 if there is no layer")
+        for name, (low, high) in PLAUSIBLE.items():
+            if not low <= getattr(self, name) <= high:
+                raise ConfigError(f"optics: {name} = {getattr(self, name):g} is outside the "
+                                  f"plausible range {low:g} .. {high:g}")
         ps = self.pupil_samples
         # Remembered so that replace(na=...) chooses the sampling afresh.
         object.__setattr__(self, "_pupil_samples_chosen", ps is None)
@@ -144,11 +161,17 @@ class OpticalSystem:
                 raise ConfigError(f"optics: zernike key {key!r} is not a Noll index") from None
             if j < 1 or str(j) != str(key).strip():
                 raise ConfigError(f"optics: zernike key {key!r} is not a Noll index >= 1")
+            if j > MAX_NOLL:
+                raise ConfigError(f"optics: zernike Noll index {j} is above {MAX_NOLL} (radial "
+                                  "order 10), beyond which the polynomial is not exact")
             if j in (1, 4):
                 raise ConfigError(
                     f"optics: zernike Noll {j} ({'piston' if j == 1 else 'defocus'}) is not "
                     "allowed; defocus is the parameter d_nm")
             _check_real(f"zernike[{j}]", value, positive=False)
+            if abs(value) > MAX_ZERNIKE_RAD:
+                raise ConfigError(f"optics: zernike[{j}] = {value:g} rad is beyond "
+                                  f"±{MAX_ZERNIKE_RAD:g} rad RMS (radians, not nm or waves?)")
             if value != 0.0:
                 zern[j] = float(value)
         # Frozen and read-only: the dataclass is hashable through its canonical JSON.

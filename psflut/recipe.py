@@ -42,6 +42,11 @@ _NICE_STEPS_NM = (200.0, 100.0, 50.0, 25.0, 20.0, 10.0, 5.0, 2.5, 2.0, 1.0)
 #: for more memory than any machine has; the build also checks its memory estimate).
 INTEGER_RANGES = {"roi_max_px": (1, 255), "nodes_per_px": (1, 32),
                   "subsamples_per_node": (1, 64), "margin_nodes": (3, 16)}
+#: Plausible ranges of the real table keys (inclusive): beyond them a table is a typo
+#: (1e300 px, 1e-300°), refused with one line before any size is computed.
+REAL_RANGES = {"emitter_max_px": (1e-3, 64.0), "defocus_min_nm": (-1e5, 1e5),
+               "defocus_max_nm": (-1e5, 1e5), "defocus_step_nm": (0.1, 1e4),
+               "theta_step_deg": (0.5, 90.0), "phi_step_deg": (0.5, 180.0)}
 
 _UNITS = {
     "layout": "dipole-basis (exact for every orientation) or orientation-grid",
@@ -136,6 +141,11 @@ class TableConfig:
         for name in ("emitter_max_px", "defocus_step_nm", "theta_step_deg", "phi_step_deg"):
             if getattr(self, name) is not None and getattr(self, name) <= 0:
                 raise ConfigError(f"table: {name} must be > 0, got {getattr(self, name)}")
+        for name, (low, high) in REAL_RANGES.items():
+            value = getattr(self, name)
+            if value is not None and not low <= value <= high:
+                raise ConfigError(f"table: {name} = {value:g} is outside the plausible range "
+                                  f"{low:g} .. {high:g}")
         if self.defocus_max_nm <= self.defocus_min_nm:
             raise ConfigError(f"table: defocus_max_nm ({self.defocus_max_nm}) must exceed "
                               f"defocus_min_nm ({self.defocus_min_nm})")

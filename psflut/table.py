@@ -33,7 +33,7 @@ from tqdm import tqdm
 from . import _stop
 from . import recipes as _recipes
 from ._checks import check_int, check_roi_size, read_only_view
-from ._files import atomic_hdf5, atomic_path, cache_dir
+from ._files import atomic_hdf5, atomic_path, cache_dir, read_hdf5
 from ._kernels import _flags
 from ._kernels import spline as _spline
 from ._kernels import weights as _weights
@@ -821,7 +821,7 @@ class PSFTable:
         if not path.is_file():
             raise TableError(f"{path}: no such table file")
         try:
-            f = h5py.File(path, "r", locking=False)
+            f = read_hdf5(path, locking=False)
         except OSError as exc:
             raise TableError(f"{path}: not a readable HDF5 file, truncated or corrupted "
                              f"({exc})") from None

@@ -1,0 +1,248 @@
+"""Hostile and odd inputs, round two: files that point elsewhere, configuration files that
+are pipes or devices, implausible numbers, half floats. Each fails on the code before it
+(a traceback, a hang, data read from files the user never named) and must now end with
+one line naming the file or key, or work exactly."""
+
+import os
+import subprocess
+import sys
+from fractions import Fraction
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import tifffile
+
+from psflut import ConfigError, InputError, OpticalSystem
+from psflut.camera import Camera, CameraMaps
+from psflut.cli import main
+from psflut.io import read_localizations, read_rois, write_movie_scene, write_rois
+from psflut.movie import open_movie
+from psflut.optics import MAX_NOLL
+from psflut.pupil import noll_to_nm, zernike_noll
+from psflut.recipe import Recipe, TableConfig
+from psflut.simulate import simulate_movie, simulate_rois
+from psflut.table import PSFTable
+
+SHAPE = (40, 40)
+
+
+def _one_line(capsys, argv, *needles):
+    rc = main(argv)
+    err = capsys.readouterr().err.strip()
+    assert rc == 2, err
+    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
+    for needle in needles:
+        assert needle in err, err
+    return err
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory, default_table_file):
+    d = tmp_path_factory.mktemp("hostile")
+    movie, truth = simulate_movie(None, 4, SHAPE, per_frame=1, camera=None, rng=3, patch=15,
+                                  angle_noise_deg=0.0, oversampling=3)
+    return d, movie, truth, default_table_file
+
+
+# -- row 1: half floats ------------------------------------------------------------------
+def test_float16_movies_localize_as_their_exact_float32_values(scene, tmp_path):
+    """float16 has no kernel; every float16 value is a float32, so the movie is read as
+    float32 and gives exactly the localizations of that float32 movie."""
+    d, movie, _, table = scene
+    half = movie.astype(np.float16)
+    np.save(tmp_path / "m16.npy", half)
+    np.save(tmp_path / "m32.npy", half.astype(np.float32))
+    tifffile.imwrite(tmp_path / "m16.tif", half, photometric="minisblack")
+    with h5py.File(tmp_path / "m16.h5", "w") as f:
+        f["movie"] = half
+    for name in ("m16.npy", "m16.tif", "m16.h5"):
+        frames = open_movie(tmp_path / name).read(0, 2, dtype=None)
+        assert frames.dtype == np.float32
+        np.testing.assert_array_equal(frames, half[:2].astype(np.float32))
+    out = {}
+    for name in ("m16.npy", "m32.npy"):
+        assert main(["localize", str(tmp_path / name), "--table", str(table), "--theta", "1",
+                     "--phi", "0.5", "-o", str(tmp_path / f"{name}.h5")]) == 0
+        out[name] = read_localizations(tmp_path / f"{name}.h5")[0]
+    for k in out["m32.npy"]:
+        np.testing.assert_array_equal(out["m16.npy"][k], out["m32.npy"][k])
+
+
+# -- row 4: angles -----------------------------------------------------------------------
+@pytest.mark.parametrize("text", ["pi/0", "inf", "nan", "1e999"])
+def test_impossible_angles_are_one_line(text, tmp_path):
+    out = subprocess.run([sys.executable, "-m", "psflut.cli", "simulate", "-o",
+                          str(tmp_path / "x.h5"), "--theta", text], capture_output=True,
+                         text=True, timeout=120)
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1 and "angle" in out.stderr
+
+
+# -- row 5: configuration files that are not files ---------------------------------------
+def test_toml_inputs_must_be_small_regular_files(tmp_path, capsys):
+    fifo = tmp_path / "fifo.toml"
+    os.mkfifo(fifo)
+    zero = tmp_path / "zero.toml"
+    zero.symlink_to("/dev/zero")
+    big = tmp_path / "big.toml"
+    big.write_text("# " + "x" * (2 << 20) + "\n")
+    for path in (fifo, zero):
+        _one_line(capsys, ["build-tables", str(path)], str(path), "not a regular file")
+        with pytest.raises(ConfigError, match="not a regular file"):
+            Camera.from_toml(path)
+    _one_line(capsys, ["simulate", "--optics", str(big), "-o", str(tmp_path / "x.h5")],
+              "larger than 1 MiB")
+
+
+# -- rows 7, 8: HDF5 files that are not self-contained -------------------------------------
+def _external_variants(tmp_path, data, name):
+    """(label, path) of HDF5 files whose dataset ``name`` lives outside them."""
+    src = tmp_path / "source.h5"
+    with h5py.File(src, "w") as f:
+        f[name] = data
+    raw = tmp_path / "raw.bin"
+    np.ascontiguousarray(data).tofile(raw)
+    out = []
+    p = tmp_path / "extlink.h5"
+    with h5py.File(p, "w") as f:
+        f[name] = h5py.ExternalLink(str(src), name)
+    out.append(("external link", p))
+    p = tmp_path / "extraw.h5"
+    with h5py.File(p, "w") as f:
+        f.create_dataset(name, shape=data.shape, dtype=data.dtype,
+                         external=[(str(raw), 0, h5py.h5f.UNLIMITED)])
+    out.append(("stored outside", p))
+    p = tmp_path / "virtual.h5"
+    layout = h5py.VirtualLayout(shape=data.shape, dtype=data.dtype)
+    layout[...] = h5py.VirtualSource(str(tmp_path / "missing.h5"), name, shape=data.shape)
+    with h5py.File(p, "w") as f:
+        f.create_virtual_dataset(name, layout, fillvalue=0)
+    out.append(("virtual", p))
+    return out
+
+
+def test_hdf5_movies_with_data_elsewhere_are_refused(scene, tmp_path, capsys):
+    d, movie, _, table = scene
+    for label, path in _external_variants(tmp_path, movie.astype(np.float32), "movie"):
+        with pytest.raises(InputError, match=label):
+            open_movie(path)
+        _one_line(capsys, ["localize", str(path), "--table", str(table), "--theta", "1",
+                           "--phi", "0.5", "-o", str(tmp_path / f"{path.stem}_locs.h5")],
+                  str(path), "self-contained")
+        assert not list(tmp_path.glob("*_locs.h5*"))  # no parts folder left behind
+
+
+def test_tables_roi_files_and_camera_maps_with_data_elsewhere_are_refused(
+        default_table_file, tmp_path, capsys):
+    # a table whose coefficients are an external link to a real table's
+    with h5py.File(default_table_file, "r") as f:
+        names = list(f)
+    linked = tmp_path / "linked.h5"
+    with h5py.File(default_table_file, "r") as src, h5py.File(linked, "w") as dst:
+        for k, v in src.attrs.items():
+            dst.attrs[k] = v
+        for k in names:
+            if k == "coefficients":
+                dst[k] = h5py.ExternalLink(str(default_table_file), k)
+            else:
+                src.copy(src[k], dst, k)
+    with pytest.raises(InputError, match="external link"):
+        PSFTable.open(linked)
+    # a ROI file whose ROIs are stored in a raw file beside it
+    rois, truth = simulate_rois(None, 3, 1.0, 0.5, 0.0, 1e4, background=1.0, rng=1, roi=7,
+                                oversampling=3)
+    good = tmp_path / "rois.h5"
+    write_rois(good, rois, truth, OpticalSystem(), "exact", {})
+    read_rois(good)
+    (tmp_path / "r").mkdir()
+    for label, path in _external_variants(tmp_path / "r", rois, "rois"):
+        with pytest.raises(InputError, match=label):
+            read_rois(path)
+    # a camera map in HDF5 that is virtual
+    (tmp_path / "c").mkdir()
+    for label, path in _external_variants(tmp_path / "c", np.full(SHAPE, 4.0), "variance"):
+        cam = tmp_path / "c" / f"{path.stem}.toml"
+        cam.write_text(f'[camera]\nvariance = "{path.name}"\n')
+        with pytest.raises(InputError, match=label):
+            Camera.from_toml(cam).maps(SHAPE)
+
+
+# -- rows 2, 3, 17, 19: implausible numbers ------------------------------------------------
+@pytest.mark.parametrize("changes, match", [
+    ({"wavelength_nm": 1e-3}, "wavelength_nm"), ({"pixel_size_nm": 1e6}, "pixel_size_nm"),
+    ({"z_dipole_nm": 1e300}, "z_dipole_nm"), ({"zernike": {5: 1e300}}, r"zernike\[5\]"),
+    ({"zernike": {5000: 0.1}}, "Noll index 5000"), ({"zernike": {10**9: 0.1}}, "Noll index"),
+    ({"n_immersion": 40.0, "na": 1.0}, "n_immersion"),
+])
+def test_implausible_optics_are_refused(changes, match):
+    with pytest.raises(ConfigError, match=match):
+        OpticalSystem(**changes)
+
+
+@pytest.mark.parametrize("changes, match", [
+    ({"emitter_max_px": 1e300}, "emitter_max_px"), ({"theta_step_deg": 1e-300}, "theta_step"),
+    ({"defocus_min_nm": -1e300}, "defocus_min_nm"), ({"defocus_step_nm": 1e-9}, "defocus_step"),
+])
+def test_implausible_tables_are_refused(changes, match):
+    with pytest.raises(ConfigError, match=match):
+        TableConfig(**changes)
+
+
+def test_implausible_recipe_file_is_one_line(tmp_path, capsys):
+    p = tmp_path / "r.toml"
+    p.write_text("[table]\nemitter_max_px = 1e300\n")
+    _one_line(capsys, ["build-tables", str(p)], str(p), "emitter_max_px")
+
+
+def test_zernike_polynomials_up_to_the_bound_are_exact():
+    """Every Noll index up to MAX_NOLL against exact rational arithmetic (the same
+    formula in fractions): relative to the polynomial's largest value, within 1e-12."""
+    rho = [Fraction(k, 16) for k in range(17)]
+    for j in range(2, MAX_NOLL + 1):
+        n, m = noll_to_nm(j)
+        ma = abs(m)
+        exact = []
+        for r in rho:
+            total = Fraction(0)
+            for s in range((n - ma) // 2 + 1):
+                num = (-1) ** s * _fact(n - s)
+                den = _fact(s) * _fact((n + ma) // 2 - s) * _fact((n - ma) // 2 - s)
+                total += Fraction(num, den) * r ** (n - 2 * s)
+            exact.append(float(total))
+        # at an azimuth where the angular factor is 1 (cos 0, sin π/2)
+        azimuth = np.full(len(rho), np.pi / (2 * ma) if m < 0 else 0.0)
+        got = zernike_noll(j, np.array([float(r) for r in rho]), azimuth)
+        norm = np.sqrt(n + 1) if m == 0 else np.sqrt(2 * (n + 1))
+        ref = norm * np.array(exact)
+        assert np.abs(got - ref).max() <= 1e-12 * np.abs(ref).max(), j
+
+
+def _fact(k):
+    out = 1
+    for i in range(2, k + 1):
+        out *= i
+    return out
+
+
+@pytest.mark.parametrize("line, match", [
+    ("sensitivity = 1e-300", "sensitivity"), ("baseline = 1e308", "baseline"),
+    ("em_gain = 1e300", "em_gain"),
+])
+def test_implausible_camera_numbers_are_refused(tmp_path, line, match):
+    p = tmp_path / "cam.toml"
+    p.write_text(f"[camera]\n{line}\n")
+    with pytest.raises(ConfigError, match=match):
+        Camera.from_toml(p)
+
+
+def test_implausible_camera_maps_are_refused(tmp_path):
+    with pytest.raises(InputError, match="adu_per_photon"):
+        CameraMaps(np.zeros(SHAPE), np.full(SHAPE, 1e-300), np.ones(SHAPE))
+    with pytest.raises(InputError, match="variance_adu2"):
+        CameraMaps(np.zeros(SHAPE), np.ones(SHAPE), np.full(SHAPE, 1e300))
+    np.save(tmp_path / "gain.npy", np.full(SHAPE, 1e-300))
+    (tmp_path / "cam.toml").write_text('[camera]\nadu_per_electron = "gain.npy"\n')
+    with pytest.raises(InputError, match="adu_per_photon"):
+        Camera.from_toml(tmp_path / "cam.toml").maps(SHAPE)
