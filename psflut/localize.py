@@ -15,10 +15,12 @@ column 0) at (0, 0), x along columns; ``z_nm`` is the fitted defocus d.
 from __future__ import annotations
 
 import dataclasses
+import fcntl
 import functools
 import hashlib
 import json
 import math
+import os
 import shutil
 import sys
 import tempfile
@@ -784,146 +786,176 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
               **{f"polarization movie {i + 1}": p for i, p in enumerate(polarization or ())}}
     check_outputs({**outputs, "parts folder": parts}, inputs, overwrite=True)
     check_outputs(outputs, {}, overwrite=overwrite)
-    if parts.exists() and not resume:
-        if not overwrite:
-            raise InputError(f"{parts} exists from an interrupted run: use --resume to "
-                             "continue it, or --overwrite to start again")
-        shutil.rmtree(parts)
+    lock = _RunLock(parts, output) if parts.exists() else None
+    try:
+        if parts.exists() and not resume:
+            if not overwrite:
+                raise InputError(f"{parts} exists from an interrupted run: use --resume to "
+                                 "continue it, or --overwrite to start again")
+            shutil.rmtree(parts)
 
-    # The run's identity: a resumed run must be the same run, or parts would mix. Inputs
-    # are identified by content (size, time, sampled hash), not only by path.
-    movie_path, table_path = Path(movie_path).resolve(), Path(table_path).resolve()
-    if orientation_path is not None:
-        orientation_path = Path(orientation_path).resolve()
-    if polarization is not None:
-        polarization = tuple(Path(p).resolve() for p in polarization)
-    if polarization is not None and settings.polarization_max_photons is None:
-        settings = dataclasses.replace(settings, polarization_max_photons=(
-            _polarization_max_photons(movie, polarization, maps, settings, roi)))
-        echo(f"polarization: an in-plane dipole gives {settings.polarization_max_photons:.0f} "
-             "photons per channel (the 99th percentile of a sample of the movie; "
-             "--polarization-max-photons sets it)")
-    identity = json.dumps({"movie": str(movie_path), "movie_content": fingerprint(movie_path),
-                           "frames": movie.n_frames, "table": table.sha256,
-                           "camera": camera.sha256(), "settings": dataclasses.asdict(settings),
-                           "orientation": str(orientation_path),
-                           "orientation_content": orientation_path and fingerprint(
-                               orientation_path),
-                           "radius_px": radius_px, "polarization": str(polarization),
-                           "polarization_content": [fingerprint(p) for p in
-                                                    polarization or ()]}, sort_keys=True)
-    run_id = hashlib.sha256(identity.encode()).hexdigest()
-    created = not parts.exists()
-    parts.mkdir(exist_ok=True)
-    stamp = parts / "run.json"
-    if stamp.exists() and stamp.read_text() != identity:
-        raise InputError(f"{parts} belongs to a run with other inputs or settings (or its "
-                         "inputs changed since); use --overwrite to start again")
-    if not stamp.exists():
-        with atomic_path(stamp) as tmp:
-            tmp.write_text(identity)
-    work = chunks(movie.n_frames, settings.chunk_frames)
-    todo = []
-    for i, (a, b) in enumerate(work):
-        part = parts / f"chunk_{i:06d}.h5"
-        if part.exists():
-            problem = check_part(part, COLUMNS, run_id, i, a, b)
-            if problem is None:
-                continue
-            echo(f"redoing {part.name}: {problem}")
-        todo.append((i, a, b))
-    if resume:
-        echo(f"resuming: {len(work) - len(todo)} of {len(work)} chunks done before")
-    own = executor is None
-    if own:
-        # a chunk's frames as read, and as float64 photons with the median background
-        per_px = 8 * (2 if settings.background == "median" else 1)
-        workers, fit_threads = pipeline_threads(
-            len(todo), chunk_bytes=settings.chunk_frames * int(np.prod(movie.shape)) * per_px)
-        executor = ThreadPoolExecutor(max_workers=workers, initializer=_flags.set_threads,
-                                      initargs=(fit_threads,))
-    # The kernels compile (once per installation) or load from the cache here, outside
-    # the timed run: a 2-frame chunk of the movie itself, so every kernel the run needs,
-    # and the fitter on one ROI and on a parallel batch of the table's own.
-    def warm_up():
-        warm_up_fit(table, settings.params, orientation=orient_free)
-        process_chunk(str(movie_path), str(table_path), camera, settings, 0,
-                      min(2, movie.n_frames),
-                      None if orientation_path is None else str(orientation_path), radius_px,
-                      None if polarization is None else tuple(map(str, polarization)))
-    try:
-        warm_up_s = prepare_kernels(warm_up, echo if progress else (lambda *_: None),
-                                    echo) if todo else 0.0
-    except InputError as exc:
+        # The run's identity: a resumed run must be the same run, or parts would mix. Inputs
+        # are identified by content (size, time, sampled hash), not only by path.
+        movie_path, table_path = Path(movie_path).resolve(), Path(table_path).resolve()
+        if orientation_path is not None:
+            orientation_path = Path(orientation_path).resolve()
+        if polarization is not None:
+            polarization = tuple(Path(p).resolve() for p in polarization)
+        if polarization is not None and settings.polarization_max_photons is None:
+            settings = dataclasses.replace(settings, polarization_max_photons=(
+                _polarization_max_photons(movie, polarization, maps, settings, roi)))
+            echo(f"polarization: an in-plane dipole gives {settings.polarization_max_photons:.0f} "
+                 "photons per channel (the 99th percentile of a sample of the movie; "
+                 "--polarization-max-photons sets it)")
+        identity = json.dumps({"movie": str(movie_path), "movie_content": fingerprint(movie_path),
+                               "frames": movie.n_frames, "table": table.sha256,
+                               "camera": camera.sha256(), "settings": dataclasses.asdict(settings),
+                               "orientation": str(orientation_path),
+                               "orientation_content": orientation_path and fingerprint(
+                                   orientation_path),
+                               "radius_px": radius_px, "polarization": str(polarization),
+                               "polarization_content": [fingerprint(p) for p in
+                                                        polarization or ()]}, sort_keys=True)
+        run_id = hashlib.sha256(identity.encode()).hexdigest()
+        created = not parts.exists()
+        parts.mkdir(exist_ok=True)
+        if lock is None or created:  # one run at a time writes this output
+            if lock is not None:
+                lock.release()
+            lock = _RunLock(parts, output)
+        stamp = parts / "run.json"
+        if stamp.exists() and stamp.read_text() != identity:
+            raise InputError(f"{parts} belongs to a run with other inputs or settings (or its "
+                             "inputs changed since); use --overwrite to start again")
+        if not stamp.exists():
+            with atomic_path(stamp) as tmp:
+                tmp.write_text(identity)
+        work = chunks(movie.n_frames, settings.chunk_frames)
+        todo = []
+        for i, (a, b) in enumerate(work):
+            part = parts / f"chunk_{i:06d}.h5"
+            if part.exists():
+                problem = check_part(part, COLUMNS, run_id, i, a, b)
+                if problem is None:
+                    continue
+                echo(f"redoing {part.name}: {problem}")
+            todo.append((i, a, b))
+        if resume:
+            echo(f"resuming: {len(work) - len(todo)} of {len(work)} chunks done before")
+        own = executor is None
         if own:
-            executor.shutdown(wait=False)
-        if created:
-            shutil.rmtree(parts, ignore_errors=True)
-        raise InputError(f"frames 0..{min(2, movie.n_frames) - 1}: {exc}") from None
-    t0 = time.perf_counter()
-    fresh = {}  # chunk -> (columns, counts) of the chunks this run wrote
-    try:
-        futures = {executor.submit(process_chunk, str(movie_path), str(table_path), camera,
-                                   settings, a, b, None if orientation_path is None
-                                   else str(orientation_path), radius_px,
-                                   None if polarization is None
-                                   else tuple(map(str, polarization))): (i, a, b)
-                   for i, a, b in todo}
-        for fut in tqdm(_as_completed(futures), total=len(futures), desc="localize",
-                        unit="chunk", disable=not progress):
-            i, a, b = futures.pop(fut)  # a finished chunk leaves memory once written
-            try:
-                cols, counts = fut.result()
-            except InputError as exc:
-                # Bad input fails the same way again: report it where it happened, and
-                # leave nothing that would stand in the way of the corrected run.
-                for other in futures:
-                    other.cancel()
-                if created:
-                    shutil.rmtree(parts, ignore_errors=True)
-                raise InputError(f"frames {a}..{b - 1}: {exc}") from None
-            write_part(parts / f"chunk_{i:06d}.h5", cols, counts,
-                       {"run": run_id, "chunk": i, "start": a, "stop": b})
-            fresh[i] = cols, {k: int(v) for k, v in counts.items()}
+            # a chunk's frames as read, and as float64 photons with the median background
+            per_px = 8 * (2 if settings.background == "median" else 1)
+            workers, fit_threads = pipeline_threads(
+                len(todo), chunk_bytes=settings.chunk_frames * int(np.prod(movie.shape)) * per_px)
+            executor = ThreadPoolExecutor(max_workers=workers, initializer=_flags.set_threads,
+                                          initargs=(fit_threads,))
+        # The kernels compile (once per installation) or load from the cache here, outside
+        # the timed run: a 2-frame chunk of the movie itself, so every kernel the run needs,
+        # and the fitter on one ROI and on a parallel batch of the table's own.
+        def warm_up():
+            warm_up_fit(table, settings.params, orientation=orient_free)
+            process_chunk(str(movie_path), str(table_path), camera, settings, 0,
+                          min(2, movie.n_frames),
+                          None if orientation_path is None else str(orientation_path), radius_px,
+                          None if polarization is None else tuple(map(str, polarization)))
+        try:
+            warm_up_s = prepare_kernels(warm_up, echo if progress else (lambda *_: None),
+                                        echo) if todo else 0.0
+        except InputError as exc:
+            if own:
+                executor.shutdown(wait=False)
+            if created:
+                shutil.rmtree(parts, ignore_errors=True)
+            raise InputError(f"frames 0..{min(2, movie.n_frames) - 1}: {exc}") from None
+        t0 = time.perf_counter()
+        fresh = {}  # chunk -> (columns, counts) of the chunks this run wrote
+        try:
+            futures = {executor.submit(process_chunk, str(movie_path), str(table_path), camera,
+                                       settings, a, b, None if orientation_path is None
+                                       else str(orientation_path), radius_px,
+                                       None if polarization is None
+                                       else tuple(map(str, polarization))): (i, a, b)
+                       for i, a, b in todo}
+            for fut in tqdm(_as_completed(futures), total=len(futures), desc="localize",
+                            unit="chunk", disable=not progress):
+                i, a, b = futures.pop(fut)  # a finished chunk leaves memory once written
+                try:
+                    cols, counts = fut.result()
+                except InputError as exc:
+                    # Bad input fails the same way again: report it where it happened, and
+                    # leave nothing that would stand in the way of the corrected run.
+                    for other in futures:
+                        other.cancel()
+                    if created:
+                        shutil.rmtree(parts, ignore_errors=True)
+                    raise InputError(f"frames {a}..{b - 1}: {exc}") from None
+                write_part(parts / f"chunk_{i:06d}.h5", cols, counts,
+                           {"run": run_id, "chunk": i, "start": a, "stop": b})
+                fresh[i] = cols, {k: int(v) for k, v in counts.items()}
+        finally:
+            if own:
+                executor.shutdown(wait=True, cancel_futures=True)
+        seconds = time.perf_counter() - t0
+        pieces, totals = [], {}
+        for i in range(len(work)):  # this run's chunks as written, earlier runs' from disk
+            cols, counts = fresh.pop(i) if i in fresh else read_part(
+                parts / f"chunk_{i:06d}.h5", tuple(COLUMNS))
+            pieces.append(cols)
+            for k, v in counts.items():
+                totals[k] = totals.get(k, 0) + v
+        all_cols = {k: np.concatenate([p[k] for p in pieces]) for k in COLUMNS}
+        order = np.lexsort((all_cols["x_px"], all_cols["y_px"], all_cols["frame"]))
+        all_cols = {k: v[order] for k, v in all_cols.items()}
+        fitted = all_cols["status"] != FitStatus.BAD_INPUT
+        summary = {"frames": movie.n_frames, **totals,
+                   "fits": {s.name: int(np.sum(all_cols["status"] == s)) for s in FitStatus},
+                   "poor_fits": int(np.sum(fitted & (all_cols["p_value"] < POOR_FIT_P))),
+                   "localizations": int(all_cols["frame"].size),
+                   # over the fits that ran (a BAD_INPUT row has no CRB); 0 when none did
+                   "median_crb_x_nm": float(np.median(all_cols["crb_x_nm"][fitted]))
+                   if fitted.any() else 0.0,
+                   "seconds": seconds, "kernel_warm_up_s": warm_up_s,
+                   "per_second": float(all_cols["frame"].size / seconds) if todo and seconds > 0
+                   else 0.0}
+        meta = {"table_sha256": table.sha256, "camera": camera.to_dict(),
+                "camera_sha256": camera.sha256(), "settings": dataclasses.asdict(settings),
+                "movie": str(movie_path), "frame_shape": list(movie.shape),
+                "frames": movie.n_frames, "roi_px": roi,
+                "pixel_size_nm": table.optics.pixel_size_nm,
+                "psf_sigma_nm": psf_sigma_nm(table.optics.wavelength_nm, table.optics.na),
+                **(provenance or {})}
+        write_localizations(output, all_cols, COLUMNS, meta, summary)
+        written = write_formats(output, formats, picasso_all_rows=picasso_all_rows)
+        if plot:
+            written.append(plot_localizations(all_cols, meta, outputs["plot"]))
+        shutil.rmtree(parts)
+        summary["written"] = [str(p) for p in written]
+        return summary
     finally:
-        if own:
-            executor.shutdown(wait=True, cancel_futures=True)
-    seconds = time.perf_counter() - t0
-    pieces, totals = [], {}
-    for i in range(len(work)):  # this run's chunks as written, earlier runs' from disk
-        cols, counts = fresh.pop(i) if i in fresh else read_part(
-            parts / f"chunk_{i:06d}.h5", tuple(COLUMNS))
-        pieces.append(cols)
-        for k, v in counts.items():
-            totals[k] = totals.get(k, 0) + v
-    all_cols = {k: np.concatenate([p[k] for p in pieces]) for k in COLUMNS}
-    order = np.lexsort((all_cols["x_px"], all_cols["y_px"], all_cols["frame"]))
-    all_cols = {k: v[order] for k, v in all_cols.items()}
-    fitted = all_cols["status"] != FitStatus.BAD_INPUT
-    summary = {"frames": movie.n_frames, **totals,
-               "fits": {s.name: int(np.sum(all_cols["status"] == s)) for s in FitStatus},
-               "poor_fits": int(np.sum(fitted & (all_cols["p_value"] < POOR_FIT_P))),
-               "localizations": int(all_cols["frame"].size),
-               # over the fits that ran (a BAD_INPUT row has no CRB); 0 when none did
-               "median_crb_x_nm": float(np.median(all_cols["crb_x_nm"][fitted]))
-               if fitted.any() else 0.0,
-               "seconds": seconds, "kernel_warm_up_s": warm_up_s,
-               "per_second": float(all_cols["frame"].size / seconds) if todo and seconds > 0
-               else 0.0}
-    meta = {"table_sha256": table.sha256, "camera": camera.to_dict(),
-            "camera_sha256": camera.sha256(), "settings": dataclasses.asdict(settings),
-            "movie": str(movie_path), "frame_shape": list(movie.shape),
-            "frames": movie.n_frames, "roi_px": roi,
-            "pixel_size_nm": table.optics.pixel_size_nm,
-            "psf_sigma_nm": psf_sigma_nm(table.optics.wavelength_nm, table.optics.na),
-            **(provenance or {})}
-    write_localizations(output, all_cols, COLUMNS, meta, summary)
-    written = write_formats(output, formats, picasso_all_rows=picasso_all_rows)
-    if plot:
-        written.append(plot_localizations(all_cols, meta, outputs["plot"]))
-    shutil.rmtree(parts)
-    summary["written"] = [str(p) for p in written]
-    return summary
+        if lock is not None:
+            lock.release()
+
+
+class _RunLock:
+    """An exclusive lock on a run's parts folder (``flock`` on the folder itself), held
+    while the run writes there: a second run on the same output, or a ``--resume`` while
+    the first still runs, is refused instead of mixing or deleting its parts."""
+
+    def __init__(self, parts: Path, output: Path):
+        self.fd = os.open(parts, os.O_RDONLY)
+        try:
+            fcntl.flock(self.fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(self.fd)
+            raise InputError(f"{output}: another psflut localize run is writing it ({parts} "
+                             "is locked); wait for it to finish, or choose another -o") \
+                from None
+
+    def release(self) -> None:
+        if self.fd is not None:
+            os.close(self.fd)
+            self.fd = None
 
 
 #: Chunks in flight at most in the default pipeline (its memory is this many chunks).

@@ -115,6 +115,11 @@ def _array(p, kind, arr):
 
 def _tiff(p):
     with _quiet_tifffile(), tifffile.TiffFile(p) as tf:
+        if len(tf.series) > 1:  # also pages of unequal size: tifffile splits them apart
+            shapes = ", ".join(str(tuple(s.shape)) for s in tf.series[:3])
+            raise InputError(f"{p}: {len(tf.series)} image series ({shapes}"
+                             f"{', …' if len(tf.series) > 3 else ''}); psflut reads one stack "
+                             "of equal frames (save each series as a file of its own)")
         series = tf.series[0]
         shape = series.shape
         pixel_nm = _ome_pixel_nm(tf.ome_metadata) if tf.is_ome else None

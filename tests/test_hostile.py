@@ -70,6 +70,22 @@ def test_float16_movies_localize_as_their_exact_float32_values(scene, tmp_path):
         np.testing.assert_array_equal(out["m16.npy"][k], out["m32.npy"][k])
 
 
+# -- row 6: TIFFs that are not one stack ---------------------------------------------------
+def test_tiffs_of_several_series_or_unequal_pages_are_refused(tmp_path, capsys):
+    with tifffile.TiffWriter(tmp_path / "unequal.tif") as tw:
+        for shape in ((32, 32), (40, 40), (32, 32)):
+            tw.write(np.zeros(shape, np.uint16))
+    with tifffile.TiffWriter(tmp_path / "two.tif") as tw:
+        tw.write(np.zeros((3, 32, 32), np.uint16), photometric="minisblack")
+        tw.write(np.zeros((2, 16, 16), np.uint16), photometric="minisblack")
+    for name in ("unequal.tif", "two.tif"):
+        with pytest.raises(InputError, match="image series"):
+            open_movie(tmp_path / name)
+    tifffile.imwrite(tmp_path / "one.tif", np.zeros((3, 32, 32), np.uint16),
+                     photometric="minisblack")
+    assert open_movie(tmp_path / "one.tif").n_frames == 3
+
+
 # -- row 4: angles -----------------------------------------------------------------------
 @pytest.mark.parametrize("text", ["pi/0", "inf", "nan", "1e999"])
 def test_impossible_angles_are_one_line(text, tmp_path):
@@ -246,3 +262,30 @@ def test_implausible_camera_maps_are_refused(tmp_path):
     (tmp_path / "cam.toml").write_text('[camera]\nadu_per_electron = "gain.npy"\n')
     with pytest.raises(InputError, match="adu_per_photon"):
         Camera.from_toml(tmp_path / "cam.toml").maps(SHAPE)
+
+
+# -- row 14: two runs on one output --------------------------------------------------------
+def test_a_second_run_on_the_same_output_is_refused_while_the_first_writes(scene, tmp_path,
+                                                                           capsys):
+    """The run holds a lock on its parts folder; another run (or --resume) meanwhile gets
+    one line naming the output, and the first run's parts are untouched."""
+    import fcntl
+
+    d, movie, _, table = scene
+    np.save(tmp_path / "m.npy", movie)
+    (tmp_path / "cam.toml").write_text("[camera]\nbaseline = 0.0\n")  # photons, said so
+    out = tmp_path / "locs.h5"
+    parts = tmp_path / "locs.h5.parts"
+    parts.mkdir()
+    (parts / "chunk_000000.h5").write_bytes(b"in progress")
+    fd = os.open(parts, os.O_RDONLY)
+    fcntl.flock(fd, fcntl.LOCK_EX)  # as a running localize holds it
+    argv = ["localize", str(tmp_path / "m.npy"), "--table", str(table), "--theta", "1",
+            "--phi", "0.5", "--camera", str(tmp_path / "cam.toml"), "-o", str(out)]
+    try:
+        for extra in ([], ["--resume"], ["--overwrite"]):
+            _one_line(capsys, [*argv, *extra], str(out), "another psflut localize run")
+        assert (parts / "chunk_000000.h5").read_bytes() == b"in progress"
+    finally:
+        os.close(fd)
+    assert main([*argv, "--overwrite"]) == 0 and out.exists() and not parts.exists()
