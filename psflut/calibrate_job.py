@@ -26,8 +26,11 @@ __all__ = ["run_calibration", "MAX_PLANES", "SATURATION_REPEATS"]
 
 #: Largest stack accepted (planes).
 MAX_PLANES = 2000
-#: A bead whose ROI holds its stack's largest value this many times is saturated.
+#: A bead whose ROI holds its own largest value this many times, that value as high as the
+#: brightest bead's (the camera's ceiling), is saturated.
 SATURATION_REPEATS = 3
+#: ... "as high": within this fraction of the brightest bead's largest value.
+SATURATION_LEVEL = 0.95
 
 
 def run_calibration(beads, recipe, z_first_nm: float, z_step_nm: float, output,
@@ -88,7 +91,7 @@ def run_calibration(beads, recipe, z_first_nm: float, z_step_nm: float, output,
     defocus = z_first_nm + z_step_nm * np.arange(movie.n_frames)
     rows, cols, dropped = find_beads(stack, read_var, roi)
     if rows.size == 0:
-        raise InputError(f"{beads}: no isolated beads found (the maximum projection has no "
+        raise InputError(f"{beads}: no isolated beads found (the mean projection has no "
                          f"spot {roi} px from the border and from other spots)")
     saturated = _saturated(raw, rows, cols, roi)
     if saturated.any():
@@ -99,7 +102,7 @@ def run_calibration(beads, recipe, z_first_nm: float, z_step_nm: float, output,
         if rows.size == 0:
             raise InputError(f"{beads}: every bead is saturated; lower the exposure or the "
                              "laser power")
-    echo(f"{rows.size} beads (" + ", ".join(f"x {c} y {r}" for r, c in zip(cols, rows))
+    echo(f"{rows.size} beads (" + ", ".join(f"x {c} y {r}" for r, c in zip(rows, cols))
          + f"); {dropped} candidates dropped at the border or too close to another; "
          f"{movie.n_frames} planes, d {defocus[0]:g} … {defocus[-1]:g} nm")
     bar = tqdm(desc="calibrate", unit="iteration", disable=not progress, leave=False)
@@ -125,6 +128,16 @@ def run_calibration(beads, recipe, z_first_nm: float, z_step_nm: float, output,
         if figure:
             with atomic_path(report) as tmp_png:
                 figure(res, tmp_png)
+    for j in (5, 6):  # astigmatism: even in d, so a stack run backwards flips its sign
+        b = base.optics.zernike.get(j, 0.0)
+        if j in res.noll and b != 0.0:
+            c = res.coefficients[res.noll.index(j)]
+            se = res.standard_errors[res.noll.index(j)]
+            if c * b < 0 and abs(c) > 3 * se:
+                echo(f"warning: Z{j} came out {c:+.3f} rad, the base recipe has {b:+.3f}: if "
+                     "the microscope's astigmatism is the base recipe's, the planes run the "
+                     f"other way (--z-first-nm {z_first_nm + z_step_nm * (movie.n_frames - 1):g}"
+                     f" --z-step-nm {-z_step_nm:g}); the data cannot tell (docs/calibration.md)")
     for j in res.undetermined:
         se = res.standard_errors[res.noll.index(j)]
         echo(f"warning: Z{j} is not determined by the data (standard error {se:.3f} rad > "
@@ -134,12 +147,16 @@ def run_calibration(beads, recipe, z_first_nm: float, z_step_nm: float, output,
 
 
 def _saturated(raw, rows, cols, roi):
+    """Per bead: its ROI's largest value repeats (a flat top: the camera's ceiling) and is
+    as high as the brightest bead's. Judged bead by bead, so a hot pixel brighter than
+    the ceiling elsewhere in the stack does not hide saturated beads."""
     half = roi // 2
-    top = raw.max()
+    patches = [raw[:, r - half:r + half + 1, c - half:c + half + 1] for r, c in zip(rows, cols)]
+    tops = np.array([p.max() for p in patches]) if patches else np.zeros(0)
     out = np.zeros(rows.size, bool)
-    for i, (r, c) in enumerate(zip(rows, cols)):
-        patch = raw[:, r - half:r + half + 1, c - half:c + half + 1]
-        out[i] = np.count_nonzero(patch == top) >= SATURATION_REPEATS
+    for i, p in enumerate(patches):
+        out[i] = (np.count_nonzero(p == tops[i]) >= SATURATION_REPEATS
+                  and tops[i] >= SATURATION_LEVEL * tops.max())
     return out
 
 

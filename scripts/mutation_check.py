@@ -38,7 +38,7 @@ MUTATIONS = [
      "dpsf[k, i, j] = dpsf[k, i, j] / total + psf[i, j] * dsum / total",
      ["tests/test_fit_exact.py"]),
     ("fitted CRB x 1.05 (kernel)", "psflut/_kernels/mle.py",
-     "out.crb[idx[r]] = s.sd[r]", "out.crb[idx[r]] = 1.05 * s.sd[r]",
+     "crb_out[idx[r]] = s.sd[r]", "crb_out[idx[r]] = 1.05 * s.sd[r]",
      ["tests/test_fit_exact.py"]),
     ("Fisher information weights 1/μ x 1.05 (crb)", "psflut/crb.py",
      "w = 1.0 / mu.reshape(n, -1)", "w = 1.05 / mu.reshape(n, -1)",
@@ -62,8 +62,15 @@ MUTATIONS = [
     ("sign of the fitted offset in the movie position", "psflut/localize.py",
      "x_px = cols + res.x_nm / pix", "x_px = cols - res.x_nm / pix",
      ["tests/test_localize.py::test_end_to_end_recall_jaccard_and_rmse_at_the_crb"]),
-    ("simulated background b² x 1.05", "psflut/simulate.py",
-     "bg = float(b) ** 2", "bg = 1.05 * float(b) ** 2", ["tests/test_simulate.py"]),
+    ("simulated background x 1.05", "psflut/simulate.py",
+     "    bg = background\n", "    bg = 1.05 * background\n", ["tests/test_simulate.py"]),
+    ("p-values ignore the fitted parameters (deviance mean and variance uncorrected)",
+     "psflut/gof.py",
+     "m = np.maximum(np.asarray(mean, float) - n_params, 1e-12)\n"
+     "    v = np.maximum(np.asarray(var, float) - 2.0 * n_params, 1e-12)",
+     "m = np.maximum(np.asarray(mean, float) - 0, 1e-12)\n"
+     "    v = np.maximum(np.asarray(var, float) - 0, 1e-12)",
+     ["tests/test_gof.py::test_p_values_count_the_fitted_parameters"]),
 ]
 
 

@@ -2,6 +2,7 @@
 aberrations from simulated stacks, the command line and its bad inputs."""
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -85,6 +86,8 @@ def small_stack(tmp_path_factory):
     (d / "cam.toml").write_text('[camera]\noffset = "offset.npy"\nvariance = "var.npy"\n'
                                 'adu_per_electron = "ape.npy"\n')
     (d / "base.toml").write_text(Recipe().to_toml_text())
+    d.joinpath("truth.txt").write_text(" ".join(f"{x:.0f},{y:.0f}" for x, y in
+                                                zip(truth.x_px, truth.y_px)))
     return d, true, stack
 
 
@@ -99,6 +102,11 @@ def test_command_writes_a_recipe_build_tables_loads(small_stack, capsys):
     assert _calibrate(d, "--report", str(d / "cal.png")) == 0
     out = capsys.readouterr()
     assert "calibrated 3 coefficients from 2 beads" in out.out
+    # the beads' positions as printed, x then y (64 x 96 frames: x up to 95, y up to 63)
+    printed = {(int(a), int(b)) for a, b in re.findall(r"x (\d+) y (\d+)", out.err)}
+    truth = {tuple(int(v) for v in xy.split(",")) for xy in
+             (d / "truth.txt").read_text().split()}
+    assert printed == truth, (printed, truth)
     recipe = Recipe.from_toml(d / "cal.toml")
     for j, v in true.items():
         assert recipe.optics.zernike[j] == pytest.approx(v, abs=COEF_FLOOR_RAD)
@@ -125,6 +133,7 @@ def _bad(d, tmp_path, stack, capsys):
     ("few planes", "too few for 3 Zernike"),
     ("nan", "NaN or inf pixels (plane 2)"),
     ("saturated", "every bead is saturated"),
+    ("saturated, a hot pixel", "every bead is saturated"),
 ])
 def test_bad_stacks_are_one_line_and_write_nothing(small_stack, tmp_path, capsys, case,
                                                     message):
@@ -138,8 +147,24 @@ def test_bad_stacks_are_one_line_and_write_nothing(small_stack, tmp_path, capsys
         stack[2, 5, 5] = np.nan
     else:
         stack = np.minimum(stack, np.percentile(stack, 99.9))
+        if "hot" in case:  # above the ceiling, away from every bead: judged bead by bead
+            stack[3, 0, 0] = 10 * stack.max()
     code, last = _bad(d, tmp_path, stack, capsys)
     assert code == 2 and message in last, last
+
+
+def test_a_stack_run_backwards_is_flagged(small_stack, tmp_path, capsys):
+    """Read with the wrong z direction, the stack's astigmatism comes out negated (here
+    Z6 −0.10 for a true +0.55, at a worse likelihood); the base recipe's sign says which
+    direction is meant, and the warning gives the z options that read it the other way."""
+    d, true, _ = small_stack
+    assert main(["calibrate", str(d / "beads.npy"), "--recipe", str(d / "base.toml"),
+                 "--z-first-nm", "600", "--z-step-nm", "-100", "--camera",
+                 str(d / "cam.toml"), "--zernike", "5,6,11", "-o",
+                 str(tmp_path / "back.toml")]) == 0
+    err = capsys.readouterr().err
+    assert "warning: Z6 came out -" in err and "--z-first-nm -600 --z-step-nm 100" in err
+    assert Recipe.from_toml(tmp_path / "back.toml").optics.zernike[6] < 0 < true[6]
 
 
 def test_bad_recipe_options_and_outputs(small_stack, tmp_path, capsys):

@@ -63,6 +63,25 @@ def test_p_values_are_uniform_for_the_correct_model(table, bg):
     assert abs(np.mean(p < 0.01) - 0.01) <= 0.02 and abs(np.mean(p < 0.05) - 0.05) <= 0.02
 
 
+def test_p_values_count_the_fitted_parameters(table):
+    """Small ROIs, many parameters: 9 × 9 pixels and seven fitted parameters (x, y, d, N,
+    bg, θ, φ) leave a mean deviance of 81 − 7. The p-values stay uniform only if the
+    deviance's mean and variance are reduced by the parameters (mean − 7, var − 14);
+    without that correction the mean p-value is ~0.6 and p < 0.05 becomes ~1.5 %."""
+    n = 2000
+    rng = np.random.default_rng(17)
+    x, y = rng.uniform(-60, 60, (2, n))
+    d = rng.uniform(-400, 400, n)
+    psf = table.roi(np.full(n, THETA), PHI, x, y, d, roi=9)
+    rois = rng.poisson(2e5 * psf + 100.0).astype(float)
+    res = fit_rois(table, rois, THETA, PHI, params="xydNb+thetaphi")
+    p = res.p_value[res.status == 0]
+    assert p.size >= 0.95 * n
+    # sampling errors: mean 0.29/√n = 0.0066, fraction below 0.05: 0.0049
+    assert abs(p.mean() - 0.5) < 0.03, p.mean()
+    assert abs(np.mean(p < 0.05) - 0.05) < 0.02, np.mean(p < 0.05)
+
+
 def test_kernel_deviance_is_the_formula_at_the_estimate(table):
     rois = _correct_model_rois(table, 20, 5e4, 30.0, seed=3)
     res = fit_rois(table, rois, THETA, PHI)
