@@ -755,6 +755,16 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
     if min(movie.shape) < roi:
         raise InputError(f"{movie_path}: frames {movie.shape} are smaller than the {roi} px "
                          "ROI of the table")
+    frame_bytes = CHUNK_BYTES_PER_PIXEL * (2 if settings.background == "median" else 1) \
+        * int(np.prod(movie.shape))
+    chunk = min(settings.chunk_frames, movie.n_frames)
+    if chunk * frame_bytes > MAX_CHUNK_BYTES:
+        fits = MAX_CHUNK_BYTES // frame_bytes
+        raise InputError(f"{movie_path}: a chunk of {chunk} frames of {movie.shape[0]} x "
+                         f"{movie.shape[1]} px needs {chunk * frame_bytes / 2**30:.1f} GiB; "
+                         + (f"use --chunk-frames {fits} or fewer" if fits else
+                            "a single frame exceeds the memory limit")
+                         + f" (limit {MAX_CHUNK_BYTES >> 30} GiB a chunk)")
     maps = camera.maps(movie.shape)           # shape and unit checks of the map files
     orient_free = "theta" in settings.params
     if polarization is not None:
@@ -956,6 +966,13 @@ class _RunLock:
         if self.fd is not None:
             os.close(self.fd)
             self.fd = None
+
+
+#: Bytes a chunk holds per pixel of its frames (float64 photons; twice with the median
+#: background), and the most one chunk may hold: a file that declares huge frames is
+#: refused before any allocation, with the --chunk-frames that fits.
+CHUNK_BYTES_PER_PIXEL = 8
+MAX_CHUNK_BYTES = 16 << 30
 
 
 #: Chunks in flight at most in the default pipeline (its memory is this many chunks).

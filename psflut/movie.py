@@ -9,6 +9,7 @@ camera counts (ADU).
 from __future__ import annotations
 
 import contextlib
+import html
 import logging
 import re
 from pathlib import Path
@@ -122,7 +123,7 @@ def _tiff(p):
                              "of equal frames (save each series as a file of its own)")
         series = tf.series[0]
         shape = series.shape
-        pixel_nm = _ome_pixel_nm(tf.ome_metadata) if tf.is_ome else None
+        pixel_nm = _ome_pixel_nm(tf.ome_metadata, p) if tf.is_ome else None
         if len(shape) == 2:
             shape = (1,) + tuple(shape)
         if len(shape) != 3:
@@ -201,7 +202,7 @@ def _hdf5(p):
     return Movie(p, "hdf5", n, shape, read)
 
 
-def _ome_pixel_nm(xml):
+def _ome_pixel_nm(xml, path="OME-TIFF"):
     """PhysicalSizeX of the first OME Pixels element, nm (None if absent)."""
     if not xml:
         return None
@@ -209,5 +210,16 @@ def _ome_pixel_nm(xml):
     if not m:
         return None
     unit = re.search(r'<Pixels\b[^>]*\bPhysicalSizeXUnit="([^"]+)"', xml)
-    scale = {"nm": 1.0, "µm": 1e3, "um": 1e3, "mm": 1e6}.get(unit.group(1) if unit else "µm")
-    return float(m.group(1)) * scale if scale else None
+    unit = html.unescape(unit.group(1)).strip() if unit else "µm"  # &#181;m is µm
+    scale = _OME_LENGTH_NM.get(unit.replace("\u03bc", "\u00b5"))  # Greek mu, micro sign
+    if scale is None:
+        if unit in ("pixel", "reference frame"):
+            return None  # no physical size recorded
+        raise InputError(f"{path}: PhysicalSizeXUnit {unit!r} is not a length unit psflut knows "
+                         f"({', '.join(_OME_LENGTH_NM)})")
+    return float(m.group(1)) * scale
+
+
+#: OME length units, nm.
+_OME_LENGTH_NM = {"pm": 1e-3, "Å": 0.1, "nm": 1.0, "µm": 1e3, "um": 1e3, "mm": 1e6,
+                  "cm": 1e7, "m": 1e9}

@@ -289,3 +289,32 @@ def test_a_second_run_on_the_same_output_is_refused_while_the_first_writes(scene
     finally:
         os.close(fd)
     assert main([*argv, "--overwrite"]) == 0 and out.exists() and not parts.exists()
+
+
+# -- row 18: declared sizes --------------------------------------------------------------
+def test_a_tiny_file_declaring_huge_frames_is_refused_before_any_work(default_table_file,
+                                                                      tmp_path, capsys):
+    """1.4 kB of gzip HDF5 declaring 400 frames of 16384 x 16384 px: refused with the
+    memory a chunk would need and the --chunk-frames that fits, nothing allocated."""
+    p = tmp_path / "huge.h5"
+    with h5py.File(p, "w") as f:
+        f.create_dataset("movie", shape=(400, 16384, 16384), dtype=np.uint16,
+                         chunks=(1, 256, 256), compression="gzip")
+    assert p.stat().st_size < 100_000
+    err = _one_line(capsys, ["localize", str(p), "--table", str(default_table_file),
+                             "--theta", "1", "--phi", "0.5", "-o", str(tmp_path / "l.h5")],
+                    "GiB", "--chunk-frames 8 ")
+    assert "400 frames" not in err  # the chunk (200 frames), not the movie
+    assert not list(tmp_path.glob("l.h5*"))
+
+
+# -- smaller: OME pixel-size units ---------------------------------------------------------
+@pytest.mark.parametrize("unit, nm", [("nm", 108.0), ("&#181;m", 108e3), ("µm", 108e3),
+                                      ("μm", 108e3), ("pm", 0.108), ("Å", 10.8)])
+def test_ome_pixel_sizes_in_any_length_unit_are_checked(unit, nm):
+    from psflut.movie import _ome_pixel_nm
+
+    xml = f'<Pixels PhysicalSizeX="108" PhysicalSizeXUnit="{unit}" />'
+    assert _ome_pixel_nm(xml) == pytest.approx(nm)
+    with pytest.raises(InputError, match="not a length unit"):
+        _ome_pixel_nm('<Pixels PhysicalSizeX="1" PhysicalSizeXUnit="in" />', "m.ome.tif")
