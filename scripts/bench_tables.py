@@ -5,8 +5,8 @@ Builds the default table (the paper's recipe) and times, after a warm-up and as 
 of several repeats: the build; its validation (500 configurations; the same with one
 orientation per position, the sampling before it shared positions); batched evaluation
 of random 17 x 17 ROIs (value only, with the x, y, d derivatives, and with the θ, φ
-derivatives as well) on all cores and on one; one ROI per call through the public wrapper (latency). The baseline, run in the
-same process, is the direct model for the same ROIs with the same pixel integration
+derivatives as well) on all cores and on one; one ROI per call through the public
+wrapper (latency). The baseline, run in the same process, is the direct model for the same ROIs with the same pixel integration
 (q = s·q_node = 12) and with q = 3. A 4-nodes-per-pixel table (16x the coefficients
 touched per ROI, ~50x more accurate) is timed too, for the resolution study.
 """
