@@ -262,7 +262,7 @@ class DirectPSF:
         quad = np.einsum("na,ab,nb->n", mu, self._P, mu)
         n = theta.size
         pos, inv = np.unique(np.stack([x0, y0, d], axis=1), axis=0, return_inverse=True)
-        if SHARED_POSITION_RATIO * pos.shape[0] <= n:
+        if n and SHARED_POSITION_RATIO * pos.shape[0] <= n:
             return self._evaluate_by_position(mu, mu_t, mu_p, quad, pos, inv.reshape(-1),
                                               xs, ys, want, reduce)
         vals = np.empty((n, ys.size, xs.size))
