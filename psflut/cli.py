@@ -53,6 +53,10 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
 
 
+_TABLE_HELP = ("PSF table file (psflut build-tables), or a built-in recipe's name: its "
+               "table, built once into the user cache folder")
+
+
 def _table(spec) -> str:
     """The table file a --table argument names (a built-in recipe's: built on first use)."""
     from .table import table_path
@@ -185,7 +189,7 @@ def _cmd_build_tables(args) -> int:
     if args.validate_n < 0:
         raise InputError(f"--validate-n must be >= 0, got {args.validate_n}")
     src = Path(args.recipe)
-    builtin = recipes.canonical(args.recipe) if not src.exists() else None
+    builtin = recipes.builtin(args.recipe)
     recipe = Recipe.from_toml(args.recipe)
     label = f"built-in recipe {builtin}" if builtin else str(src)
     suffix = ""
@@ -529,9 +533,7 @@ def build_parser() -> argparse.ArgumentParser:
                        "with a table (defocus-scan start), writing estimates, CRBs, "
                        "log-likelihoods and status codes to HDF5.")
     f.add_argument("rois", help="ROI file (psflut simulate; photons)")
-    f.add_argument("--table", required=True,
-                   help="PSF table file (psflut build-tables), or a built-in recipe's "
-                   "name: its table, built once into the user cache folder")
+    f.add_argument("--table", required=True, help=_TABLE_HELP)
     f.add_argument("--theta", type=angle, help="inclination for every ROI, rad")
     f.add_argument("--phi", type=angle, help="azimuth for every ROI, rad")
     f.add_argument("--orientation", metavar="FILE", help="per-ROI theta, phi (rad): CSV with "
@@ -579,9 +581,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "goes in chunks of frames, each saved as it finishes beside the "
                         "output: --resume continues an interrupted run.")
     lo.add_argument("movie", help="TIFF / OME-TIFF, .npy or HDF5 stack of frames (ADU)")
-    lo.add_argument("--table", required=True,
-                    help="PSF table file (psflut build-tables), or a built-in recipe's "
-                    "name: its table, built once into the user cache folder")
+    lo.add_argument("--table", required=True, help=_TABLE_HELP)
     lo.add_argument("--camera", metavar="TOML", help="[camera]: baseline (ADU), sensitivity "
                     "(electrons/ADU), em_gain, quantum_efficiency; optional sCMOS maps "
                     "offset (ADU), variance (ADU^2), adu_per_electron (ADU per electron) as "

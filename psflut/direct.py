@@ -267,10 +267,7 @@ class DirectPSF:
                                               xs, ys, want, reduce)
         vals = np.empty((n, ys.size, xs.size))
         grads = {k: np.empty_like(vals) for k in want}
-        ik = 1j * self._k
-        fields = 2 * (1 + sum(k in want for k in ("d", "theta", "phi")))
-        per_emitter = 16.0 * fields * self._k.size * (ys.size + xs.size) * max(ys.size, 1)
-        chunk = int(max(1, min(_CHUNK, _CHUNK_BYTES // per_emitter)))
+        chunk = self._chunk(2 * (1 + sum(k in want for k in ("d", "theta", "phi"))), xs, ys)
         for lo in range(0, n, chunk):
             sl = slice(lo, min(lo + chunk, n))
             defocus = np.exp(1j * d[sl, None, None] * self._kdef)[:, None]
@@ -281,20 +278,13 @@ class DirectPSF:
                 stack.append(np.einsum("na,acij->ncij", mu_t[sl], self._fields) * defocus)
             if "phi" in want:
                 stack.append(np.einsum("na,acij->ncij", mu_p[sl], self._fields) * defocus)
-            pupils = np.concatenate(stack, axis=1)  # (m, F, N, N)
-            ay = np.stack([self._dft(ys, v) for v in y0[sl]])       # (m, my, N)
-            axt = np.stack([self._dft(xs, v).T for v in x0[sl]])    # (m, N, mx)
-            t = ay[:, None] @ pupils                                # (m, F, my, N)
-            e_all = t @ axt[:, None]                                # (m, F, my, mx)
+            e_all, lateral = self._image_fields(np.concatenate(stack, axis=1), x0[sl], y0[sl],
+                                                xs, ys, 2, want)
             e = e_all[:, :2]
             scale = self._scale / quad[sl, None, None]
             vals[sl] = (np.abs(e[:, 0]) ** 2 + np.abs(e[:, 1]) ** 2) * scale
-
-            if "x" in want:
-                grads["x"][sl] = _dint(e, t[:, :2] @ (axt * ik[None, :, None])[:, None]) * scale
-            if "y" in want:
-                grads["y"][sl] = _dint(e, (ay * ik[None, None, :])[:, None] @ pupils[:, :2]
-                                      @ axt[:, None]) * scale
+            for key, de in lateral.items():
+                grads[key][sl] = _dint(e, de) * scale
             f = 2
             if "d" in want:
                 grads["d"][sl] = _dint(e, e_all[:, f:f + 2]) * scale
@@ -308,6 +298,26 @@ class DirectPSF:
         return reduce(vals), {k: reduce(v) for k, v in grads.items()}
 
 
+    def _chunk(self, n_fields: int, xs, ys) -> int:
+        """Emitters (or positions) per batch of ``n_fields`` pupil fields each."""
+        per_item = 16.0 * n_fields * self._k.size * (ys.size + xs.size) * max(ys.size, 1)
+        return int(max(1, min(_CHUNK, _CHUNK_BYTES // per_item)))
+
+    def _image_fields(self, pupils, x0, y0, xs, ys, k: int, want):
+        """Image-plane fields of (m, F, N, N) pupil fields for emitters at ``x0``, ``y0``
+        (nm) on the grid ``xs``, ``ys``: (m, F, my, mx), and the x and y derivatives (as
+        ``want`` asks) of the first ``k`` fields, by key."""
+        ik = 1j * self._k
+        ay = np.stack([self._dft(ys, v) for v in y0])           # (m, my, N)
+        axt = np.stack([self._dft(xs, v).T for v in x0])        # (m, N, mx)
+        t = ay[:, None] @ pupils                                # (m, F, my, N)
+        lateral = {}
+        if "x" in want:
+            lateral["x"] = t[:, :k] @ (axt * ik[None, :, None])[:, None]
+        if "y" in want:
+            lateral["y"] = (ay * ik[None, None, :])[:, None] @ pupils[:, :k] @ axt[:, None]
+        return t @ axt[:, None], lateral
+
     def _evaluate_by_position(self, mu, mu_t, mu_p, quad, pos, inv, xs, ys, want, reduce):
         """:meth:`_evaluate` for emitters that share positions (several orientations at
         each x, y, d). The image field is linear in μ, e = Σ_a μ_a E_a, so the intensity
@@ -317,11 +327,8 @@ class DirectPSF:
         position, integrated over pixels (``reduce``, linear) and combined per emitter."""
         n = mu.shape[0]
         vals = grads = None
-        ik = 1j * self._k
         fields = self._fields.reshape(6, *self._fields.shape[2:])  # (dipole, polarisation)
-        n_fields = 6 * (1 + ("d" in want) + ("x" in want) + ("y" in want))
-        per_position = 16.0 * n_fields * self._k.size * (ys.size + xs.size) * max(ys.size, 1)
-        chunk = int(max(1, min(_CHUNK, _CHUNK_BYTES // per_position)))
+        chunk = self._chunk(6 * (1 + ("d" in want) + ("x" in want) + ("y" in want)), xs, ys)
         order = np.argsort(inv, kind="stable")
         starts = np.searchsorted(inv[order], np.arange(pos.shape[0] + 1))
         for lo in range(0, pos.shape[0], chunk):
@@ -330,16 +337,8 @@ class DirectPSF:
             stack = [fields[None] * np.exp(1j * d[:, None, None] * self._kdef)[:, None]]
             if "d" in want:
                 stack.append(1j * self._kdef * stack[0])
-            pupils = np.concatenate(stack, axis=1)                  # (m, 6 or 12, N, N)
-            ay = np.stack([self._dft(ys, v) for v in y0])           # (m, my, N)
-            axt = np.stack([self._dft(xs, v).T for v in x0])        # (m, N, mx)
-            t = ay[:, None] @ pupils
-            e_all = t @ axt[:, None]                                # (m, 6 or 12, my, mx)
-            parts = {}
-            if "x" in want:
-                parts["x"] = t[:, :6] @ (axt * ik[None, :, None])[:, None]
-            if "y" in want:
-                parts["y"] = (ay * ik[None, None, :])[:, None] @ pupils[:, :6] @ axt[:, None]
+            e_all, parts = self._image_fields(np.concatenate(stack, axis=1), x0, y0, xs, ys, 6,
+                                              want)                 # (m, 6 or 12, my, mx)
             if "d" in want:
                 parts["d"] = e_all[:, 6:]
             for j in range(lo, hi):

@@ -147,12 +147,8 @@ def write_fits(path, result, attrs: dict) -> None:
         f.attrs["status_names"] = json.dumps({s.name: int(s) for s in FitStatus})
         for key, value in attrs.items():
             f.attrs[key] = value
-        for name in ("x_nm", "y_nm", "d_nm", "photons", "background", "theta", "phi",
-                     "gamma", "ambiguous", "loglik", "iterations", "status", "deviance",
-                     "p_value"):
-            f.create_dataset(name, data=getattr(result, name))
-        for key, value in result.crb.items():
-            f.create_dataset(f"crb_{key}", data=value)
+        for name, value in result.columns().items():
+            f.create_dataset(name, data=value)
 
 
 #: Rows at most in a column file (HDF5 datasets are checked before they are read).

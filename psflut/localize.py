@@ -1162,12 +1162,16 @@ def localize_movie(movie, table, output=None, camera: Camera | None = None,
     kwargs.setdefault("progress", False)
     if not kwargs["progress"]:
         kwargs.setdefault("echo", lambda *a: None)
-    if isinstance(movie, (str, Path)):
+
+    def run(path):
         if output is not None:
-            return localize(movie, table, output, camera, settings, **kwargs)
+            return localize(path, table, output, camera, settings, **kwargs)
         with tempfile.TemporaryDirectory(prefix="psflut-") as tmp:
-            localize(movie, table, Path(tmp) / "locs.h5", camera, settings, **kwargs)
+            localize(path, table, Path(tmp) / "locs.h5", camera, settings, **kwargs)
             return read_localizations(Path(tmp) / "locs.h5")[0]
+
+    if isinstance(movie, (str, Path)):
+        return run(movie)
     arr = np.asarray(movie)
     if arr.ndim != 3 or not arr.size:
         raise InputError(f"movie: an array of (frames, height, width) counts, got shape "
@@ -1175,12 +1179,8 @@ def localize_movie(movie, table, output=None, camera: Camera | None = None,
     if not (np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)):
         raise InputError(f"movie: numbers needed, got dtype {arr.dtype}")
     with tempfile.TemporaryDirectory(prefix="psflut-") as tmp:
-        path = Path(tmp) / "movie.npy"
-        np.save(path, arr)
-        if output is not None:
-            return localize(path, table, output, camera, settings, **kwargs)
-        localize(path, table, Path(tmp) / "locs.h5", camera, settings, **kwargs)
-        return read_localizations(Path(tmp) / "locs.h5")[0]
+        np.save(Path(tmp) / "movie.npy", arr)
+        return run(Path(tmp) / "movie.npy")
 
 
 class _CallableModule(types.ModuleType):

@@ -29,7 +29,7 @@ PLAUSIBLE = {"wavelength_nm": (200.0, 2000.0), "na": (0.05, 1.7),
              "pixel_size_nm": (10.0, 1000.0), "d_intermediate_nm": (0.0, 1e6),
              "z_dipole_nm": (0.0, 1e6)}
 #: Highest Noll index (radial order 10): its radial polynomial is exact to 1e-12 in
-#: float64 (tests/test_optics.py, against exact rational arithmetic); far beyond it the
+#: float64 (tests/test_hostile.py, against exact rational arithmetic); far beyond it the
 #: alternating factorial sums cancel into noise.
 MAX_NOLL = 66
 #: Largest |Zernike coefficient|, rad RMS (3 waves: no objective is that aberrated).

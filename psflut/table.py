@@ -920,14 +920,15 @@ def table_path(table, echo=print, progress: bool = True, build: bool = True) -> 
     TableError
         No such file (naming the next step), or a recipe TOML given as a table.
     """
-    if isinstance(table, str) and _recipes.canonical(table) and not Path(table).exists():
-        path = cached_table_path(table)
+    name = _recipes.builtin(table)
+    if name is not None:
+        path = cached_table_path(name)
         if not build:
             return path
         if not path.is_file():
             echo(f"building the table of the built-in recipe {table!r} (once; it is kept "
                  f"in {path.parent}, PSFLUT_CACHE moves it)")
-        build_or_open(_recipes.canonical(table), path, progress=progress, echo=echo)
+        build_or_open(name, path, progress=progress, echo=echo)
         return path
     path = Path(table)
     if path.suffix.lower() == ".toml":
@@ -988,8 +989,8 @@ def build_or_open(recipe, path, validate_n: int = 500, progress: bool = True,
     table.save(path)
     if recipe is None:
         label = "built-in default"
-    elif isinstance(recipe, str) and _recipes.canonical(recipe) and not Path(recipe).exists():
-        label = f"built-in {_recipes.canonical(recipe)}"
+    elif _recipes.builtin(recipe):
+        label = f"built-in {_recipes.builtin(recipe)}"
     elif isinstance(recipe, (str, os.PathLike)):
         label = str(recipe)
     else:

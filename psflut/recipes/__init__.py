@@ -14,7 +14,8 @@ from typing import Any
 from .._toml import read_toml
 from ..errors import ConfigError
 
-__all__ = ["ALIASES", "DEFAULT", "names", "canonical", "text", "describe", "read_recipe"]
+__all__ = ["ALIASES", "DEFAULT", "names", "canonical", "builtin", "text", "describe",
+           "read_recipe"]
 
 #: The default recipe's name (``default`` is its alias).
 DEFAULT = "paper-na07-astig75"
@@ -34,6 +35,12 @@ def canonical(name: str) -> str | None:
         return None
     name = ALIASES.get(name, name)
     return name if name in names() else None
+
+
+def builtin(spec) -> str | None:
+    """The built-in recipe ``spec`` names, or None: a path or a file of that name in the
+    current folder (which wins over a built-in) is not one."""
+    return canonical(spec) if isinstance(spec, str) and not Path(spec).exists() else None
 
 
 def text(name: str) -> str:
@@ -56,7 +63,7 @@ def read_recipe(spec) -> tuple[dict[str, Any], str]:
     An existing file wins over a built-in of the same name. Returns the parsed data and
     a label for messages (the path, or ``built-in recipe NAME``).
     """
-    found = canonical(spec) if isinstance(spec, str) and not Path(spec).exists() else None
+    found = builtin(spec)
     if found is not None:
         label = f"built-in recipe {found}"
         return read_toml(label, text=text(found)), label
