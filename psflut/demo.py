@@ -38,7 +38,7 @@ from .optics import OpticalSystem
 from .plots import THETAS, plot_example_psfs, plot_localizations
 from .simulate import scmos_camera, simulate_movie, simulate_rois
 from .status import FitStatus
-from .table import TOLERANCES, PSFTable, table_path
+from .table import TOLERANCES, PSFTable, open_table, table_path
 
 DEFOCUS_NM = (-500.0, 0.0, 500.0)
 #: ROIs per point that the slow direct-model fitter also fits, for the speed comparison.
@@ -207,16 +207,20 @@ def _table_report(spec, model, rng, echo):
     """Compile (or load) the kernels, on a line of their own; build or reuse the default
     table; print its accuracy and speed against the direct model."""
     path = table_path(spec, build=False)
-    # the kernels, on a small table of its own when the default is not built yet
-    warm_up_all(PSFTable.open(path) if path.is_file() else None, echo=echo)
-    t0 = time.perf_counter()
     existed = path.is_file()
-    path = table_path(spec, echo=echo)
-    table = PSFTable.open(path)
+    t0 = time.perf_counter()
+    table = PSFTable.open(path) if existed else None
+    seconds = time.perf_counter() - t0
+    # the kernels, on a small table of its own when the default is not built yet
+    warm_up_all(table, echo=echo)
+    if table is None:
+        t0 = time.perf_counter()
+        table = open_table(spec, echo=echo)
+        seconds = time.perf_counter() - t0
     if table.optics != model.optics:
         raise InputError(f"{path}: a table of other optics than the demo's default")
     v = table.validation
-    echo(f"table {path}: {'reused' if existed else 'built'} in {time.perf_counter() - t0:.1f} s, "
+    echo(f"table {path}: {'reused' if existed else 'built'} in {seconds:.1f} s, "
          f"{table.nbytes / 1e6:.1f} MB, {table.layout}")
     if all(k in v for k in (*TOLERANCES, "n", "passed")):
         deriv = max(v[f"deriv_{k}_max_rel"] for k in "xyd")

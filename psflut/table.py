@@ -914,6 +914,7 @@ def table_path(table, echo=print, progress: bool = True, build: bool = True) -> 
     """The table file ``table`` names: a path to an HDF5 table, or a built-in recipe's
     name (``default``, …), whose table is built on first use into the user cache folder
     (:func:`cached_table_path`) and reused afterwards (``build=False``: only its path).
+    An existing file is not opened here: whoever opens it verifies it.
 
     Raises
     ------
@@ -923,12 +924,8 @@ def table_path(table, echo=print, progress: bool = True, build: bool = True) -> 
     name = _recipes.builtin(table)
     if name is not None:
         path = cached_table_path(name)
-        if not build:
-            return path
-        if not path.is_file():
-            echo(f"building the table of the built-in recipe {table!r} (once; it is kept "
-                 f"in {path.parent}, PSFLUT_CACHE moves it)")
-        build_or_open(name, path, progress=progress, echo=echo)
+        if build and not path.is_file():
+            _build_cached(name, path, echo, progress)
         return path
     path = Path(table)
     if path.suffix.lower() == ".toml":
@@ -941,10 +938,16 @@ def table_path(table, echo=print, progress: bool = True, build: bool = True) -> 
     return path
 
 
+def _build_cached(name, path, echo, progress) -> "PSFTable":
+    echo(f"building the table of the built-in recipe {name!r} (once; it is kept in "
+         f"{path.parent}, PSFLUT_CACHE moves it)")
+    return build_or_open(name, path, progress=progress, echo=echo)[0]
+
+
 def open_table(table, echo=print, progress: bool = True) -> "PSFTable":
     """Open a PSF table: a :class:`PSFTable` (returned as is), a path to a table file or
-    a built-in recipe's name (its table built into the user cache on first use: see
-    :func:`table_path`).
+    a built-in recipe's name (its table built into the user cache on first use, and
+    built again if the cached file is damaged: see :func:`table_path`).
 
     Examples
     --------
@@ -953,7 +956,16 @@ def open_table(table, echo=print, progress: bool = True) -> "PSFTable":
     """
     if isinstance(table, PSFTable):
         return table
-    return PSFTable.open(table_path(table, echo=echo, progress=progress))
+    name = _recipes.builtin(table)
+    if name is None:
+        return PSFTable.open(table_path(table))
+    path = cached_table_path(name)
+    if path.is_file():
+        try:
+            return PSFTable.open(path)
+        except TableError as exc:
+            echo(f"rebuilding {path}: {exc}")
+    return _build_cached(name, path, echo, progress)
 
 
 def build_or_open(recipe, path, validate_n: int = 500, progress: bool = True,

@@ -112,6 +112,12 @@ def test_a_built_in_name_builds_its_table_once_into_the_cache(tmp_path, monkeypa
     assert table_path("default", echo=lines.append, progress=False) == path
     assert path.stat().st_mtime_ns == stamp
     assert (path.parent / "MANIFEST").read_text().count(path.name) == 1
+    # a damaged cached table is built again by open_table (and only then)
+    path.write_bytes(path.read_bytes()[:1000])
+    lines.clear()
+    assert open_table("default", echo=lines.append, progress=False).recipe == small
+    assert any(s.startswith(f"rebuilding {path}") for s in lines), lines
+    assert PSFTable.open(path).recipe == small
 
 
 def test_fit_result_columns_and_dataframe(default_table_file):
