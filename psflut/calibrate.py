@@ -185,7 +185,10 @@ class CalibrationResult:
     noll : tuple of int
     coefficients, standard_errors : (J,) ndarray, rad
     beads : (B, 2) ndarray
-        Bead positions in the stack, (x_px, y_px) in camera pixels.
+        Bead positions in the stack's plane 0, (x_px, y_px) in camera pixels.
+    drift_nm : (K, 2) ndarray
+        Lateral drift of plane k against plane 0, (x, y) nm, shared by every bead (zeros
+        when not fitted).
     focus_offsets_nm : (B,) ndarray
     photons, background : (B, K) ndarray
         Per bead and plane.
@@ -213,6 +216,7 @@ class CalibrationResult:
     data: np.ndarray
     model: np.ndarray
     defocus_nm: np.ndarray
+    drift_nm: np.ndarray
 
     def zernike(self, base: dict) -> dict:
         """``base`` with the fitted coefficients (zeros dropped) as an optics mapping."""
@@ -250,7 +254,7 @@ def find_beads(stack_photons, read_var, roi: int, min_separation_px: float | Non
 def calibrate_stack(stack_photons: np.ndarray, read_var: np.ndarray, optics: OpticalSystem,
                     defocus_nm: np.ndarray, noll=DEFAULT_NOLL, roi: int = 15,
                     start=None, max_iterations: int = 40, progress: Callable | None = None,
-                    beads=None) -> CalibrationResult:
+                    beads=None, drift: bool = True) -> CalibrationResult:
     """Fit the Zernike coefficients ``noll`` to a bead z-stack.
 
     Parameters
@@ -273,6 +277,10 @@ def calibrate_stack(stack_photons: np.ndarray, read_var: np.ndarray, optics: Opt
         Called with (iteration, deviance) after each iteration.
     beads : (rows, cols), optional
         Bead centre pixels (default :func:`find_beads`).
+    drift : bool
+        Fit a lateral shift (x, y) of every plane against plane 0, shared by all beads:
+        stage drift or piezo crosstalk while the stack was taken. Unmodelled, 0.25 px per
+        plane (13 planes) sends Z6 from 0.55 to 0.59 rad, 50 standard errors off.
 
     Returns
     -------
@@ -322,17 +330,25 @@ def calibrate_stack(stack_photons: np.ndarray, read_var: np.ndarray, optics: Opt
     bg = np.maximum(np.median(rim, axis=-1) - rv.mean(axis=(1, 2))[:, None], 1e-3)
     net = np.maximum(data - bg[..., None, None] - rv[:, None], 0.0)
     tot = net.sum(axis=(-2, -1)).sum(axis=1)
-    x = np.einsum("bkij,j->b", net, ax) / tot
-    y = np.einsum("bkij,i->b", net, ax) / tot
+    if drift:  # per-plane centroids: the beads' mean path starts the drift
+        per = np.maximum(net.sum(axis=(-2, -1)), 1e-9)
+        px = np.einsum("bkij,j->bk", net, ax) / per
+        py = np.einsum("bkij,i->bk", net, ax) / per
+        sx, sy = (np.mean(v - v[:, :1], axis=0) for v in (px, py))
+        x, y = np.mean(px - sx, axis=1), np.mean(py - sy, axis=1)
+    else:
+        sx, sy = np.zeros(K), np.zeros(K)
+        x = np.einsum("bkij,j->b", net, ax) / tot
+        y = np.einsum("bkij,i->b", net, ax) / tot
     delta = np.zeros(B)
     photons = np.maximum(net.sum(axis=(-2, -1)) / 0.85, 1.0)
     J = len(noll)
 
-    def evaluate(c, x, y, delta, want):
+    def evaluate(c, x, y, delta, sx, sy, want):
         img = np.empty((B, K, roi, roi))
         grads = np.empty((B, K, 3 + J, roi, roi)) if want else None
         for b in range(B):
-            out = model.images(c, np.full(K, x[b]), np.full(K, y[b]), dz + delta[b], want)
+            out = model.images(c, x[b] + sx, y[b] + sy, dz + delta[b], want)
             if want:
                 img[b], grads[b] = out
             else:
@@ -343,17 +359,18 @@ def calibrate_stack(stack_photons: np.ndarray, read_var: np.ndarray, optics: Opt
         return photons[..., None, None] * img + bg[..., None, None] + rv[:, None]
 
     lam = 1e-3
-    img, grads = evaluate(c, x, y, delta, True)
+    img, grads = evaluate(c, x, y, delta, sx, sy, True)
     mu = mean_of(img, photons, bg)
     dev = float(deviance(data, mu))
     converged = False
     it = 0
     n_local = 2 * B * K
     n_bead = 3 * B
-    npar = n_local + n_bead + J
+    n_drift = 2 * (K - 1) if drift else 0
+    first_c = n_local + n_bead + n_drift
     for it in range(1, max_iterations + 1):
         _stop.check()
-        H, g = _normal_equations(data, mu, img, grads, photons, B, K, J)
+        H, g = _normal_equations(data, mu, img, grads, photons, B, K, J, drift)
         accepted = False
         for _ in range(12):
             A = H + lam * np.diag(np.diag(H))
@@ -366,11 +383,14 @@ def calibrate_stack(stack_photons: np.ndarray, read_var: np.ndarray, optics: Opt
             bg_new = bg + step[B * K:2 * B * K].reshape(B, K)
             sb = step[n_local:n_local + n_bead].reshape(B, 3)
             x_new, y_new, d_new = x + sb[:, 0], y + sb[:, 1], delta + sb[:, 2]
-            c_new = c + step[n_local + n_bead:]
+            sd = step[n_local + n_bead:first_c].reshape(-1, 2)
+            sx_new = sx + np.concatenate([[0.0], sd[:, 0]])
+            sy_new = sy + np.concatenate([[0.0], sd[:, 1]])
+            c_new = c + step[first_c:]
             if np.any(ph_new <= 0) or np.any(bg_new < -rv.min()):
                 lam *= 10.0
                 continue
-            img_new, grads_new = evaluate(c_new, x_new, y_new, d_new, True)
+            img_new, grads_new = evaluate(c_new, x_new, y_new, d_new, sx_new, sy_new, True)
             mu_new = mean_of(img_new, ph_new, bg_new)
             if np.any(mu_new <= 0):
                 lam *= 10.0
@@ -385,49 +405,58 @@ def calibrate_stack(stack_photons: np.ndarray, read_var: np.ndarray, optics: Opt
             break
         change = dev - dev_new
         photons, bg, x, y, delta, c = ph_new, bg_new, x_new, y_new, d_new, c_new
+        sx, sy = sx_new, sy_new
         img, grads, mu, dev = img_new, grads_new, mu_new, dev_new
         lam = max(lam / 10.0, 1e-7)
         if progress is not None:
             progress(it, dev)
-        if change < 1e-6 * max(1.0, dev) and np.max(np.abs(step[n_local + n_bead:])) < 1e-5:
+        if change < 1e-6 * max(1.0, dev) and np.max(np.abs(step[first_c:])) < 1e-5:
             converged = True
             break
-    H, _ = _normal_equations(data, mu, img, grads, photons, B, K, J)
+    H, _ = _normal_equations(data, mu, img, grads, photons, B, K, J, drift)
     try:
         cov = np.linalg.inv(H)
-        se = np.sqrt(np.maximum(np.diag(cov)[npar - J:], 0.0))
+        se = np.sqrt(np.maximum(np.diag(cov)[first_c:], 0.0))
     except np.linalg.LinAlgError:
         se = np.full(J, np.inf)
     mom_mean, mom_var = deviance_moments(mu)
     # Per plane: its 2 B photon/background parameters and its share of the rest.
     plane_p = p_value(deviance(data, mu, axis=(0, 2, 3)), mom_mean.sum(axis=(0, 2, 3)),
-                      mom_var.sum(axis=(0, 2, 3)), 2 * B + (3 * B + J) / K)
+                      mom_var.sum(axis=(0, 2, 3)), 2 * B + (3 * B + n_drift + J) / K)
     undetermined = [j for j, s in zip(noll, se) if not s <= UNDETERMINED_SE_RAD]
     beads_xy = np.stack([cols + x / pix, rows + y / pix], axis=1)
     return CalibrationResult(noll, c, se, beads_xy, delta, photons, bg, plane_p, undetermined,
-                             it, converged, data, mu, dz)
+                             it, converged, data, mu, dz, np.stack([sx, sy], axis=1))
 
 
-def _normal_equations(data, mu, img, grads, photons, B, K, J):
-    """Fisher matrix H and score g of all parameters, order (N, b, bead x y d, c)."""
+def _normal_equations(data, mu, img, grads, photons, B, K, J, drift):
+    """Fisher matrix H and score g of all parameters, order (N, b, bead x y d, drift x y
+    of planes 1..K-1, c)."""
     r = data / mu - 1.0  # score: ∂logL/∂θ = Σ (z/μ − 1) ∂μ/∂θ
     fish = 1.0 / mu
     n_local = 2 * B * K
-    npar = n_local + 3 * B + J
+    n_drift = 2 * (K - 1) if drift else 0
+    npar = n_local + 3 * B + n_drift + J
     H = np.zeros((npar, npar))
     g = np.zeros(npar)
     # Jacobian blocks per (b, k): dμ/dN = img, dμ/db = 1, dμ/d(x,y,d) = N ∂img, dμ/dc = N ∂img
     for b in range(B):
         for k in range(K):
-            jac = np.empty((2 + 3 + J, img.shape[-2] * img.shape[-1]))
+            moves = drift and k > 0  # plane k's drift: ∂μ/∂(sx, sy) = ∂μ/∂(x, y)
+            jac = np.empty((2 + 3 + 2 * moves + J, img.shape[-2] * img.shape[-1]))
             jac[0] = img[b, k].ravel()
             jac[1] = 1.0
-            jac[2:] = photons[b, k] * grads[b, k].reshape(3 + J, -1)
+            dpos = photons[b, k] * grads[b, k].reshape(3 + J, -1)
+            jac[2:5] = dpos[:3]
+            if moves:
+                jac[5:7] = dpos[:2]
+            jac[5 + 2 * moves:] = dpos[3:]
             f = fish[b, k].ravel()
             rr = r[b, k].ravel()
+            own_drift = n_local + 3 * B + 2 * (k - 1) + np.arange(2) if moves else []
             idx = np.concatenate([[b * K + k, B * K + b * K + k],
-                                  n_local + 3 * b + np.arange(3),
-                                  n_local + 3 * B + np.arange(J)])
+                                  n_local + 3 * b + np.arange(3), own_drift,
+                                  n_local + 3 * B + n_drift + np.arange(J)]).astype(int)
             H[np.ix_(idx, idx)] += (jac * f) @ jac.T
             g[idx] += jac @ rr
     return H, g

@@ -22,7 +22,7 @@ from .errors import InputError
 from .movie import open_movie
 from .recipe import Recipe
 
-__all__ = ["run_calibration", "MAX_PLANES", "SATURATION_REPEATS"]
+__all__ = ["run_calibration", "MAX_PLANES", "SATURATION_REPEATS", "POOR_FIT_P"]
 
 #: Largest stack accepted (planes).
 MAX_PLANES = 2000
@@ -31,11 +31,17 @@ MAX_PLANES = 2000
 SATURATION_REPEATS = 3
 #: ... "as high": within this fraction of the brightest bead's largest value.
 SATURATION_LEVEL = 0.95
+#: A stack fits badly when its smallest plane p-value is below this over the number of
+#: planes (Bonferroni): a stack the model describes is refused with probability ≤ 1e-3.
+POOR_FIT_P = 1e-3
+#: Fitted drift reported on the terminal from this size on, px.
+DRIFT_REPORT_PX = 0.1
 
 
 def run_calibration(beads, recipe, z_first_nm: float, z_step_nm: float, output,
                     camera: Camera | None = None, noll=None, report=None, roi: int = 15,
-                    overwrite: bool = False, progress: bool = True, echo=print) -> dict:
+                    overwrite: bool = False, progress: bool = True, echo=print,
+                    accept_poor_fit: bool = False) -> dict:
     """Calibrate ``recipe``'s Zernike coefficients from the bead stack ``beads``.
 
     Parameters
@@ -58,6 +64,9 @@ def run_calibration(beads, recipe, z_first_nm: float, z_step_nm: float, output,
     overwrite : bool
     progress : bool
     echo : callable
+    accept_poor_fit : bool
+        Write the recipe even when the model does not fit the stack (``POOR_FIT_P``);
+        otherwise that is an :class:`InputError` and nothing is written.
 
     Returns
     -------
@@ -115,6 +124,8 @@ def run_calibration(beads, recipe, z_first_nm: float, z_step_nm: float, output,
     finally:
         bar.close()
     seconds = time.perf_counter() - t0
+    _warn(res, base, z_first_nm, z_step_nm, echo)
+    _check_fit(res, beads, accept_poor_fit, echo, base.optics.pixel_size_nm)
     calibrated = Recipe(base.optics.replace(zernike=res.zernike(base.optics.zernike)),
                         base.table)
     text = _recipe_text(calibrated, res, beads, recipe, camera, z_first_nm, z_step_nm)
@@ -128,6 +139,14 @@ def run_calibration(beads, recipe, z_first_nm: float, z_step_nm: float, output,
         if figure:
             with atomic_path(report) as tmp_png:
                 figure(res, tmp_png)
+    return {"result": res, "recipe": calibrated, "seconds": seconds,
+            "saturated": int(saturated.sum())}
+
+
+def _warn(res, base, z_first_nm, z_step_nm, echo):
+    """Astigmatism against the base recipe's sign (a stack run backwards flips the even
+    Zernikes: docs/calibration.md) and coefficients the data do not fix."""
+    z_last = z_first_nm + z_step_nm * (res.defocus_nm.size - 1)
     for j in (5, 6):  # astigmatism: even in d, so a stack run backwards flips its sign
         b = base.optics.zernike.get(j, 0.0)
         if j in res.noll and b != 0.0:
@@ -136,14 +155,33 @@ def run_calibration(beads, recipe, z_first_nm: float, z_step_nm: float, output,
             if c * b < 0 and abs(c) > 3 * se:
                 echo(f"warning: Z{j} came out {c:+.3f} rad, the base recipe has {b:+.3f}: if "
                      "the microscope's astigmatism is the base recipe's, the planes run the "
-                     f"other way (--z-first-nm {z_first_nm + z_step_nm * (movie.n_frames - 1):g}"
-                     f" --z-step-nm {-z_step_nm:g}); the data cannot tell (docs/calibration.md)")
+                     f"other way (--z-first-nm {z_last:g} --z-step-nm {-z_step_nm:g}); the "
+                     "data cannot tell (docs/calibration.md)")
     for j in res.undetermined:
         se = res.standard_errors[res.noll.index(j)]
         echo(f"warning: Z{j} is not determined by the data (standard error {se:.3f} rad > "
              f"{UNDETERMINED_SE_RAD}); a longer defocus range or more beads help")
-    return {"result": res, "recipe": calibrated, "seconds": seconds,
-            "saturated": int(saturated.sum())}
+
+
+def _check_fit(res, beads, accept, echo, pixel_nm):
+    """Say how far the stack drifted; refuse (or, accepted, warn about) a stack whose
+    planes the model does not describe."""
+    drift = np.hypot(*res.drift_nm.T)
+    if drift.max() >= DRIFT_REPORT_PX * pixel_nm:
+        k = int(np.argmax(drift))
+        echo(f"lateral drift fitted: up to {drift[k]:.0f} nm ({drift[k] / pixel_nm:.2f} px, "
+             f"plane {k} against plane 0), shared by every bead")
+    p = res.plane_p_values
+    if p.min() >= POOR_FIT_P / p.size:
+        return
+    what = (f"the model does not fit the stack: {int(np.sum(p < 1e-3))} of {p.size} planes "
+            f"have p < 1e-3 (smallest {p.min():.2g}; beads larger than ~100 nm, two beads in "
+            "one ROI, a wrong --z-step-nm, pixel size or NA, or aberrations beyond --zernike; "
+            "docs/calibration.md)")
+    if not accept:
+        raise InputError(f"{beads}: {what}; nothing written (--accept-poor-fit writes the "
+                         "recipe anyway, --report shows the residuals)")
+    echo(f"WARNING: {what}; the recipe is written because of --accept-poor-fit")
 
 
 def _saturated(raw, rows, cols, roi):
@@ -177,5 +215,11 @@ def _recipe_text(recipe, res, beads, base_path, camera, z_first, z_step) -> str:
                  f"({int(np.sum(p < 1e-3))} of {p.size} below 1e-3)")
     lines.append("# Bead focus offsets (nm): " + ", ".join(f"{v:+.0f}" for v in
                                                        res.focus_offsets_nm))
+    far = int(np.argmax(np.hypot(*res.drift_nm.T)))
+    lines.append(f"# Lateral drift fitted (shared by the beads): plane {far} moved x "
+                 f"{res.drift_nm[far, 0]:+.0f} y {res.drift_nm[far, 1]:+.0f} nm against plane 0 "
+                 "(the largest)")
+    lines.append("# z direction: planes read as d above; read the other way, the even "
+                 "Zernikes (Z5, Z6, Z11, ...) come out negated (docs/calibration.md)")
     lines.append("")
     return "\n".join(lines) + "\n" + recipe.to_toml_text()

@@ -299,7 +299,8 @@ def _cmd_calibrate(args) -> int:
     out = run_calibration(args.beads, args.recipe, args.z_first_nm, args.z_step_nm,
                           args.output, camera=camera, noll=parse_noll_range(args.zernike),
                           report=args.report, roi=args.roi, overwrite=args.overwrite,
-                          echo=lambda *a: print(*a, file=sys.stderr))
+                          echo=lambda *a: print(*a, file=sys.stderr),
+                          accept_poor_fit=args.accept_poor_fit)
     res = out["result"]
     print(f"calibrated {len(res.noll)} coefficients from {res.data.shape[0]} beads in "
           f"{out['seconds']:.1f} s ({res.iterations} iterations"
@@ -495,6 +496,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("-o", "--output", required=True, help="calibrated recipe TOML")
     c.add_argument("--report", help="PNG: data vs model for one bead, residuals, "
                    "coefficients with error bars")
+    c.add_argument("--accept-poor-fit", action="store_true",
+                   help="write the recipe even when the model does not fit the stack's planes "
+                   "(default: refused, exit 2, nothing written)")
     c.add_argument("--overwrite", action="store_true", help="replace existing outputs")
     c.set_defaults(func=_cmd_calibrate)
 

@@ -374,7 +374,8 @@ def simulate_bead_stack(optics: OpticalSystem | None, n_beads: int, shape=(128, 
                         z_first_nm: float = -750.0, z_step_nm: float = 50.0,
                         n_planes: int = 31, photons: float = 1e5, background: float = 10.0,
                         camera: CameraMaps | None = None, rng=None, patch: int = 31,
-                        oversampling: int = 5, focus_spread_nm: float = 50.0):
+                        oversampling: int = 5, focus_spread_nm: float = 50.0,
+                        drift_px=None):
     """A noisy z-stack (ADU) of sub-diffraction beads: freely rotating emitters.
 
     Beads sit on a jittered lattice with at least ``patch`` pixels between them, each
@@ -383,7 +384,9 @@ def simulate_bead_stack(optics: OpticalSystem | None, n_beads: int, shape=(128, 
     sum of the x, y, z dipole images of the direct model (docs/physics.md §6) on a
     ``patch`` square with ``photons`` collected photons, plus ``background`` photons per
     pixel; Poisson, then ``camera`` gain, offset and Normal read noise (none without a
-    camera: photons).
+    camera: photons). ``drift_px`` ((n_planes, 2), px) moves every bead by (x, y) in
+    plane k: stage drift while the stack was taken (``truth`` holds plane 0's positions
+    when plane 0 does not move).
 
     Returns
     -------
@@ -407,9 +410,12 @@ def simulate_bead_stack(optics: OpticalSystem | None, n_beads: int, shape=(128, 
     expected = np.full((n_planes, h, w), float(background))
     pix = model.optics.pixel_size_nm
     norm = np.trace(model.pupil_power())
+    drift = (np.zeros((n_planes, 2)) if drift_px is None
+             else np.broadcast_to(np.asarray(drift_px, float), (n_planes, 2)))
     for b in range(n_beads):
         for k, d in enumerate(planes):
-            basis = model.basis_roi((x_px[b] - cx[b]) * pix, (y_px[b] - cy[b]) * pix,
+            basis = model.basis_roi((x_px[b] + drift[k, 0] - cx[b]) * pix,
+                                    (y_px[b] + drift[k, 1] - cy[b]) * pix,
                                     d + offsets[b], roi=patch, oversampling=oversampling)
             expected[k, cy[b] - half:cy[b] + half + 1, cx[b] - half:cx[b] + half + 1] += \
                 photons * (basis[0] + basis[1] + basis[2]) / norm

@@ -155,15 +155,19 @@ def test_bad_stacks_are_one_line_and_write_nothing(small_stack, tmp_path, capsys
 
 def test_a_stack_run_backwards_is_flagged(small_stack, tmp_path, capsys):
     """Read with the wrong z direction, the stack's astigmatism comes out negated (here
-    Z6 −0.10 for a true +0.55, at a worse likelihood); the base recipe's sign says which
-    direction is meant, and the warning gives the z options that read it the other way."""
+    Z6 −0.10 for a true +0.55, at a worse likelihood: p < 1e-3 in every plane, so it is
+    refused); the base recipe's sign says which direction is meant, and the warning gives
+    the z options that read it the other way."""
     d, true, _ = small_stack
-    assert main(["calibrate", str(d / "beads.npy"), "--recipe", str(d / "base.toml"),
-                 "--z-first-nm", "600", "--z-step-nm", "-100", "--camera",
-                 str(d / "cam.toml"), "--zernike", "5,6,11", "-o",
-                 str(tmp_path / "back.toml")]) == 0
+    args = ["calibrate", str(d / "beads.npy"), "--recipe", str(d / "base.toml"),
+            "--z-first-nm", "600", "--z-step-nm", "-100", "--camera", str(d / "cam.toml"),
+            "--zernike", "5,6,11", "-o", str(tmp_path / "back.toml")]
+    assert main(args) == 2
     err = capsys.readouterr().err
     assert "warning: Z6 came out -" in err and "--z-first-nm -600 --z-step-nm 100" in err
+    assert "does not fit the stack" in err and not (tmp_path / "back.toml").exists()
+    assert main([*args, "--accept-poor-fit"]) == 0
+    assert "warning: Z6 came out -" in capsys.readouterr().err
     assert Recipe.from_toml(tmp_path / "back.toml").optics.zernike[6] < 0 < true[6]
 
 
@@ -204,3 +208,44 @@ def test_a_coefficient_the_data_cannot_fix_is_flagged(tmp_path, capsys):
                           truth.defocus_nm, noll=(6, 11))
     assert 11 in res.undetermined
     assert res.standard_errors[1] > 0.05
+
+
+def test_lateral_drift_is_fitted():
+    """0.25 px per plane of stage drift (x; half of it in y): unmodelled, every plane fits
+    badly and Z6 comes out tens of standard errors off; fitted, the coefficients are those
+    of a still stack and the drift is recovered."""
+    true = {6: 0.55, 11: 0.12, 5: 0.1}
+    cam = scmos_camera((64, 96), rng=1)
+    k = np.arange(13)
+    drift_px = np.stack([0.25 * k, -0.125 * k], axis=1)
+    stack, truth = simulate_bead_stack(OpticalSystem(zernike=true), 2, (64, 96),
+                                       z_first_nm=-600.0, z_step_nm=100.0, n_planes=13,
+                                       camera=cam, rng=2, drift_px=drift_px)
+    args = (cam.photons(stack), cam.read_variance_photons2, OpticalSystem(), truth.defocus_nm)
+    still = calibrate_stack(*args, noll=(5, 6, 11), drift=False)
+    assert np.all(still.plane_p_values < 1e-3)
+    assert abs(still.coefficients[1] - true[6]) > 20 * still.standard_errors[1]
+    res = calibrate_stack(*args, noll=(5, 6, 11))
+    err = res.coefficients - np.array([true[j] for j in res.noll])
+    assert np.all(np.abs(err) <= np.maximum(COEF_FLOOR_RAD, 3 * res.standard_errors)), err
+    assert res.plane_p_values.min() > 1e-3
+    # Bead positions are ~1 nm precise at 1e5 photons per plane; 5 nm is 4 % of a step.
+    assert np.max(np.abs(res.drift_nm - drift_px * OpticalSystem().pixel_size_nm)) < 5.0
+
+
+def test_a_stack_the_model_does_not_fit_is_refused_unless_accepted(small_stack, tmp_path,
+                                                                   capsys):
+    """Read with a z step 40 % too large, no coefficient set describes the planes: the
+    p-values say so, nothing is written and the exit is 2; --accept-poor-fit writes the
+    recipe with a warning."""
+    d, _, _ = small_stack
+    args = ["calibrate", str(d / "beads.npy"), "--recipe", str(d / "base.toml"),
+            "--z-first-nm", "-840", "--z-step-nm", "140", "--camera", str(d / "cam.toml"),
+            "--zernike", "5,6,11", "-o", str(tmp_path / "poor.toml")]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "the model does not fit the stack" in err and "--accept-poor-fit" in err, err
+    assert not (tmp_path / "poor.toml").exists()
+    assert main([*args, "--accept-poor-fit"]) == 0
+    assert "WARNING: the model does not fit" in capsys.readouterr().err
+    assert (tmp_path / "poor.toml").exists()
