@@ -30,7 +30,7 @@ from .optics import OpticalSystem
 from .pupil import (defocus_phase_per_nm, dipole_pupil_fields, noll_to_nm, pupil_grid,
                     zernike_noll)
 
-__all__ = ["BeadModel", "CalibrationResult", "calibrate_stack", "find_beads",
+__all__ = ["BeadModel", "CalibrationResult", "calibrate_stack", "find_beads", "point_reflected",
            "parse_noll_range", "DEFAULT_NOLL"]
 
 #: Coefficients fitted by default: not piston (1), tilts (2, 3; the bead positions
@@ -218,11 +218,23 @@ class CalibrationResult:
     defocus_nm: np.ndarray
     drift_nm: np.ndarray
 
+    @property
+    def deviance(self) -> float:
+        """Poisson deviance of the fit over every bead and plane."""
+        return float(deviance(self.data, self.model))
+
     def zernike(self, base: dict) -> dict:
         """``base`` with the fitted coefficients (zeros dropped) as an optics mapping."""
         out = {int(k): float(v) for k, v in dict(base).items() if int(k) not in self.noll}
         out.update({j: float(round(c, 5)) for j, c in zip(self.noll, self.coefficients)})
         return {j: v for j, v in sorted(out.items()) if v != 0.0}
+
+
+def point_reflected(zernike: dict) -> dict:
+    """The coefficients with every even-m term negated: with every defocus negated too,
+    the pupil phase W(k) + d k_z becomes −W(−k) − d k_z, the image field its complex
+    conjugate, and every image is unchanged (docs/calibration.md, "The z direction")."""
+    return {j: (-c if noll_to_nm(j)[1] % 2 == 0 else c) for j, c in zernike.items()}
 
 
 def find_beads(stack_photons, read_var, roi: int, min_separation_px: float | None = None,

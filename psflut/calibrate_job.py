@@ -16,7 +16,8 @@ from tqdm import tqdm
 
 from ._files import atomic_path, check_outputs
 from ._version import __version__
-from .calibrate import DEFAULT_NOLL, UNDETERMINED_SE_RAD, calibrate_stack, find_beads
+from .calibrate import (DEFAULT_NOLL, UNDETERMINED_SE_RAD, calibrate_stack, find_beads,
+                        point_reflected)
 from .camera import Camera
 from .errors import InputError
 from .movie import open_movie
@@ -116,15 +117,23 @@ def run_calibration(beads, recipe, z_first_nm: float, z_step_nm: float, output,
          f"{movie.n_frames} planes, d {defocus[0]:g} … {defocus[-1]:g} nm")
     bar = tqdm(desc="calibrate", unit="iteration", disable=not progress, leave=False)
     t0 = time.perf_counter()
+
+    def fit(start):
+        return calibrate_stack(stack, read_var, base.optics, defocus, noll=noll, roi=roi,
+                               beads=(rows, cols), start=start,
+                               progress=lambda it, dev: (bar.update(1), bar.set_postfix(
+                                   deviance=f"{dev:.6g}")))
     try:
-        res = calibrate_stack(stack, read_var, base.optics, defocus, noll=noll, roi=roi,
-                              beads=(rows, cols),
-                              progress=lambda it, dev: (bar.update(1),
-                                                        bar.set_postfix(deviance=f"{dev:.6g}")))
+        res = fit(None)
+        if _flipped(res, base) or _poor(res):  # the other sign's optimum may be the better
+            echo("trying the start with the even Zernikes negated (the z-direction partner, "
+                 "docs/calibration.md)")
+            other = fit(point_reflected(base.optics.zernike))
+            res = other if other.deviance < res.deviance else res
     finally:
         bar.close()
     seconds = time.perf_counter() - t0
-    _warn(res, base, z_first_nm, z_step_nm, echo)
+    _warn(res, base, beads, z_first_nm, z_step_nm, echo)
     _check_fit(res, beads, accept_poor_fit, echo, base.optics.pixel_size_nm)
     calibrated = Recipe(base.optics.replace(zernike=res.zernike(base.optics.zernike)),
                         base.table)
@@ -143,24 +152,41 @@ def run_calibration(beads, recipe, z_first_nm: float, z_step_nm: float, output,
             "saturated": int(saturated.sum())}
 
 
-def _warn(res, base, z_first_nm, z_step_nm, echo):
-    """Astigmatism against the base recipe's sign (a stack run backwards flips the even
-    Zernikes: docs/calibration.md) and coefficients the data do not fix."""
+def _warn(res, base, beads, z_first_nm, z_step_nm, echo):
+    """Refuse astigmatism of the other sign than the base recipe's: negating the even
+    Zernikes and the defocus leaves the images unchanged (docs/calibration.md), so either
+    the planes run the other way or the base recipe's sign is wrong, and the data cannot
+    tell. Warn about coefficients the data do not fix."""
     z_last = z_first_nm + z_step_nm * (res.defocus_nm.size - 1)
-    for j in (5, 6):  # astigmatism: even in d, so a stack run backwards flips its sign
-        b = base.optics.zernike.get(j, 0.0)
-        if j in res.noll and b != 0.0:
-            c = res.coefficients[res.noll.index(j)]
-            se = res.standard_errors[res.noll.index(j)]
-            if c * b < 0 and abs(c) > 3 * se:
-                echo(f"warning: Z{j} came out {c:+.3f} rad, the base recipe has {b:+.3f}: if "
-                     "the microscope's astigmatism is the base recipe's, the planes run the "
-                     f"other way (--z-first-nm {z_last:g} --z-step-nm {-z_step_nm:g}); the "
-                     "data cannot tell (docs/calibration.md)")
+    flipped = _flipped(res, base)
+    if flipped:
+        j, c, b = flipped
+        raise InputError(
+            f"{beads}: Z{j} came out {c:+.3f} rad, the base recipe has {b:+.3f}: either the "
+            f"planes run the other way (--z-first-nm {z_last:g} --z-step-nm {-z_step_nm:g}) "
+            f"or the microscope's astigmatism has the other sign (give a base recipe with "
+            f"Z{j} {-b:+g}); the data cannot tell (docs/calibration.md); nothing written")
     for j in res.undetermined:
         se = res.standard_errors[res.noll.index(j)]
         echo(f"warning: Z{j} is not determined by the data (standard error {se:.3f} rad > "
              f"{UNDETERMINED_SE_RAD}); a longer defocus range or more beads help")
+
+
+def _flipped(res, base):
+    """(j, fitted, base) for astigmatism (Z5, Z6) fitted with the other sign than the base
+    recipe's, more than 3 standard errors from 0; else None."""
+    for j in (5, 6):
+        b = base.optics.zernike.get(j, 0.0)
+        if j in res.noll and b != 0.0:
+            c = res.coefficients[res.noll.index(j)]
+            if c * b < 0 and abs(c) > 3 * res.standard_errors[res.noll.index(j)]:
+                return j, c, b
+    return None
+
+
+def _poor(res) -> bool:
+    p = res.plane_p_values
+    return bool(p.min() < POOR_FIT_P / p.size)
 
 
 def _check_fit(res, beads, accept, echo, pixel_nm):
@@ -172,7 +198,7 @@ def _check_fit(res, beads, accept, echo, pixel_nm):
         echo(f"lateral drift fitted: up to {drift[k]:.0f} nm ({drift[k] / pixel_nm:.2f} px, "
              f"plane {k} against plane 0), shared by every bead")
     p = res.plane_p_values
-    if p.min() >= POOR_FIT_P / p.size:
+    if not _poor(res):
         return
     what = (f"the model does not fit the stack: {int(np.sum(p < 1e-3))} of {p.size} planes "
             f"have p < 1e-3 (smallest {p.min():.2g}; beads larger than ~100 nm, two beads in "

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from psflut import DirectPSF, OpticalSystem
-from psflut.calibrate import BeadModel, calibrate_stack, parse_noll_range
+from psflut.calibrate import BeadModel, calibrate_stack, parse_noll_range, point_reflected
 from psflut.cli import main
 from psflut.errors import InputError
 from psflut.recipe import Recipe
@@ -153,22 +153,26 @@ def test_bad_stacks_are_one_line_and_write_nothing(small_stack, tmp_path, capsys
     assert code == 2 and message in last, last
 
 
-def test_a_stack_run_backwards_is_flagged(small_stack, tmp_path, capsys):
-    """Read with the wrong z direction, the stack's astigmatism comes out negated (here
-    Z6 −0.10 for a true +0.55, at a worse likelihood: p < 1e-3 in every plane, so it is
-    refused); the base recipe's sign says which direction is meant, and the warning gives
-    the z options that read it the other way."""
+def test_a_stack_run_backwards_is_refused(small_stack, tmp_path, capsys):
+    """Read with the wrong z direction, the stack's astigmatism comes out of the other
+    sign (here Z6 −0.10 for a true +0.55: started from the base recipe's +0.70, the fit
+    stops short of the exact partner −0.55), which the base recipe's sign refuses: the
+    message gives the z options that read it the other way, and the other fix. Read the
+    right way with a base recipe of the other sign, the stack is refused the same way."""
     d, true, _ = small_stack
-    args = ["calibrate", str(d / "beads.npy"), "--recipe", str(d / "base.toml"),
-            "--z-first-nm", "600", "--z-step-nm", "-100", "--camera", str(d / "cam.toml"),
+    args = ["calibrate", str(d / "beads.npy"), "--camera", str(d / "cam.toml"),
             "--zernike", "5,6,11", "-o", str(tmp_path / "back.toml")]
-    assert main(args) == 2
-    err = capsys.readouterr().err
-    assert "warning: Z6 came out -" in err and "--z-first-nm -600 --z-step-nm 100" in err
-    assert "does not fit the stack" in err and not (tmp_path / "back.toml").exists()
-    assert main([*args, "--accept-poor-fit"]) == 0
-    assert "warning: Z6 came out -" in capsys.readouterr().err
-    assert Recipe.from_toml(tmp_path / "back.toml").optics.zernike[6] < 0 < true[6]
+    assert main([*args, "--recipe", str(d / "base.toml"), "--z-first-nm", "600",
+                 "--z-step-nm", "-100", "--accept-poor-fit"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "Z6 came out -" in err and "--z-first-nm -600 --z-step-nm 100" in err, err
+    assert "give a base recipe with Z6 -0.7" in err and not (tmp_path / "back.toml").exists()
+    negated = Recipe().optics.replace(zernike={6: -0.55})
+    (tmp_path / "neg.toml").write_text(Recipe(negated, Recipe().table).to_toml_text())
+    assert main([*args, "--recipe", str(tmp_path / "neg.toml"), "--z-first-nm", "-600",
+                 "--z-step-nm", "100"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "Z6 came out +0.5" in err and "base recipe has -0.550" in err, err
 
 
 def test_bad_recipe_options_and_outputs(small_stack, tmp_path, capsys):
@@ -249,3 +253,21 @@ def test_a_stack_the_model_does_not_fit_is_refused_unless_accepted(small_stack, 
     assert main([*args, "--accept-poor-fit"]) == 0
     assert "WARNING: the model does not fit" in capsys.readouterr().err
     assert (tmp_path / "poor.toml").exists()
+
+
+def test_even_zernikes_and_defocus_negated_give_the_same_images():
+    """The z-direction degeneracy the calibration resolves by the base recipe's sign:
+    negating the even-m coefficients and the defocus conjugates the field (docs)."""
+    zern = {5: 0.1, 6: 0.55, 7: -0.07, 8: 0.05, 9: 0.04, 11: 0.12, 12: -0.06, 14: 0.03}
+    mirror = point_reflected(zern)
+    assert mirror == {5: -0.1, 6: -0.55, 7: -0.07, 8: 0.05, 9: 0.04, 11: -0.12, 12: 0.06,
+                      14: -0.03}
+    noll = tuple(zern)
+    bm = BeadModel(OpticalSystem(), noll, 15)
+    d = np.array([-400.0, 30.0, 650.0])
+    a = bm.images([zern[j] for j in noll], [20.0] * 3, [-35.0] * 3, d, False)
+    b = bm.images([mirror[j] for j in noll], [20.0] * 3, [-35.0] * 3, -d, False)
+    assert np.max(np.abs(a - b)) <= 1e-12 * a.max()
+    # and the degeneracy is not trivial: the odd ones negated as well change the images
+    c = bm.images([-zern[j] for j in noll], [20.0] * 3, [-35.0] * 3, -d, False)
+    assert np.max(np.abs(a - c)) > 0.05 * a.max()
