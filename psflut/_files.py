@@ -4,8 +4,10 @@ never over an input or an earlier output, and identified cheaply by their conten
 from __future__ import annotations
 
 import contextlib
+import errno
 import gc
 import hashlib
+import math
 import os
 import re
 import shutil
@@ -16,46 +18,132 @@ from pathlib import Path
 from .errors import InputError
 
 __all__ = ["atomic_path", "atomic_hdf5", "stderr_closed", "one_line", "check_outputs",
-           "fingerprint", "cache_dir", "read_hdf5"]
+           "fingerprint", "cache_dir", "read_hdf5", "hdf5_sources", "check_expansion",
+           "MAX_EXPANSION"]
 
 _UMASK = os.umask(0o022)  # read once at import (os.umask only reads by setting)
 os.umask(_UMASK)
 
 
-def read_hdf5(path, **kwargs):
+#: A file may declare at most this many times its own size of data (compression ratio):
+#: a small file of mostly nothing cannot make psflut read (or allocate) gigabytes.
+MAX_EXPANSION = 100.0
+#: ... below this much declared data, any ratio is accepted (small, very regular files).
+EXPANSION_FLOOR_BYTES = 64 << 20
+
+
+def read_hdf5(path, allow_external: bool = False, **kwargs):
     """An HDF5 file opened read-only (``h5py.File(path, "r", **kwargs)``), refused with
     one line (:class:`InputError`) when it is not self-contained: an external link, a
     dataset stored in other files (external raw storage) or a virtual dataset (data
-    mapped from other files) would make psflut read files the user never named."""
+    mapped from other files) would make psflut read files the user never named.
+
+    ``allow_external`` accepts them when every file they name is a regular file that
+    exists (a virtual dataset's missing source would read as zeros; /dev/zero as
+    endless data): see :func:`hdf5_sources`.
+    """
     import h5py
 
     f = h5py.File(path, "r", **kwargs)
-    problems = []
+    try:
+        problems, sources = _outside(f, Path(path))
+    except Exception as exc:  # noqa: BLE001 - an object that cannot be opened: damaged
+        f.close()
+        raise OSError(f"damaged or truncated ({type(exc).__name__}: {exc})") from None
+    bad = problems[:1] if not allow_external else [
+        f"{what} names {src}, which is {why}" for what, src in sources
+        for why in [_not_regular(src)] if why]
+    if bad:
+        f.close()
+        raise InputError(f"{path}: {bad[0]}; psflut reads only self-contained files "
+                         + ("(copy the data into the file, e.g. with h5copy or h5repack, or "
+                            "pass --allow-external-data)" if not allow_external else ""))
+    return f
+
+
+def numbers_dataset(ds) -> bool:
+    """An HDF5 dataset of plain real numbers: integers or floats, not an enumeration
+    (h5py shows those as integers; their values are labels, not counts)."""
+    import h5py
+
+    return ds.dtype.kind in "iuf" and h5py.check_enum_dtype(ds.dtype) is None
+
+
+def hdf5_sources(path) -> list[Path]:
+    """The other files an HDF5 file's data come from (external links, external raw
+    storage, virtual datasets' sources), resolved beside the file; [] for a
+    self-contained file or one that is not HDF5."""
+    import h5py
+
+    try:
+        with h5py.File(path, "r") as f:
+            return sorted({src for _, src in _outside(f, Path(path))[1]})
+    except (OSError, RuntimeError):
+        return []
+
+
+def _outside(f, path: Path):
+    """(problems, [(what, source path)]) for everything in ``f`` stored in other files."""
+    import h5py
+
+    problems, sources = [], []
+
+    def beside(name):
+        name = name.decode(errors="replace") if isinstance(name, bytes) else str(name)
+        q = Path(name)
+        return q if q.is_absolute() else (path.parent / q)
 
     def link(name, lnk):
         if isinstance(lnk, h5py.ExternalLink):
             problems.append(f"{name!r} is an external link to {lnk.filename}")
+            sources.append((f"the external link {name!r}", beside(lnk.filename)))
 
     def dataset(name, obj):
-        if isinstance(obj, h5py.Dataset):
-            if obj.is_virtual:
-                problems.append(f"dataset {name!r} is virtual (mapped from other files)")
-            elif obj.external:
-                where = obj.external[0][0]
-                where = where.decode(errors="replace") if isinstance(where, bytes) else where
-                problems.append(f"dataset {name!r} is stored outside the file ({where})")
-    try:
-        f.visititems_links(link)
-        if not problems:
-            f.visititems(dataset)
-    except Exception as exc:  # noqa: BLE001 - an object that cannot be opened: damaged
-        f.close()
-        raise OSError(f"damaged or truncated ({type(exc).__name__}: {exc})") from None
-    if problems:
-        f.close()
-        raise InputError(f"{path}: {problems[0]}; psflut reads only self-contained files "
-                         "(copy the data into the file, e.g. with h5copy or h5repack)")
-    return f
+        if not isinstance(obj, h5py.Dataset):
+            return
+        if obj.is_virtual:
+            problems.append(f"dataset {name!r} is virtual (mapped from other files)")
+            sources.extend((f"virtual dataset {name!r}", beside(v.file_name))
+                           for v in obj.virtual_sources() if v.file_name != ".")
+        elif obj.external:
+            problems.append(f"dataset {name!r} is stored outside the file "
+                            f"({beside(obj.external[0][0]).name})")
+            sources.extend((f"dataset {name!r}", beside(e[0])) for e in obj.external)
+    f.visititems_links(link)
+    f.visititems(dataset)
+    return problems, sources
+
+
+def _not_regular(path: Path) -> str:
+    if not path.exists():
+        return "missing"
+    if not path.is_file():
+        return "not a regular file"
+    return ""
+
+
+def check_expansion(path, declared_bytes: int, what: str, limit: float | None = None,
+                    sources=(), option: str = "--max-expansion") -> None:
+    """Refuse a file that declares more than ``limit`` (default :data:`MAX_EXPANSION`)
+    times its own size (with its ``sources``, the files it draws data from) of data,
+    from :data:`EXPANSION_FLOOR_BYTES` on, before anything is read: one line with what
+    it declares and the option that raises the limit."""
+    limit = MAX_EXPANSION if limit is None else limit
+    size = max(sum(Path(q).stat().st_size for q in (path, *sources)), 1)
+    if declared_bytes <= max(EXPANSION_FLOOR_BYTES, limit * size):
+        return
+    raise InputError(f"{path}: declares {what} ({declared_bytes / 1e9:.3g} GB) in a file of "
+                     f"{_size_text(size)}, {declared_bytes / size:,.0f} times its size (a "
+                     f"compressed file of mostly nothing?); reading it means "
+                     f"{declared_bytes / 1e9:.3g} GB of work; {option} "
+                     f"{math.ceil(declared_bytes / size)} reads it anyway")
+
+
+def _size_text(n: int) -> str:
+    for unit, scale in (("GB", 1e9), ("MB", 1e6), ("KB", 1e3)):
+        if n >= scale:
+            return f"{n / scale:.3g} {unit}"
+    return f"{n} bytes"
 
 
 def cache_dir() -> Path:
@@ -75,13 +163,20 @@ def cache_dir() -> Path:
     return (Path(base) if base and os.path.isabs(base) else home / ".cache") / "psflut"
 
 
+#: Write errors that mean "no room": reported as one line naming the file.
+NO_ROOM = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
+
+
 @contextlib.contextmanager
-def atomic_path(path):
+def atomic_path(path, then=None):
     """A unique temporary file beside ``path``, renamed onto it when the block succeeds.
 
     The file is flushed to disk before the rename; on any failure (an exception, Ctrl-C)
     it is removed, so readers only ever see the old file or the complete new one, and
-    concurrent writers never share a temporary file.
+    concurrent writers never share a temporary file. A full disk, a quota or a file-size
+    limit becomes one :class:`OSError` naming ``path``. ``then`` (no arguments) runs
+    after the file is complete and before the rename: what must succeed with it (a
+    MANIFEST line), so that a failure there leaves neither.
 
     Yields
     ------
@@ -98,28 +193,36 @@ def atomic_path(path):
         yield tmp
         with open(tmp, "rb+") as fh:
             os.fsync(fh.fileno())
+        if then is not None:
+            then()
         # mkstemp creates 0600; a finished file gets the usual umask-based mode, so
         # tables and results can be shared (other users, cluster workers).
         os.chmod(tmp, 0o666 & ~_UMASK)
         os.replace(tmp, path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        if exc.errno in NO_ROOM and not isinstance(exc, WriteError):
+            raise write_error(path, exc) from None
+        raise
     except BaseException:
         tmp.unlink(missing_ok=True)  # never leave a half-written file behind
         raise
 
 
 @contextlib.contextmanager
-def atomic_hdf5(path, mode: str = "w", copy_from=None):
+def atomic_hdf5(path, mode: str = "w", copy_from=None, then=None):
     """An HDF5 file for writing, renamed onto ``path`` when the block succeeds.
 
     The file is built in memory (h5py's ``core`` driver; ``copy_from`` is read in first
     for ``mode="r+"``) and written to a temporary file beside ``path`` when the block
     ends, so a failed write (a full disk, a quota) happens in one place: it becomes one
     :class:`OSError` naming ``path``, with h5py's own complaints (its objects print
-    tracebacks as they are freed) sent to the null device.
+    tracebacks as they are freed) sent to the null device. ``then`` as for
+    :func:`atomic_path`.
     """
     import h5py
 
-    with atomic_path(path) as tmp:
+    with atomic_path(path, then) as tmp:
         if copy_from is not None:
             shutil.copyfile(copy_from, tmp)
         f = h5py.File(tmp, mode, driver="core", backing_store=True)
@@ -135,7 +238,23 @@ def atomic_hdf5(path, mode: str = "w", copy_from=None):
         except (RuntimeError, OSError) as exc:
             with stderr_closed():
                 _close(f)
-            raise OSError(f"{path}: cannot write ({one_line(exc)})") from None
+            raise write_error(path, exc) from None
+
+
+class WriteError(OSError):
+    """A failed write, its message naming the file (not renamed by an outer writer)."""
+
+
+def write_error(path, exc: Exception) -> OSError:
+    """One-line :class:`OSError` naming ``path`` for a failed write, with the system's
+    reason (h5py reports a full disk as a RuntimeError whose text holds the errno)."""
+    code = getattr(exc, "errno", None)
+    if code is None:
+        m = re.search(r"errno = (\d+)", str(exc))
+        code = int(m.group(1)) if m else None
+    err = WriteError(f"{path}: cannot write: {os.strerror(code) if code else one_line(exc)}")
+    err.errno = code
+    return err
 
 
 def _close(f) -> None:

@@ -42,7 +42,8 @@ DRIFT_REPORT_PX = 0.1
 def run_calibration(beads, recipe, z_first_nm: float, z_step_nm: float, output,
                     camera: Camera | None = None, noll=None, report=None, roi: int = 15,
                     overwrite: bool = False, progress: bool = True, echo=print,
-                    accept_poor_fit: bool = False) -> dict:
+                    accept_poor_fit: bool = False, allow_external: bool = False,
+                    max_expansion: float | None = None) -> dict:
     """Calibrate ``recipe``'s Zernike coefficients from the bead stack ``beads``.
 
     Parameters
@@ -68,6 +69,8 @@ def run_calibration(beads, recipe, z_first_nm: float, z_step_nm: float, output,
     accept_poor_fit : bool
         Write the recipe even when the model does not fit the stack (``POOR_FIT_P``);
         otherwise that is an :class:`InputError` and nothing is written.
+    allow_external, max_expansion
+        As for :func:`psflut.movie.open_movie`.
 
     Returns
     -------
@@ -88,7 +91,7 @@ def run_calibration(beads, recipe, z_first_nm: float, z_step_nm: float, output,
     if z_step_nm == 0:
         raise InputError("--z-step-nm must not be 0")
     base = Recipe.from_toml(recipe)
-    movie = open_movie(beads)
+    movie = open_movie(beads, allow_external, max_expansion)
     if movie.n_frames > MAX_PLANES:
         raise InputError(f"{beads}: {movie.n_frames} planes; at most {MAX_PLANES}")
     raw = movie.read(0, movie.n_frames)

@@ -337,6 +337,9 @@ def _read_map(path: str, key: str, shape) -> np.ndarray:
                 if key not in f or not isinstance(f[key], h5py.Dataset):
                     raise InputError(f"{p}: no dataset {key!r} ({MAP_KEYS[key]})")
                 ds = f[key]
+                if h5py.check_enum_dtype(ds.dtype) is not None:
+                    raise InputError(f"{p}: camera {key} map must be numbers, not an "
+                                     "enumeration")
                 _check_map(p, key, ds.shape, ds.dtype, shape)  # before reading it
                 arr = ds[()]
         arr = np.asarray(arr, dtype=float)

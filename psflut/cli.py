@@ -15,7 +15,7 @@ import threading
 from pathlib import Path
 
 from . import _stop
-from ._files import atomic_path, check_outputs, stderr_closed
+from ._files import MAX_EXPANSION, atomic_path, check_outputs, stderr_closed
 from .errors import InputError
 
 __all__ = ["main"]
@@ -141,7 +141,9 @@ def _cmd_localize(args) -> int:
                                 box_px=args.box,
                                 polarization_max_photons=args.polarization_max_photons,
                                 params=("xydNb+thetaphi+gamma" if args.fit_mobility
-                                        else "xydNb+thetaphi" if fit_orient else "xydNb"))
+                                        else "xydNb+thetaphi" if fit_orient else "xydNb"),
+                                allow_external_data=args.allow_external_data,
+                                max_expansion=args.max_expansion)
     executor, close = (dask_executor(args.workers, args.scheduler)
                        if (args.workers or args.scheduler) else (None, None))
     try:
@@ -183,8 +185,7 @@ def _cmd_build_tables(args) -> int:
 
     from . import recipes
     from .recipe import Recipe
-    from .table import (PSFTable, TableGrid, build_table, cached_table_path, table_nbytes,
-                        update_manifest)
+    from .table import PSFTable, TableGrid, build_table, cached_table_path, table_nbytes
 
     if args.validate_n < 0:
         raise InputError(f"--validate-n must be >= 0, got {args.validate_n}")
@@ -231,10 +232,9 @@ def _cmd_build_tables(args) -> int:
         t1 = time.perf_counter()
         table.validate(n=args.validate_n, seed=args.seed, progress=True)
         t_val = time.perf_counter() - t1
-    table.save(out)
-    manifest = update_manifest(table, label)
+    table.save(out, listed_as=label)
     print(f"wrote {out}: {out.stat().st_size / 1e6:.1f} MB, built in {t_build:.1f} s; "
-          f"listed in {manifest}")
+          f"listed in {out.parent / 'MANIFEST'}")
     if args.validate_n > 0:
         print(f"validated in {t_val:.1f} s")
         print(table.validation_summary())
@@ -271,6 +271,17 @@ def _cmd_recipe(args) -> int:
     return 0
 
 
+def _reading_options(parser) -> None:
+    """The options that let a movie reach beyond its own file (off by default)."""
+    parser.add_argument("--allow-external-data", action="store_true",
+                        help="read frames stored in other files (HDF5 external links, "
+                        "external storage, virtual datasets; multi-file OME-TIFF); default: "
+                        "refused")
+    parser.add_argument("--max-expansion", type=float, default=MAX_EXPANSION, metavar="RATIO",
+                        help="a compressed movie may declare at most RATIO times its file "
+                        f"size of frames (default {MAX_EXPANSION:g})")
+
+
 def _warm_up(**kwargs) -> None:
     """Compile or load the kernels before anything is timed, on a line of its own
     (stderr, as progress is)."""
@@ -300,7 +311,9 @@ def _cmd_calibrate(args) -> int:
                           args.output, camera=camera, noll=parse_noll_range(args.zernike),
                           report=args.report, roi=args.roi, overwrite=args.overwrite,
                           echo=lambda *a: print(*a, file=sys.stderr),
-                          accept_poor_fit=args.accept_poor_fit)
+                          accept_poor_fit=args.accept_poor_fit,
+                          allow_external=args.allow_external_data,
+                          max_expansion=args.max_expansion)
     res = out["result"]
     print(f"calibrated {len(res.noll)} coefficients from {res.data.shape[0]} beads in "
           f"{out['seconds']:.1f} s ({res.iterations} iterations"
@@ -344,7 +357,7 @@ def _cmd_fit(args) -> int:
     check_outputs({"fit file": args.output}, {"ROI file": args.rois, "table": args.table,
                                               "orientation file": args.orientation},
                   args.overwrite)
-    rois, truth, attrs = read_rois(args.rois)
+    rois, truth, attrs = read_rois(args.rois, args.max_expansion)
     table = PSFTable.open(args.table)
     made_for = attrs.get("optics_sha256")
     if made_for and made_for != table.optics.sha256():
@@ -496,6 +509,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("-o", "--output", required=True, help="calibrated recipe TOML")
     c.add_argument("--report", help="PNG: data vs model for one bead, residuals, "
                    "coefficients with error bars")
+    _reading_options(c)
     c.add_argument("--accept-poor-fit", action="store_true",
                    help="write the recipe even when the model does not fit the stack's planes "
                    "(default: refused, exit 2, nothing written)")
@@ -551,6 +565,9 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--background", type=float, help="mean background per pixel, photons "
                    "(default: from each ROI's rim)")
     f.add_argument("--max-iter", type=int, default=50, help="iterations at most (default 50)")
+    f.add_argument("--max-expansion", type=float, default=MAX_EXPANSION, metavar="RATIO",
+                   help="a compressed ROI file may declare at most RATIO times its size of "
+                   f"data (default {MAX_EXPANSION:g})")
     f.add_argument("-o", "--output", required=True, help="output HDF5 file")
     f.add_argument("--overwrite", action="store_true",
                    help="replace an existing output (never an input)")
@@ -629,6 +646,7 @@ def build_parser() -> argparse.ArgumentParser:
     lo.add_argument("--background", choices=("rim", "median"), default="rim",
                     help="each ROI's background start: its rim (default) or the chunk's "
                     "temporal median")
+    _reading_options(lo)
     lo.add_argument("--resume", action="store_true", help="continue an interrupted run")
     lo.add_argument("--overwrite", action="store_true", help="replace existing outputs "
                     "(never an input)")

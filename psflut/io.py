@@ -25,7 +25,7 @@ from typing import Callable
 import h5py
 import numpy as np
 
-from ._files import atomic_hdf5, atomic_path, read_hdf5
+from ._files import atomic_hdf5, atomic_path, check_expansion, numbers_dataset, read_hdf5
 from ._version import __version__
 from .camera import MAP_KEYS, CameraMaps
 from .errors import InputError
@@ -81,10 +81,12 @@ def write_rois(path, rois, truth=None, optics=None, axial_term="exact", settings
 MAX_ROI_BYTES = 8 << 30
 
 
-def read_rois(path):
+def read_rois(path, max_expansion: float | None = None):
     """Read a ROI stack written by :func:`write_rois`.
 
-    Shapes and sizes are checked before anything is read; a damaged file gives one line.
+    Shapes and sizes are checked before anything is read (a compressed file may declare
+    at most ``max_expansion`` times its size: :func:`psflut._files.check_expansion`); a
+    damaged file gives one line.
 
     Returns
     -------
@@ -101,14 +103,14 @@ def read_rois(path):
         raise InputError(f"{path}: not an HDF5 file ({exc})") from None
     try:
         with f:
-            return _read_rois(f, path)
+            return _read_rois(f, path, max_expansion)
     except InputError:
         raise
     except (OSError, RuntimeError, KeyError, ValueError, TypeError) as exc:
         raise InputError(f"{path}: damaged ROI file ({type(exc).__name__}: {exc})") from None
 
 
-def _read_rois(f, path):
+def _read_rois(f, path, max_expansion=None):
     if f.attrs.get("format") != ROIS_FORMAT:
         raise InputError(f"{path}: not a psflut ROI file (format attribute missing)")
     version = f.attrs.get("format_version", -1)
@@ -119,16 +121,19 @@ def _read_rois(f, path):
     if not isinstance(rois, h5py.Dataset) or rois.ndim != 3 or rois.shape[1] != rois.shape[2]:
         raise InputError(f"{path}: rois must have shape (n, roi, roi), got "
                          f"{getattr(rois, 'shape', None)}")
-    if rois.dtype.kind not in "iuf" or 8 * rois.size > MAX_ROI_BYTES:
+    if not numbers_dataset(rois) or 8 * rois.size > MAX_ROI_BYTES:
         raise InputError(f"{path}: rois of {rois.shape} {rois.dtype}: must be numbers, at "
                          f"most {MAX_ROI_BYTES >> 30} GB")
     n = rois.shape[0]
-    truth = {}
-    for k, v in (f["truth"].items() if isinstance(f.get("truth"), h5py.Group) else ()):
+    columns = dict(f["truth"].items() if isinstance(f.get("truth"), h5py.Group) else ())
+    for k, v in columns.items():
         if not isinstance(v, h5py.Dataset) or v.shape != (n,):
             raise InputError(f"{path}: truth/{k} must be one value per ROI ({n},), got "
                              f"{getattr(v, 'shape', None)}")
-        truth[k] = v[...]
+    check_expansion(path, rois.size * rois.dtype.itemsize
+                    + sum(v.size * v.dtype.itemsize for v in columns.values()),
+                    f"{n} ROIs of {rois.shape[1]} x {rois.shape[2]} px", max_expansion)
+    truth = {k: v[...] for k, v in columns.items()}
     return rois[...].astype(float), truth, dict(f.attrs)
 
 

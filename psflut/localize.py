@@ -40,7 +40,7 @@ from . import _stop
 from ._kernels import _flags
 from ._kernels import detect as _detect
 from ._checks import check_choice, check_int, check_number, check_roi_size
-from ._files import atomic_path, check_outputs, fingerprint
+from ._files import MAX_EXPANSION, NO_ROOM, atomic_path, check_outputs, fingerprint
 from ._roi import cut_out
 from ._warmup import one_time, warm_up_fit
 from .camera import Camera, CameraMaps
@@ -122,6 +122,12 @@ class LocalizeSettings:
         rule: maxima of the net gradient (the image gradient projected onto the unit
         vectors towards a ``box_px`` box's centre, summed) above ``min_net_gradient``
         (photons per pixel, on photon-converted frames).
+    allow_external_data : bool
+        Read movies whose frames are stored in other files (HDF5 external links,
+        external storage, virtual datasets; multi-file OME-TIFF); those files are
+        fingerprinted into the run's identity, so ``--resume`` refuses changed data.
+    max_expansion : float
+        A compressed movie may declare at most this many times its file size of frames.
     """
 
     chunk_frames: int = 200
@@ -138,6 +144,8 @@ class LocalizeSettings:
     detector: str = "dog"
     box_px: int = 7
     min_net_gradient: float = 5000.0
+    allow_external_data: bool = False
+    max_expansion: float = MAX_EXPANSION
 
     def __post_init__(self):
         check_choice(self.detector, "detector", ("dog", "gradient"))
@@ -151,6 +159,7 @@ class LocalizeSettings:
                      low_open=True)
         check_number(self.min_net_gradient, "min_net_gradient (--min-net-gradient, photons)",
                      0.0, low_open=True)
+        check_number(self.max_expansion, "max_expansion (--max-expansion)", 1.0)
         if self.polarization_max_photons is not None:
             check_number(self.polarization_max_photons,
                          "polarization_max_photons (--polarization-max-photons)", 0.0,
@@ -519,6 +528,17 @@ def _channel_photons(frames_adu, camera: CameraMaps, frame, rows, cols, roi):
     return photons.sum(axis=(1, 2)) - np.median(rim, axis=1) * roi * roi
 
 
+def _open_movie(path, settings: LocalizeSettings):
+    return open_movie(path, settings.allow_external_data, settings.max_expansion)
+
+
+def _external_content(paths, settings: LocalizeSettings) -> dict:
+    """Fingerprints of the other files the movies' frames come from
+    (``allow_external_data``): a resumed run refuses data that changed behind a link."""
+    return {str(q): fingerprint(q) for p in paths
+            for q in _open_movie(p, settings).sources}
+
+
 def process_chunk(movie_path, table_path, camera: Camera, settings: LocalizeSettings,
                   start: int, stop: int, orientation_path=None, radius_px: float = 3.0,
                   polarization=None):
@@ -527,7 +547,7 @@ def process_chunk(movie_path, table_path, camera: Camera, settings: LocalizeSett
     ``polarization``: two movie paths (excitation polarised along x, along y), frame for
     frame with the movie, instead of an orientation file or constants.
     """
-    movie = open_movie(movie_path)
+    movie = _open_movie(movie_path, settings)
     table = _open_table(str(table_path))
     roi = settings.roi or table.config.roi_max_px
     maps = _camera_maps(camera, movie.shape, _map_stamp(camera))
@@ -538,7 +558,7 @@ def process_chunk(movie_path, table_path, camera: Camera, settings: LocalizeSett
     orient = _open_orientations(str(orientation_path), radius_px) if orientation_path else None
     pol = None
     if polarization is not None:
-        pol = [open_movie(p).read(start, stop) for p in polarization]
+        pol = [_open_movie(p, settings).read(start, stop) for p in polarization]
     offset_gain = maps.arrays()[:2]
     if settings.background == "median":  # of the photons, before missing pixels are filled
         photons = np.empty(frames.shape)
@@ -739,7 +759,7 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
     if radius_px is not None:
         check_number(radius_px, "radius_px (--match-radius, px)", 0.0, low_open=True)
     formats = check_formats(formats)
-    movie = open_movie(movie_path)            # one-line errors before any work
+    movie = _open_movie(movie_path, settings)            # one-line errors before any work
     table_path = table_path_of(table_path, echo=echo, progress=progress)
     table = _open_table(table_path)
     if radius_px is None:
@@ -771,7 +791,7 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
         if orientation_path is not None or len(polarization) != 2:
             raise InputError("--polarization takes two movies and excludes --orientation")
         for p in polarization:
-            m = open_movie(p)
+            m = _open_movie(p, settings)
             if (m.n_frames, m.shape) != (movie.n_frames, movie.shape):
                 raise InputError(f"{p}: {m.n_frames} frames of {m.shape}, the movie has "
                                  f"{movie.n_frames} of {movie.shape}")
@@ -797,6 +817,8 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
     check_outputs({**outputs, "parts folder": parts}, inputs, overwrite=True)
     check_outputs(outputs, {}, overwrite=overwrite)
     lock = _RunLock(parts, output) if parts.exists() else None
+    before = {p: _stamp_of(p) for p in outputs.values()}
+    created = False
     try:
         if parts.exists() and not resume:
             if not overwrite:
@@ -825,7 +847,10 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
                                    orientation_path),
                                "radius_px": radius_px, "polarization": str(polarization),
                                "polarization_content": [fingerprint(p) for p in
-                                                        polarization or ()]}, sort_keys=True)
+                                                        polarization or ()],
+                               "external_content": _external_content(
+                                   [movie_path, *(polarization or ())], settings)},
+                              sort_keys=True)
         run_id = hashlib.sha256(identity.encode()).hexdigest()
         created = not parts.exists()
         parts.mkdir(exist_ok=True)
@@ -942,9 +967,35 @@ def localize(movie_path, table_path, output, camera: Camera | None = None,
         shutil.rmtree(parts)
         summary["written"] = [str(p) for p in written]
         return summary
+    except OSError as exc:
+        if exc.errno not in NO_ROOM:
+            raise
+        raise _no_room(exc, parts, created, before) from None
     finally:
         if lock is not None:
             lock.release()
+
+
+def _stamp_of(path: Path):
+    return path.stat().st_mtime_ns if path.exists() else None
+
+
+def _no_room(exc: OSError, parts: Path, created: bool, before: dict) -> OSError:
+    """A full disk: what this run wrote of its outputs goes, its finished chunks stay for
+    --resume (none: the parts folder it created goes too); one line that says so."""
+    for p, stamp in before.items():
+        if _stamp_of(p) != stamp:
+            p.unlink(missing_ok=True)
+    done = len(list(parts.glob("chunk_*.h5"))) if parts.is_dir() else 0
+    if done == 0 and created:
+        shutil.rmtree(parts, ignore_errors=True)
+        kept = "nothing was kept"
+    else:
+        kept = (f"{done} finished chunk(s) are kept in {parts}: free space and continue with "
+                "--resume")
+    out = OSError(f"{exc}; {kept}")
+    out.errno = exc.errno
+    return out
 
 
 class _RunLock:
@@ -1048,7 +1099,7 @@ def _polarization_max_photons(movie, polarization, maps, settings, roi,
     ``n_sample`` frames spread over the movie (the same for every chunk)."""
     frames = np.unique(np.linspace(0, movie.n_frames - 1, min(n_sample, movie.n_frames))
                        .round().astype(int))
-    channels = [open_movie(p) for p in polarization]
+    channels = [_open_movie(p, settings) for p in polarization]
     read_var = maps.read_variance_photons2
     bright = []
     for f in frames:

@@ -18,7 +18,7 @@ import h5py
 import numpy as np
 import tifffile
 
-from ._files import read_hdf5
+from ._files import check_expansion, hdf5_sources, numbers_dataset, read_hdf5
 from .errors import InputError
 
 __all__ = ["Movie", "open_movie", "MAX_FRAME_PIXELS"]
@@ -35,8 +35,10 @@ class Movie:
     their own :class:`Movie` from the path.
     """
 
-    def __init__(self, path, kind, n_frames, shape, reader, pixel_size_nm=None):
+    def __init__(self, path, kind, n_frames, shape, reader, pixel_size_nm=None, sources=()):
         self.path = Path(path)
+        #: Other files the frames are read from (``allow_external``), for fingerprints.
+        self.sources = list(sources)
         #: Pixel size recorded in the file (OME-TIFF PhysicalSizeX), nm, or None.
         self.pixel_size_nm = pixel_size_nm
         self.kind = kind
@@ -72,8 +74,21 @@ class Movie:
         return f"Movie({str(self.path)!r}, {self.kind}, {self.n_frames} x {self.shape})"
 
 
-def open_movie(path) -> Movie:
-    """Open a TIFF/OME-TIFF, .npy or HDF5 movie; one-line errors for unreadable files."""
+def open_movie(path, allow_external: bool = False, max_expansion: float | None = None) \
+        -> Movie:
+    """Open a TIFF/OME-TIFF, .npy or HDF5 movie; one-line errors for unreadable files.
+
+    Parameters
+    ----------
+    path : path
+    allow_external : bool
+        Read frames stored in other files (HDF5 external links, external storage,
+        virtual datasets; multi-file OME-TIFF); refused by default. They are listed in
+        :attr:`Movie.sources`.
+    max_expansion : float, optional
+        A compressed file may declare at most this many times its size of frames
+        (default :data:`psflut._files.MAX_EXPANSION`).
+    """
     p = Path(path)
     if not p.is_file():
         raise InputError(f"{p}: movie not found")
@@ -81,12 +96,12 @@ def open_movie(path) -> Movie:
         p.suffix.lower()
     try:
         if suffix in (".tif", ".tiff", ".ome.tif"):
-            return _tiff(p)
+            return _tiff(p, allow_external, max_expansion)
         if suffix == ".npy":
             arr = np.load(p, mmap_mode="r", allow_pickle=False)
             return _array(p, "npy", arr)
         if suffix in (".h5", ".hdf5"):
-            return _hdf5(p)
+            return _hdf5(p, allow_external, max_expansion)
     except InputError:
         raise
     except Exception as exc:  # noqa: BLE001 - any parser failure is the file's fault
@@ -114,7 +129,11 @@ def _array(p, kind, arr):
     return Movie(p, kind, arr.shape[0], arr.shape[1:], lambda a, b: arr[a:b])
 
 
-def _tiff(p):
+def _frames_text(shape, dtype) -> str:
+    return f"{shape[0]} frames of {shape[1]} x {shape[2]} {np.dtype(dtype).name}"
+
+
+def _tiff(p, allow_external=False, max_expansion=None):
     with _quiet_tifffile(), tifffile.TiffFile(p) as tf:
         if len(tf.series) > 1:  # also pages of unequal size: tifffile splits them apart
             shapes = ", ".join(str(tuple(s.shape)) for s in tf.series[:3])
@@ -128,21 +147,45 @@ def _tiff(p):
             shape = (1,) + tuple(shape)
         if len(shape) != 3:
             raise InputError(f"{p}: expected one stack of 2-D frames, got shape {shape}")
-        _check_tiff_complete(p, tf, series, shape)
-    try:
-        with _quiet_tifffile():
-            arr = tifffile.memmap(p, mode="r")
-        movie = _array(p, "tiff", arr.reshape(shape))
-        movie.pixel_size_nm = pixel_nm
-        return movie
-    except (ValueError, OSError):
-        pass  # compressed or tiled: page by page
+        sources = _tiff_sources(p, tf, series, allow_external)
+        if not sources:
+            _check_tiff_complete(p, tf, series, shape)
+        check_expansion(p, series.nbytes, _frames_text(shape, series.dtype), max_expansion,
+                        sources)
+    if not sources:
+        try:
+            with _quiet_tifffile():
+                arr = tifffile.memmap(p, mode="r")
+            movie = _array(p, "tiff", arr.reshape(shape))
+            movie.pixel_size_nm = pixel_nm
+            return movie
+        except (ValueError, OSError):
+            pass  # compressed or tiled: page by page
 
     def read(a, b):
-        with tifffile.TiffFile(p) as tf:
-            return np.stack([tf.pages[i].asarray() for i in range(a, b)]) if b > a else \
-                np.empty((0,) + shape[1:])
-    return Movie(p, "tiff", shape[0], shape[1:], read, pixel_nm)
+        if b == a:
+            return np.empty((0,) + shape[1:])
+        with _quiet_tifffile(), tifffile.TiffFile(p) as tf:  # every file of a multi-file series
+            return tf.asarray(key=range(a, b), series=0).reshape((b - a,) + shape[1:])
+    return Movie(p, "tiff", shape[0], shape[1:], read, pixel_nm, sources)
+
+
+def _tiff_sources(p, tf, series, allow_external) -> list[Path]:
+    """The other files of a multi-file OME-TIFF series (refused unless allowed; every
+    frame must be there)."""
+    pages = list(series.pages)
+    files = sorted({Path(pg.parent.filehandle.path) for pg in pages if pg is not None}
+                   - {Path(tf.filehandle.path)})
+    if not files and None not in pages:
+        return []
+    if not allow_external:
+        names = ", ".join(f.name for f in files) or "files it cannot find"
+        raise InputError(f"{p}: a multi-file OME-TIFF (frames also in {names}); psflut reads "
+                         "one file: join them, or pass --allow-external-data")
+    if None in pages:
+        raise InputError(f"{p}: frame {pages.index(None)} of the multi-file OME-TIFF is "
+                         "missing (one of its files is not there)")
+    return files
 
 
 def _check_tiff_complete(p, tf, series, shape) -> None:
@@ -179,8 +222,9 @@ def _quiet_tifffile():
         logger.setLevel(level)
 
 
-def _hdf5(p):
-    with read_hdf5(p) as f:
+def _hdf5(p, allow_external=False, max_expansion=None):
+    sources = hdf5_sources(p) if allow_external else []
+    with read_hdf5(p, allow_external) as f:
         if "movie" in f:
             name = "movie"
         else:
@@ -191,15 +235,18 @@ def _hdf5(p):
         ds = f[name]
         if not isinstance(ds, h5py.Dataset) or ds.ndim != 3:
             raise InputError(f"{p}: dataset {name!r} must be (frames, height, width)")
-        if ds.dtype.kind not in "iuf":
-            raise InputError(f"{p}: movie data must be numbers, got {ds.dtype}")
+        if not numbers_dataset(ds):
+            kind = "an enumeration" if ds.dtype.kind in "iu" else ds.dtype
+            raise InputError(f"{p}: movie data must be numbers, got {kind}")
         n, shape = ds.shape[0], ds.shape[1:]
         _check_shape(p, (n, *shape))
+        check_expansion(p, ds.size * ds.dtype.itemsize, _frames_text(ds.shape, ds.dtype),
+                        max_expansion, sources)
 
     def read(a, b):
-        with read_hdf5(p) as f:
+        with read_hdf5(p, allow_external) as f:
             return f[name][a:b]
-    return Movie(p, "hdf5", n, shape, read)
+    return Movie(p, "hdf5", n, shape, read, sources=sources)
 
 
 def _ome_pixel_nm(xml, path="OME-TIFF"):

@@ -755,15 +755,25 @@ class PSFTable:
         return hints
 
     # -- files ------------------------------------------------------------------------
-    def save(self, path) -> Path:
+    def save(self, path, listed_as: str | None = None) -> Path:
         """Write the table (HDF5 format version 1) atomically (a temporary file renamed).
+
+        Parameters
+        ----------
+        path : path
+        listed_as : str, optional
+            Also list the table in the MANIFEST beside it with this recipe label
+            (:func:`update_manifest`), before the rename: when either fails (a full disk),
+            neither is written.
 
         Returns
         -------
         Path
         """
         path = Path(path)
-        with atomic_hdf5(path) as f:
+        then = None if listed_as is None else (
+            lambda: update_manifest(self, listed_as, path=path))
+        with atomic_hdf5(path, then=then) as f:
             a = f.attrs
             a["format"] = TABLE_FORMAT
             a["format_version"] = TABLE_FORMAT_VERSION
@@ -998,7 +1008,6 @@ def build_or_open(recipe, path, validate_n: int = 500, progress: bool = True,
     table = build_table(rec, progress=progress)
     if validate_n:
         table.validate(n=validate_n, progress=progress)
-    table.save(path)
     if recipe is None:
         label = "built-in default"
     elif _recipes.builtin(recipe):
@@ -1007,7 +1016,7 @@ def build_or_open(recipe, path, validate_n: int = 500, progress: bool = True,
         label = str(recipe)
     else:
         label = f"recipe {rec.sha256()[:16]}"
-    update_manifest(table, label)
+    table.save(path, listed_as=label)
     return table, True
 
 
@@ -1018,15 +1027,16 @@ def _write_validation(f, report: dict) -> None:
         f.create_group("validation").attrs.update(report)
 
 
-def update_manifest(table: PSFTable, recipe_label: str, manifest=None) -> Path:
+def update_manifest(table: PSFTable, recipe_label: str, manifest=None, path=None) -> Path:
     """Add or replace a table's line in ``MANIFEST`` beside it (tab-separated).
 
     Columns: name, sha256 (of the coefficients, as in the file's ``checksum``), recipe,
-    psflut version, created.
+    psflut version, created. ``path``: the table's file (default ``table.path``).
     """
-    if table.path is None:
+    path = Path(path) if path is not None else table.path
+    if path is None:
         raise InputError("save the table before adding it to a MANIFEST")
-    manifest = Path(manifest) if manifest else table.path.parent / "MANIFEST"
+    manifest = Path(manifest) if manifest else path.parent / "MANIFEST"
     header = "# name\tsha256\trecipe\tpsflut_version\tcreated"
     # Concurrent builds serialise their read-modify-write on a lock file.
     with open(manifest.with_name(manifest.name + ".lock"), "w") as lock:
@@ -1034,8 +1044,8 @@ def update_manifest(table: PSFTable, recipe_label: str, manifest=None) -> Path:
         lines = []
         if manifest.exists():
             lines = [ln for ln in manifest.read_text().splitlines() if ln
-                     and not ln.startswith("#") and ln.split("\t")[0] != table.path.name]
-        lines.append("\t".join([table.path.name, table.sha256, recipe_label, __version__,
+                     and not ln.startswith("#") and ln.split("\t")[0] != path.name]
+        lines.append("\t".join([path.name, table.sha256, recipe_label, __version__,
                                 table.meta.get("created", _now())]))
         with atomic_path(manifest) as tmp:
             tmp.write_text("\n".join([header, *sorted(lines)]) + "\n")

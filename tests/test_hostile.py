@@ -38,6 +38,17 @@ def _one_line(capsys, argv, *needles):
     return err
 
 
+def _last_line(capsys, argv, *needles):
+    """Exit 2, no traceback, and the error as the last line (after progress bars)."""
+    rc = main(argv)
+    err = capsys.readouterr().err
+    last = err.replace("\r", "\n").strip().splitlines()[-1]
+    assert rc == 2 and "Traceback" not in err, err
+    for needle in needles:
+        assert needle in last, err
+    return last
+
+
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory, default_table_file):
     d = tmp_path_factory.mktemp("hostile")
@@ -185,6 +196,182 @@ def test_tables_roi_files_and_camera_maps_with_data_elsewhere_are_refused(
             Camera.from_toml(cam).maps(SHAPE)
 
 
+# -- row 9: external data only when asked for, fingerprinted for --resume -----------------
+def test_external_movie_data_is_read_when_allowed_and_resume_sees_it_change(
+        scene, tmp_path, capsys, monkeypatch):
+    """--allow-external-data reads a movie behind an external link exactly as the file
+    itself; its source is part of the run's identity, so a --resume after the linked data
+    changed is refused instead of mixing frames. Sources that are missing or not regular
+    files (/dev/zero: endless data) are refused even when allowed."""
+    import psflut.localize as loc
+
+    d, movie, _, table = scene
+    src = tmp_path / "source.h5"
+    with h5py.File(src, "w") as f:
+        f["movie"] = movie.astype(np.float32)
+    link = tmp_path / "link.h5"
+    with h5py.File(link, "w") as f:
+        f["movie"] = h5py.ExternalLink(src.name, "movie")  # relative: beside the file
+    assert open_movie(link, allow_external=True).sources == [src]
+    (tmp_path / "cam.toml").write_text("[camera]\nbaseline = 0.0\n")  # photons, said so
+    argv = ["--table", str(table), "--theta", "1", "--phi", "0.5", "--chunk-frames", "1",
+            "--camera", str(tmp_path / "cam.toml")]
+    assert main(["localize", str(src), *argv, "-o", str(tmp_path / "own.h5")]) == 0
+    assert main(["localize", str(link), *argv, "--allow-external-data",
+                 "-o", str(tmp_path / "linked.h5")]) == 0
+    own, linked = (read_localizations(tmp_path / n)[0] for n in ("own.h5", "linked.h5"))
+    for k in own:
+        np.testing.assert_array_equal(own[k], linked[k])
+    # interrupted after the first chunk (as Ctrl-C would), then the source changes
+    real = loc.write_part
+    calls = []
+
+    def write_then_stop(*args, **kwargs):
+        calls.append(1)
+        if len(calls) > 1:
+            raise KeyboardInterrupt
+        real(*args, **kwargs)
+    monkeypatch.setattr(loc, "write_part", write_then_stop)
+    out = tmp_path / "resumed.h5"
+    run = ["localize", str(link), *argv, "--allow-external-data", "-o", str(out)]
+    assert main(run) == 130
+    monkeypatch.setattr(loc, "write_part", real)
+    capsys.readouterr()
+    with h5py.File(src, "r+") as f:
+        f["movie"][...] = movie[::-1].astype(np.float32)
+    _one_line(capsys, [*run, "--resume"], "other inputs or settings")
+    with h5py.File(src, "r+") as f:  # back as it was: the run continues
+        f["movie"][...] = movie.astype(np.float32)
+    os.utime(src, ns=(0, 0))  # and its fingerprint still differs (time): refused again
+    _one_line(capsys, [*run, "--resume"], "other inputs or settings")
+    # sources that are not data even when allowed
+    zero = tmp_path / "zero.h5"
+    with h5py.File(zero, "w") as f:
+        f.create_dataset("movie", shape=(4, *SHAPE), dtype=np.float32,
+                         external=[("/dev/zero", 0, h5py.h5f.UNLIMITED)])
+    for label, path in _external_variants(tmp_path, movie.astype(np.float32), "movie")[2:]:
+        with pytest.raises(InputError, match="missing"):
+            open_movie(path, allow_external=True)
+    with pytest.raises(InputError, match="/dev/zero, which is not a regular file"):
+        open_movie(zero, allow_external=True)
+
+
+def test_multi_file_ome_tiffs_are_refused_unless_allowed(tmp_path):
+    """A multi-file OME-TIFF names other files for some frames: refused by default (it
+    gave an IndexError), read whole when allowed, refused when one of its files is gone."""
+    import uuid
+
+    ids = [f"urn:uuid:{uuid.UUID(int=k)}" for k in (1, 2)]
+    data = np.random.default_rng(5).integers(0, 100, (4, 32, 32)).astype(np.uint16)
+    for k, name in enumerate(("a.ome.tif", "b.ome.tif")):
+        xml = (f'<?xml version="1.0" encoding="UTF-8"?><OME xmlns="http://www.openmicroscopy'
+               f'.org/Schemas/OME/2016-06" UUID="{ids[k]}"><Image ID="Image:0"><Pixels '
+               'ID="Pixels:0" DimensionOrder="XYZCT" Type="uint16" SizeX="32" SizeY="32" '
+               'SizeZ="1" SizeC="1" SizeT="4"><Channel ID="Channel:0" SamplesPerPixel="1"/>'
+               f'<TiffData FirstT="0" IFD="0" PlaneCount="2"><UUID FileName="a.ome.tif">'
+               f'{ids[0]}</UUID></TiffData><TiffData FirstT="2" IFD="0" PlaneCount="2"><UUID '
+               f'FileName="b.ome.tif">{ids[1]}</UUID></TiffData></Pixels></Image></OME>')
+        tifffile.imwrite(tmp_path / name, data[2 * k:2 * k + 2], description=xml,
+                         metadata=None)
+    a = tmp_path / "a.ome.tif"
+    with pytest.raises(InputError, match="multi-file OME-TIFF .frames also in b.ome.tif"):
+        open_movie(a)
+    movie = open_movie(a, allow_external=True)
+    assert movie.sources == [tmp_path / "b.ome.tif"]
+    np.testing.assert_array_equal(movie.read(0, 4), data)
+    np.testing.assert_array_equal(movie.read(1, 3), data[1:3])
+    (tmp_path / "b.ome.tif").unlink()
+    with pytest.raises(InputError, match="frame 2 of the multi-file OME-TIFF is missing"):
+        open_movie(a, allow_external=True)
+
+
+# -- rows 15, 16: a full disk ------------------------------------------------------------
+def _full_disk(monkeypatch, pattern):
+    """os.fsync fails with ENOSPC for files whose name contains ``pattern`` (as a full
+    disk reports it when the data reach the device)."""
+    import errno
+
+    real = os.fsync
+
+    def fsync(fd):
+        if pattern in os.readlink(f"/proc/self/fd/{fd}"):
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(fd)
+    monkeypatch.setattr(os, "fsync", fsync)
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self/fd"), reason="needs /proc (Linux)")
+@pytest.mark.parametrize("fails", ["table", "MANIFEST"])
+def test_a_full_disk_while_building_a_table_leaves_nothing(tmp_path, capsys, monkeypatch,
+                                                           fails):
+    """The table and its MANIFEST line are written together: when either write fails,
+    one line names the file and neither the table, nor a MANIFEST, nor a temporary file
+    is left."""
+    out = tmp_path / "t.h5"
+    _full_disk(monkeypatch, ".t.h5." if fails == "table" else ".MANIFEST.")
+    last = _last_line(capsys, ["build-tables", "default", "-o", str(out), "--validate-n", "0"])
+    assert last.endswith(f"{tmp_path / ('t.h5' if fails == 'table' else 'MANIFEST')}: cannot "
+                         "write: No space left on device"), last
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["MANIFEST.lock"] * (
+        fails == "MANIFEST")
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self/fd"), reason="needs /proc (Linux)")
+def test_a_full_disk_while_localizing_keeps_only_finished_chunks(scene, tmp_path, capsys,
+                                                                 monkeypatch):
+    """No room for the first chunk: one line, nothing left. No room for the output: the
+    finished chunks stay, the line says --resume, and --resume then writes the same
+    localizations as an undisturbed run."""
+    d, movie, _, table = scene
+    np.save(tmp_path / "m.npy", movie)
+    argv = ["localize", str(tmp_path / "m.npy"), "--table", str(table), "--theta", "1",
+            "--phi", "0.5", "--chunk-frames", "1", "--format", "native,picasso"]
+    assert main([*argv, "-o", str(tmp_path / "ref.h5")]) == 0
+    capsys.readouterr()
+    with monkeypatch.context() as m:
+        _full_disk(m, ".chunk_")
+        _last_line(capsys, [*argv, "-o", str(tmp_path / "a.h5")], "h5: cannot write: No "
+                   "space left on device; nothing was kept")
+    assert not list(tmp_path.glob("a*"))
+    with monkeypatch.context() as m:
+        _full_disk(m, ".b_locs.hdf5.")  # the Picasso file, after the native one
+        _last_line(capsys, [*argv, "-o", str(tmp_path / "b.h5")], "b_locs.hdf5: cannot write",
+                   "4 finished chunk(s) are kept", "--resume")
+    assert sorted(p.name for p in tmp_path.glob("b*")) == ["b.h5.parts"]
+    assert main([*argv, "-o", str(tmp_path / "b.h5"), "--resume"]) == 0
+    ref, got = (read_localizations(tmp_path / n)[0] for n in ("ref.h5", "b.h5"))
+    for k in ref:
+        np.testing.assert_array_equal(ref[k], got[k])
+
+
+# -- row 18: small files that declare a lot -----------------------------------------------
+def test_small_files_declaring_much_data_are_refused_before_reading(default_table_file,
+                                                                   tmp_path, capsys):
+    """A 12 kB gzip HDF5 declaring 80,000 frames of 1024 x 1024 (168 GB of float16) and
+    a 6 kB ROI file declaring 1.7 GB: refused with what they declare and the option that
+    raises the limit; with the limit raised, the movie reaches the next check."""
+    movie = tmp_path / "big.h5"
+    with h5py.File(movie, "w") as f:
+        f.create_dataset("movie", shape=(80_000, 1024, 1024), dtype=np.float16,
+                         chunks=(1, 1024, 1024), compression="gzip")
+        f["movie"][0] = 1.0  # one stored chunk: the file stays tiny
+    assert movie.stat().st_size < 20_000
+    with pytest.raises(InputError, match="declares 80000 frames of 1024 x 1024 float16 "
+                       r"\(168 GB\).*--max-expansion"):
+        open_movie(movie)
+    assert open_movie(movie, max_expansion=1e9).n_frames == 80_000
+    rois = tmp_path / "rois.h5"
+    with h5py.File(rois, "w") as f:
+        f.attrs["format"], f.attrs["format_version"] = "psflut-rois", 1
+        f.create_dataset("rois", shape=(700_000, 17, 17), dtype=np.float64,
+                         chunks=(1000, 17, 17), compression="gzip")
+    assert rois.stat().st_size < 10_000
+    err = _one_line(capsys, ["fit", str(rois), "--table", str(default_table_file), "--theta", "1",
+                             "--phi", "0.5", "-o", str(tmp_path / "f.h5")],
+                    "700000 ROIs of 17 x 17 px", "--max-expansion")
+    assert "1.62 GB" in err, err
+
+
 # -- rows 2, 3, 17, 19: implausible numbers ------------------------------------------------
 @pytest.mark.parametrize("changes, match", [
     ({"wavelength_nm": 1e-3}, "wavelength_nm"), ({"pixel_size_nm": 1e6}, "pixel_size_nm"),
@@ -301,9 +488,10 @@ def test_a_tiny_file_declaring_huge_frames_is_refused_before_any_work(default_ta
         f.create_dataset("movie", shape=(400, 16384, 16384), dtype=np.uint16,
                          chunks=(1, 256, 256), compression="gzip")
     assert p.stat().st_size < 100_000
-    err = _one_line(capsys, ["localize", str(p), "--table", str(default_table_file),
-                             "--theta", "1", "--phi", "0.5", "-o", str(tmp_path / "l.h5")],
-                    "GiB", "--chunk-frames 8 ")
+    argv = ["localize", str(p), "--table", str(default_table_file), "--theta", "1",
+            "--phi", "0.5", "-o", str(tmp_path / "l.h5")]
+    _one_line(capsys, argv, "400 frames of 16384 x 16384 uint16", "--max-expansion")
+    err = _one_line(capsys, [*argv, "--max-expansion", "1e9"], "GiB", "--chunk-frames 8 ")
     assert "400 frames" not in err  # the chunk (200 frames), not the movie
     assert not list(tmp_path.glob("l.h5*"))
 
@@ -318,3 +506,24 @@ def test_ome_pixel_sizes_in_any_length_unit_are_checked(unit, nm):
     assert _ome_pixel_nm(xml) == pytest.approx(nm)
     with pytest.raises(InputError, match="not a length unit"):
         _ome_pixel_nm('<Pixels PhysicalSizeX="1" PhysicalSizeXUnit="in" />', "m.ome.tif")
+
+
+# -- enumerations: integers that are labels --------------------------------------------
+def test_hdf5_enumerations_are_not_read_as_numbers(tmp_path):
+    """h5py shows an enum dataset as integers; its values are labels, not ADU or photons:
+    refused for movies, ROI files and camera maps."""
+    enum = h5py.enum_dtype({"dark": 0, "bright": 1}, basetype="u1")
+    with h5py.File(tmp_path / "m.h5", "w") as f:
+        f.create_dataset("movie", data=np.ones((2, *SHAPE), np.uint8), dtype=enum)
+    with pytest.raises(InputError, match="movie data must be numbers, got an enumeration"):
+        open_movie(tmp_path / "m.h5")
+    with h5py.File(tmp_path / "r.h5", "w") as f:
+        f.attrs["format"], f.attrs["format_version"] = "psflut-rois", 1
+        f.create_dataset("rois", data=np.ones((2, 7, 7), np.uint8), dtype=enum)
+    with pytest.raises(InputError, match="must be numbers"):
+        read_rois(tmp_path / "r.h5")
+    with h5py.File(tmp_path / "c.h5", "w") as f:
+        f.create_dataset("variance", data=np.ones(SHAPE, np.uint8), dtype=enum)
+    (tmp_path / "cam.toml").write_text('[camera]\nvariance = "c.h5"\n')
+    with pytest.raises(InputError, match="enumeration"):
+        Camera.from_toml(tmp_path / "cam.toml").maps(SHAPE)
