@@ -19,7 +19,7 @@ from .errors import InputError
 
 __all__ = ["atomic_path", "atomic_hdf5", "stderr_closed", "one_line", "check_outputs",
            "fingerprint", "cache_dir", "read_hdf5", "hdf5_sources", "check_expansion",
-           "MAX_EXPANSION"]
+           "MAX_EXPANSION", "NO_ROOM", "write_error", "WriteError"]
 
 _UMASK = os.umask(0o022)  # read once at import (os.umask only reads by setting)
 os.umask(_UMASK)
@@ -38,26 +38,28 @@ def read_hdf5(path, allow_external: bool = False, **kwargs):
     dataset stored in other files (external raw storage) or a virtual dataset (data
     mapped from other files) would make psflut read files the user never named.
 
-    ``allow_external`` accepts them when every file they name is a regular file that
-    exists (a virtual dataset's missing source would read as zeros; /dev/zero as
-    endless data): see :func:`hdf5_sources`.
+    ``allow_external`` accepts them when every file they name holds what it should: a
+    regular file (not a pipe or ``/dev/zero``: endless data), long enough for the
+    external storage declared, an HDF5 file holding the linked object or the virtual
+    source's dataset at its shape (a missing one would read as fill values), and itself
+    self-contained (one level only). See :func:`hdf5_sources`.
     """
     import h5py
 
     f = h5py.File(path, "r", **kwargs)
     try:
         problems, sources = _outside(f, Path(path))
+        bad = problems[:1] if not allow_external else [
+            why for why in (_source_problem(*src) for src in sources) if why][:1]
     except Exception as exc:  # noqa: BLE001 - an object that cannot be opened: damaged
         f.close()
         raise OSError(f"damaged or truncated ({type(exc).__name__}: {exc})") from None
-    bad = problems[:1] if not allow_external else [
-        f"{what} names {src}, which is {why}" for what, src in sources
-        for why in [_not_regular(src)] if why]
     if bad:
         f.close()
-        raise InputError(f"{path}: {bad[0]}; psflut reads only self-contained files "
-                         + ("(copy the data into the file, e.g. with h5copy or h5repack, or "
-                            "pass --allow-external-data)" if not allow_external else ""))
+        raise InputError(f"{path}: {bad[0]}; " + (
+            "psflut reads only self-contained files (copy the data into the file, e.g. with "
+            "h5copy or h5repack, or pass --allow-external-data)" if not allow_external else
+            "--allow-external-data reads only sources that hold the data"))
     return f
 
 
@@ -70,56 +72,107 @@ def numbers_dataset(ds) -> bool:
 
 
 def hdf5_sources(path) -> list[Path]:
-    """The other files an HDF5 file's data come from (external links, external raw
-    storage, virtual datasets' sources), resolved beside the file; [] for a
-    self-contained file or one that is not HDF5."""
+    """The other files an HDF5 file's data come from (external links and virtual
+    datasets' sources resolved beside the file, external raw storage where HDF5 looks
+    for it: ``$HDF5_EXTFILE_PREFIX`` or the working directory); [] for a self-contained
+    file or one that is not HDF5."""
     import h5py
 
     try:
         with h5py.File(path, "r") as f:
-            return sorted({src for _, src in _outside(f, Path(path))[1]})
+            return sorted({src for _, src, _ in _outside(f, Path(path))[1]})
     except (OSError, RuntimeError):
         return []
 
 
 def _outside(f, path: Path):
-    """(problems, [(what, source path)]) for everything in ``f`` stored in other files."""
+    """(problems, [(what, source path, check)]) for everything in ``f`` stored in other
+    files; ``check(source)`` says what is wrong with a regular source file ("" if
+    nothing)."""
     import h5py
 
     problems, sources = [], []
 
-    def beside(name):
-        name = name.decode(errors="replace") if isinstance(name, bytes) else str(name)
-        q = Path(name)
-        return q if q.is_absolute() else (path.parent / q)
+    def named(name) -> str:
+        return name.decode(errors="replace") if isinstance(name, bytes) else str(name)
+
+    def beside(name) -> Path:
+        q = Path(named(name))
+        return q if q.is_absolute() else path.parent / q
 
     def link(name, lnk):
         if isinstance(lnk, h5py.ExternalLink):
             problems.append(f"{name!r} is an external link to {lnk.filename}")
-            sources.append((f"the external link {name!r}", beside(lnk.filename)))
+            sources.append((f"the external link {name!r}", beside(lnk.filename),
+                            _holds(lnk.path, None)))
 
     def dataset(name, obj):
         if not isinstance(obj, h5py.Dataset):
             return
         if obj.is_virtual:
             problems.append(f"dataset {name!r} is virtual (mapped from other files)")
-            sources.extend((f"virtual dataset {name!r}", beside(v.file_name))
+            sources.extend((f"virtual dataset {name!r}", beside(v.file_name),
+                            _holds(v.dset_name, v.src_space.shape))
                            for v in obj.virtual_sources() if v.file_name != ".")
         elif obj.external:
+            segments = [(_raw_place(path, named(e[0])), e[1], e[2]) for e in obj.external]
             problems.append(f"dataset {name!r} is stored outside the file "
-                            f"({beside(obj.external[0][0]).name})")
-            sources.extend((f"dataset {name!r}", beside(e[0])) for e in obj.external)
+                            f"({segments[0][0].name})")
+            sources.extend((f"dataset {name!r}", where, _raw_long_enough(segments, obj.nbytes))
+                           for where in dict.fromkeys(s[0] for s in segments))
     f.visititems_links(link)
     f.visititems(dataset)
     return problems, sources
 
 
-def _not_regular(path: Path) -> str:
-    if not path.exists():
-        return "missing"
-    if not path.is_file():
-        return "not a regular file"
-    return ""
+def _raw_place(path: Path, name: str) -> Path:
+    """Where HDF5 reads external raw storage named ``name``: ``$HDF5_EXTFILE_PREFIX``
+    (``${ORIGIN}`` = the file's folder) or the working directory, not beside the file."""
+    q = Path(name)
+    if q.is_absolute():
+        return q
+    prefix = os.environ.get("HDF5_EXTFILE_PREFIX", "")
+    base = Path(prefix.replace("${ORIGIN}", str(path.parent.resolve()))) if prefix else \
+        Path.cwd()
+    return base / q
+
+
+def _raw_long_enough(segments, nbytes: int):
+    """The external storage segments (file, offset, size) hold ``nbytes`` of data."""
+    def check(_src) -> str:
+        have = sum(max(0, min(size, q.stat().st_size - offset)) for q, offset, size in segments
+                   if q.is_file())
+        return "" if have >= nbytes else (f"external storage of {have} bytes for a dataset of "
+                                          f"{nbytes} (the rest would read as zeros)")
+    return check
+
+
+def _holds(name: str, shape):
+    """The source is a self-contained HDF5 file with ``name`` (a dataset of ``shape``)."""
+    def check(src) -> str:
+        try:
+            with read_hdf5(src) as g:
+                obj = g.get(name)
+                if obj is None:
+                    return f"{src} has no {name!r} (it would read as fill values)"
+                if shape is not None and getattr(obj, "shape", None) != tuple(shape):
+                    return (f"{src}: {name!r} is {getattr(obj, 'shape', None)}, the mapping "
+                            f"expects {tuple(shape)}")
+        except InputError as exc:  # itself not self-contained: one level only
+            return str(exc).split(";")[0]
+        except OSError:
+            return f"{src} is not a readable HDF5 file"
+        return ""
+    return check
+
+
+def _source_problem(what: str, src: Path, check) -> str:
+    if not src.exists():
+        return f"{what} names {src}, which is missing"
+    if not src.is_file():
+        return f"{what} names {src}, which is not a regular file"
+    why = check(src)
+    return f"{what}: {why}" if why else ""
 
 
 def check_expansion(path, declared_bytes: int, what: str, limit: float | None = None,
@@ -129,6 +182,8 @@ def check_expansion(path, declared_bytes: int, what: str, limit: float | None = 
     from :data:`EXPANSION_FLOOR_BYTES` on, before anything is read: one line with what
     it declares and the option that raises the limit."""
     limit = MAX_EXPANSION if limit is None else limit
+    if not (isinstance(limit, (int, float)) and math.isfinite(limit) and limit >= 1):
+        raise InputError(f"{option} must be a finite number >= 1, got {limit!r}")
     size = max(sum(Path(q).stat().st_size for q in (path, *sources)), 1)
     if declared_bytes <= max(EXPANSION_FLOOR_BYTES, limit * size):
         return
@@ -186,7 +241,12 @@ def atomic_path(path, then=None):
     path = Path(path)
     if not path.parent.is_dir():
         raise InputError(f"{path}: folder {path.parent} does not exist")
-    fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
+    try:
+        fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
+    except OSError as exc:  # no room even for an empty file (inodes, a quota)
+        if exc.errno in NO_ROOM:
+            raise write_error(path, exc) from None
+        raise
     os.close(fd)
     tmp = Path(name)
     try:

@@ -128,10 +128,12 @@ def run_calibration(beads, recipe, z_first_nm: float, z_step_nm: float, output,
                                    deviance=f"{dev:.6g}")))
     try:
         res = fit(None)
-        if _flipped(res, base) or _poor(res):  # the other sign's optimum may be the better
+        mirror = point_reflected(base.optics.zernike)
+        moved = any(mirror.get(j, 0.0) != base.optics.zernike.get(j, 0.0) for j in noll)
+        if moved and (_flipped(res, base) or _poor(res)):  # the other sign's optimum
             echo("trying the start with the even Zernikes negated (the z-direction partner, "
                  "docs/calibration.md)")
-            other = fit(point_reflected(base.optics.zernike))
+            other = fit(mirror)
             res = other if other.deviance < res.deviance else res
     finally:
         bar.close()

@@ -134,7 +134,17 @@ def _frames_text(shape, dtype) -> str:
 
 
 def _tiff(p, allow_external=False, max_expansion=None):
-    with _quiet_tifffile(), tifffile.TiffFile(p) as tf:
+    with _quiet_tifffile(), tifffile.TiffFile(p, _multifile=False) as tf:
+        companions = _ome_companions(p, tf)  # read from the XML: no other file opened yet
+    if companions and not allow_external:
+        raise InputError(f"{p}: a multi-file OME-TIFF (frames also in "
+                         f"{', '.join(c.name for c in companions)}); psflut reads one file: "
+                         "join them, or pass --allow-external-data")
+    for c in companions:
+        why = "missing" if not c.exists() else "not a regular file" if not c.is_file() else ""
+        if why:
+            raise InputError(f"{p}: the multi-file OME-TIFF names {c.name}, which is {why}")
+    with _quiet_tifffile(), tifffile.TiffFile(p, _multifile=bool(companions)) as tf:
         if len(tf.series) > 1:  # also pages of unequal size: tifffile splits them apart
             shapes = ", ".join(str(tuple(s.shape)) for s in tf.series[:3])
             raise InputError(f"{p}: {len(tf.series)} image series ({shapes}"
@@ -147,7 +157,7 @@ def _tiff(p, allow_external=False, max_expansion=None):
             shape = (1,) + tuple(shape)
         if len(shape) != 3:
             raise InputError(f"{p}: expected one stack of 2-D frames, got shape {shape}")
-        sources = _tiff_sources(p, tf, series, allow_external)
+        sources = _tiff_sources(p, series) if companions else []
         if not sources:
             _check_tiff_complete(p, tf, series, shape)
         check_expansion(p, series.nbytes, _frames_text(shape, series.dtype), max_expansion,
@@ -165,27 +175,31 @@ def _tiff(p, allow_external=False, max_expansion=None):
     def read(a, b):
         if b == a:
             return np.empty((0,) + shape[1:])
-        with _quiet_tifffile(), tifffile.TiffFile(p) as tf:  # every file of a multi-file series
-            return tf.asarray(key=range(a, b), series=0).reshape((b - a,) + shape[1:])
+        with tifffile.TiffFile(p, _multifile=bool(sources)) as tf:
+            if sources:  # the series holds the pages of every file
+                return tf.asarray(key=range(a, b), series=0).reshape((b - a,) + shape[1:])
+            return np.stack([tf.pages[i].asarray() for i in range(a, b)])
     return Movie(p, "tiff", shape[0], shape[1:], read, pixel_nm, sources)
 
 
-def _tiff_sources(p, tf, series, allow_external) -> list[Path]:
-    """The other files of a multi-file OME-TIFF series (refused unless allowed; every
-    frame must be there)."""
-    pages = list(series.pages)
-    files = sorted({Path(pg.parent.filehandle.path) for pg in pages if pg is not None}
-                   - {Path(tf.filehandle.path)})
-    if not files and None not in pages:
+def _ome_companions(p, tf) -> list[Path]:
+    """The other files an OME-TIFF's XML names for its frames (``UUID FileName``, beside
+    it), without opening them."""
+    if not tf.is_ome or not tf.ome_metadata:
         return []
-    if not allow_external:
-        names = ", ".join(f.name for f in files) or "files it cannot find"
-        raise InputError(f"{p}: a multi-file OME-TIFF (frames also in {names}); psflut reads "
-                         "one file: join them, or pass --allow-external-data")
+    names = re.findall(r'<(?:\w+:)?UUID\b[^>]*\bFileName="([^"]*)"', tf.ome_metadata)
+    own = p.resolve()
+    return sorted({(p.parent / html.unescape(n)).resolve() for n in names} - {own})
+
+
+def _tiff_sources(p, series) -> list[Path]:
+    """The files of a multi-file OME-TIFF series' pages; every frame must be there."""
+    pages = list(series.pages)
     if None in pages:
-        raise InputError(f"{p}: frame {pages.index(None)} of the multi-file OME-TIFF is "
-                         "missing (one of its files is not there)")
-    return files
+        raise InputError(f"{p}: frame {pages.index(None)} of the multi-file OME-TIFF is missing "
+                         "(one of its files does not hold it)")
+    own = Path(series.parent.filehandle.path).resolve()
+    return sorted({Path(pg.parent.filehandle.path).resolve() for pg in pages} - {own})
 
 
 def _check_tiff_complete(p, tf, series, shape) -> None:

@@ -26,14 +26,13 @@ import os
 import time
 from pathlib import Path
 
-import h5py
 import numpy as np
 from tqdm import tqdm
 
 from . import _stop
 from . import recipes as _recipes
 from ._checks import check_int, check_roi_size, read_only_view
-from ._files import atomic_hdf5, atomic_path, cache_dir, read_hdf5
+from ._files import NO_ROOM, atomic_hdf5, atomic_path, cache_dir, read_hdf5, write_error
 from ._kernels import _flags
 from ._kernels import spline as _spline
 from ._kernels import weights as _weights
@@ -1039,7 +1038,13 @@ def update_manifest(table: PSFTable, recipe_label: str, manifest=None, path=None
     manifest = Path(manifest) if manifest else path.parent / "MANIFEST"
     header = "# name\tsha256\trecipe\tpsflut_version\tcreated"
     # Concurrent builds serialise their read-modify-write on a lock file.
-    with open(manifest.with_name(manifest.name + ".lock"), "w") as lock:
+    try:
+        lock = open(manifest.with_name(manifest.name + ".lock"), "w")
+    except OSError as exc:
+        if exc.errno in NO_ROOM:
+            raise write_error(manifest, exc) from None
+        raise
+    with lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         lines = []
         if manifest.exists():
