@@ -143,7 +143,7 @@ def _orientation_report(table, model, rng, n, echo, photons=5e4, bg=20.0, d=-300
     rois, truth = simulate_rois(model.optics, n, theta, phi, d, photons, background=bg,
                                 rng=rng, model=model)
     t0 = time.perf_counter()
-    known = fit_rois(table, rois, theta, phi)
+    fit_rois(table, rois, theta, phi)  # timed: the known-orientation fit
     t_known = time.perf_counter() - t0
     t0 = time.perf_counter()
     res, ambiguous = fit_orientation(table, rois)

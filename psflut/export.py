@@ -55,7 +55,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import h5py
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 

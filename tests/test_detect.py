@@ -107,7 +107,7 @@ def test_block_percentile_is_numpys_exactly():
 
 def _float64_candidates(img, read_var, st):
     """The float64 path of the DoG detection, kernel by kernel: maxima, re-centred."""
-    from psflut import localize as L
+    from psflut.localize import detection as L
     from psflut._kernels import detect as kernels
 
     h, w = img.shape
@@ -128,7 +128,7 @@ def test_float32_dog_decides_as_float64_or_is_redone():
     float64 path's candidates on every frame: bright and dim emitters, negative pixels,
     and frames built to sit on a decision (an exact tie of two maxima, a score on the
     threshold), which must be redone in float64. The bound itself holds with margin."""
-    from psflut import localize as L
+    from psflut.localize import detection as L
     from psflut._kernels import detect as kernels
 
     movie, _ = simulate_movie(None, 8, (64, 72), per_frame=5, rng=11, angle_noise_deg=0.0)

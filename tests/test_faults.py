@@ -184,12 +184,12 @@ def test_a_corrupt_part_is_named_and_redone(world, tmp_path, capsys):
 #: The CLI with every chunk slowed by 0.1 s, so that a run cannot finish between two
 #: looks at its parts folder (a warm 24-chunk run takes ~0.1 s: racing it was flaky).
 SLOW_CLI = """import sys, time
-import psflut.localize as localize
-fast = localize.process_chunk
+import psflut.localize.run as run
+fast = run.process_chunk
 def slow(*args, **kwargs):
     time.sleep(0.1)
     return fast(*args, **kwargs)
-localize.process_chunk = slow
+run.process_chunk = slow
 from psflut.cli import main
 sys.exit(main(sys.argv[1:]))
 """

@@ -7,7 +7,6 @@ import os
 import subprocess
 import sys
 from fractions import Fraction
-from pathlib import Path
 
 import h5py
 import numpy as np
@@ -17,11 +16,11 @@ import tifffile
 from psflut import ConfigError, InputError, OpticalSystem
 from psflut.camera import Camera, CameraMaps
 from psflut.cli import main
-from psflut.io import read_localizations, read_rois, write_movie_scene, write_rois
+from psflut.io import read_localizations, read_rois, write_rois
 from psflut.movie import open_movie
 from psflut.optics import MAX_NOLL
 from psflut.pupil import noll_to_nm, zernike_noll
-from psflut.recipe import Recipe, TableConfig
+from psflut.recipe import TableConfig
 from psflut.simulate import simulate_movie, simulate_rois
 from psflut.table import PSFTable
 
@@ -203,7 +202,7 @@ def test_external_movie_data_is_read_when_allowed_and_resume_sees_it_change(
     itself; its source is part of the run's identity, so a --resume after the linked data
     changed is refused instead of mixing frames. Sources that are missing or not regular
     files (/dev/zero: endless data) are refused even when allowed."""
-    import psflut.localize as loc
+    import psflut.localize.run as loc
 
     d, movie, _, table = scene
     src = tmp_path / "source.h5"
@@ -254,11 +253,30 @@ def test_external_movie_data_is_read_when_allowed_and_resume_sees_it_change(
             open_movie(path, allow_external=True)
     with pytest.raises(InputError, match="/dev/zero, which is not a regular file"):
         open_movie(zero, allow_external=True)
+    # sources that exist but do not hold the data (it would read as zeros or fill values)
+    (tmp_path / "short.bin").write_bytes(bytes(100))
+    with h5py.File(tmp_path / "short.h5", "w") as f:
+        f.create_dataset("movie", shape=(4, *SHAPE), dtype=np.float32,
+                         external=[(str(tmp_path / "short.bin"), 0, h5py.h5f.UNLIMITED)])
+    with pytest.raises(InputError, match="external storage of 100 bytes for a dataset of 25600"):
+        open_movie(tmp_path / "short.h5", allow_external=True)
+    h5py.File(tmp_path / "empty.h5", "w").close()
+    layout = h5py.VirtualLayout(shape=(4, *SHAPE), dtype=np.float32)
+    layout[...] = h5py.VirtualSource(str(tmp_path / "empty.h5"), "movie", shape=(4, *SHAPE))
+    with h5py.File(tmp_path / "hollow.h5", "w") as f:
+        f.create_virtual_dataset("movie", layout, fillvalue=0)
+    with pytest.raises(InputError, match="has no 'movie'"):
+        open_movie(tmp_path / "hollow.h5", allow_external=True)
+    with h5py.File(tmp_path / "nested.h5", "w") as f:  # one level only
+        f["movie"] = h5py.ExternalLink("hollow.h5", "movie")
+    with pytest.raises(InputError, match="is virtual"):
+        open_movie(tmp_path / "nested.h5", allow_external=True)
 
 
 def test_multi_file_ome_tiffs_are_refused_unless_allowed(tmp_path):
     """A multi-file OME-TIFF names other files for some frames: refused by default (it
-    gave an IndexError), read whole when allowed, refused when one of its files is gone."""
+    gave an IndexError) without opening them, read whole when allowed, refused when one
+    of its files is gone or is not a regular file."""
     import uuid
 
     ids = [f"urn:uuid:{uuid.UUID(int=k)}" for k in (1, 2)]
@@ -281,8 +299,12 @@ def test_multi_file_ome_tiffs_are_refused_unless_allowed(tmp_path):
     np.testing.assert_array_equal(movie.read(0, 4), data)
     np.testing.assert_array_equal(movie.read(1, 3), data[1:3])
     (tmp_path / "b.ome.tif").unlink()
-    with pytest.raises(InputError, match="frame 2 of the multi-file OME-TIFF is missing"):
+    with pytest.raises(InputError, match="names b.ome.tif, which is missing"):
         open_movie(a, allow_external=True)
+    os.mkfifo(tmp_path / "b.ome.tif")  # never opened: it would block for ever
+    for allow in (False, True):
+        with pytest.raises(InputError, match="multi-file|not a regular file"):
+            open_movie(a, allow_external=allow)
 
 
 # -- rows 15, 16: a full disk ------------------------------------------------------------
