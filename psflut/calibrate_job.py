@@ -138,7 +138,7 @@ def run_calibration(beads, recipe, z_first_nm: float, z_step_nm: float, output,
     finally:
         bar.close()
     seconds = time.perf_counter() - t0
-    _warn(res, base, beads, z_first_nm, z_step_nm, echo)
+    _check_direction(res, base, beads, z_first_nm, z_step_nm, echo)
     _check_fit(res, beads, accept_poor_fit, echo, base.optics.pixel_size_nm)
     calibrated = Recipe(base.optics.replace(zernike=res.zernike(base.optics.zernike)),
                         base.table)
@@ -157,11 +157,11 @@ def run_calibration(beads, recipe, z_first_nm: float, z_step_nm: float, output,
             "saturated": int(saturated.sum())}
 
 
-def _warn(res, base, beads, z_first_nm, z_step_nm, echo):
+def _check_direction(res, base, beads, z_first_nm, z_step_nm, echo):
     """Refuse astigmatism of the other sign than the base recipe's: negating the even
     Zernikes and the defocus leaves the images unchanged (docs/calibration.md), so either
     the planes run the other way or the base recipe's sign is wrong, and the data cannot
-    tell. Warn about coefficients the data do not fix."""
+    tell. Then warn about coefficients the data do not fix."""
     z_last = z_first_nm + z_step_nm * (res.defocus_nm.size - 1)
     flipped = _flipped(res, base)
     if flipped:
