@@ -239,13 +239,14 @@ def test_lateral_drift_is_fitted():
 
 def test_a_stack_the_model_does_not_fit_is_refused_unless_accepted(small_stack, tmp_path,
                                                                    capsys):
-    """Read with a z step 40 % too large, no coefficient set describes the planes: the
+    """Fitting only coma (Z7, Z8) leaves the base recipe's Z6 = 0.70 for a true 0.55 and
+    the true Z5, Z11 out of the model: no coefficient set describes the planes, the
     p-values say so, nothing is written and the exit is 2; --accept-poor-fit writes the
     recipe with a warning."""
     d, _, _ = small_stack
     args = ["calibrate", str(d / "beads.npy"), "--recipe", str(d / "base.toml"),
-            "--z-first-nm", "-840", "--z-step-nm", "140", "--camera", str(d / "cam.toml"),
-            "--zernike", "5,6,11", "-o", str(tmp_path / "poor.toml")]
+            "--z-first-nm", "-600", "--z-step-nm", "100", "--camera", str(d / "cam.toml"),
+            "--zernike", "7,8", "-o", str(tmp_path / "poor.toml")]
     assert main(args) == 2
     err = capsys.readouterr().err.strip().splitlines()[-1]
     assert "the model does not fit the stack" in err and "--accept-poor-fit" in err, err
