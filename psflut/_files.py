@@ -19,7 +19,7 @@ from .errors import InputError
 
 __all__ = ["atomic_path", "atomic_hdf5", "stderr_closed", "one_line", "check_outputs",
            "fingerprint", "cache_dir", "read_hdf5", "hdf5_sources", "check_expansion",
-           "MAX_EXPANSION", "NO_ROOM", "write_error", "WriteError"]
+           "MAX_EXPANSION", "NO_ROOM", "write_error", "WriteError", "not_regular"]
 
 _UMASK = os.umask(0o022)  # read once at import (os.umask only reads by setting)
 os.umask(_UMASK)
@@ -166,11 +166,18 @@ def _holds(name: str, shape):
     return check
 
 
+def not_regular(path: Path) -> str:
+    """Why ``path`` cannot be read as data: "missing", "not a regular file" (a pipe, a
+    device: endless or blocking), or "" when it is a regular file."""
+    if not path.exists():
+        return "missing"
+    return "" if path.is_file() else "not a regular file"
+
+
 def _source_problem(what: str, src: Path, check) -> str:
-    if not src.exists():
-        return f"{what} names {src}, which is missing"
-    if not src.is_file():
-        return f"{what} names {src}, which is not a regular file"
+    why = not_regular(src)
+    if why:
+        return f"{what} names {src}, which is {why}"
     why = check(src)
     return f"{what}: {why}" if why else ""
 

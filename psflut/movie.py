@@ -18,7 +18,7 @@ import h5py
 import numpy as np
 import tifffile
 
-from ._files import check_expansion, hdf5_sources, numbers_dataset, read_hdf5
+from ._files import check_expansion, hdf5_sources, not_regular, numbers_dataset, read_hdf5
 from .errors import InputError
 
 __all__ = ["Movie", "open_movie", "MAX_FRAME_PIXELS"]
@@ -141,7 +141,7 @@ def _tiff(p, allow_external=False, max_expansion=None):
                          f"{', '.join(c.name for c in companions)}); psflut reads one file: "
                          "join them, or pass --allow-external-data")
     for c in companions:
-        why = "missing" if not c.exists() else "not a regular file" if not c.is_file() else ""
+        why = not_regular(c)
         if why:
             raise InputError(f"{p}: the multi-file OME-TIFF names {c.name}, which is {why}")
     with _quiet_tifffile(), tifffile.TiffFile(p, _multifile=bool(companions)) as tf:
