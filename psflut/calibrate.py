@@ -341,7 +341,6 @@ def calibrate_stack(stack_photons: np.ndarray, read_var: np.ndarray, optics: Opt
                           data[..., 1:-1, -1]], axis=-1)
     bg = np.maximum(np.median(rim, axis=-1) - rv.mean(axis=(1, 2))[:, None], 1e-3)
     net = np.maximum(data - bg[..., None, None] - rv[:, None], 0.0)
-    tot = net.sum(axis=(-2, -1)).sum(axis=1)
     if drift:  # per-plane centroids: the beads' mean path starts the drift
         per = np.maximum(net.sum(axis=(-2, -1)), 1e-9)
         px = np.einsum("bkij,j->bk", net, ax) / per
@@ -350,6 +349,7 @@ def calibrate_stack(stack_photons: np.ndarray, read_var: np.ndarray, optics: Opt
         x, y = np.mean(px - sx, axis=1), np.mean(py - sy, axis=1)
     else:
         sx, sy = np.zeros(K), np.zeros(K)
+        tot = net.sum(axis=(-2, -1)).sum(axis=1)
         x = np.einsum("bkij,j->b", net, ax) / tot
         y = np.einsum("bkij,i->b", net, ax) / tot
     delta = np.zeros(B)
