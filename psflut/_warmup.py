@@ -19,7 +19,7 @@ import numpy as np
 __all__ = ["one_time", "kernel_counts", "warm_up_fit", "warm_up_table", "warm_up_all"]
 
 #: The modules of :mod:`psflut._kernels` whose functions are numba dispatchers.
-KERNEL_MODULES = ("detect", "mle", "spline", "weights")
+KERNEL_MODULES = ("detect", "group", "mle", "spline", "weights")
 
 
 def _dispatchers():
@@ -131,6 +131,14 @@ def warm_up_fit(table, params: str = "xydNb", orientation: bool = False) -> None
             fit_rois(table, rois[sl], float(theta[0]), float(phi[0]), params=params)
             fit_rois(table, rois[sl], theta[sl], phi[sl], params=params)
             fit_rois(table, rois[sl], theta[sl], phi[sl], params=params, camera=camera)
+    if "N" in params:  # the crowded-field stage's joint fit (psflut.groups)
+        from .groups import fit_groups
+
+        c = shape[0] // 2
+        start = np.zeros((2, 8))
+        start[:, 3:7] = (2e4, 20.0, theta[0], phi[0])
+        fit_groups(table, rois[:1], [0, 0], [0, 0], [c, c], [c, c], start,
+                   fitted=[True, False], params=params)
 
 
 #: The table the warm-up builds when it is given none: small and quick (its kernels and

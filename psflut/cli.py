@@ -143,7 +143,8 @@ def _cmd_localize(args) -> int:
                                 params=("xydNb+thetaphi+gamma" if args.fit_mobility
                                         else "xydNb+thetaphi" if fit_orient else "xydNb"),
                                 allow_external_data=args.allow_external_data,
-                                max_expansion=args.max_expansion)
+                                max_expansion=args.max_expansion,
+                                multi_emitter=not args.single_emitter)
     executor, close = (dask_executor(args.workers, args.scheduler)
                        if (args.workers or args.scheduler) else (None, None))
     try:
@@ -168,8 +169,10 @@ def _cmd_localize(args) -> int:
     fitted = sum(v for k, v in s["fits"].items() if k != "BAD_INPUT")
     crb = (f"median CRB x {s['median_crb_x_nm']:.2f} nm" if fitted
            else "no ROI could be fitted")
+    grouped = (f"; {s['grouped']} fitted in groups, {s['added']} added at a residual"
+               if s.get("grouped") or s.get("added") else "")
     print(f"{s['frames']} frames, {s['candidates']} candidates ({s['dropped_border']} at the "
-          f"border, {s['dropped_close']} too close to another{unmatched}{amb}); fits: "
+          f"border, {s['dropped_close']} too close to another{unmatched}{amb}{grouped}); fits: "
           f"{fits or 'none'}{missing}; {crb}; {s['localizations']} localizations in "
           f"{s['seconds']:.1f} s ({s['per_second']:.0f}/s)")
     hint = poor_fit_hint(s)
@@ -628,6 +631,10 @@ def build_parser() -> argparse.ArgumentParser:
     lo.add_argument("--fit-mobility", action="store_true",
                     help="fit theta, phi and the rotational constraint gamma (1 fixed, 0 "
                     "freely rotating; implies --fit-orientation)")
+    lo.add_argument("--single-emitter", action="store_true",
+                    help="one emitter per ROI, candidates closer than (roi + 1)/2 px dropped "
+                    "(default: overlapping ROIs are fitted together and a poor fit is tried "
+                    "with one more emitter at its residual)")
     lo.add_argument("-o", "--output", required=True, help="native localization HDF5")
     lo.add_argument("--format", default="native", help="comma-separated (default native): "
                     "native (always), "

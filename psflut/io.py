@@ -360,7 +360,8 @@ PICASSO_FIELDS = (("frame", "u4"), ("x", "f4"), ("y", "f4"), ("photons", "f4"),
                   ("log_likelihood", "f4"), ("iterations", "i4"), ("status", "i4"),
                   ("theta", "f4"), ("phi", "f4"), ("crb_theta", "f4"), ("crb_phi", "f4"),
                   ("ambiguous", "u1"), ("gamma", "f4"), ("crb_gamma", "f4"),
-                  ("p_value", "f4"), ("molecule_id", "i4"), ("net_gradient", "f4"))
+                  ("p_value", "f4"), ("molecule_id", "i4"), ("net_gradient", "f4"),
+                  ("group_size", "i4"))
 
 
 def picasso_info(meta: dict, n_frames: int, all_rows: bool = False) -> list[dict]:
@@ -406,7 +407,8 @@ def write_picasso(path, cols: dict, frame_shape, n_frames: int, pixel_nm: float,
     (0 = CONVERGED), ``p_value`` the goodness of fit, ``theta``, ``phi``, ``crb_theta``,
     ``crb_phi`` (rad), ``ambiguous`` (0/1), ``gamma`` and ``crb_gamma`` as in the native
     file (CRBs 0 where not fitted), ``molecule_id`` the orientation
-    file's id or −1, ``net_gradient`` Picasso's net gradient at the candidate. ``sx``,
+    file's id or −1, ``net_gradient`` Picasso's net gradient at the candidate (NaN for an
+    emitter added at a fit's residual), ``group_size`` the emitters fitted together. ``sx``,
     ``sy`` (Gaussian widths, which this model has none of) are 1 so Picasso's filters
     accept the file. Only CONVERGED rows unless ``all_rows``. ``info``: the metadata
     documents (:func:`picasso_info`; default the movie document alone), embedded as
@@ -436,7 +438,8 @@ def write_picasso(path, cols: dict, frame_shape, n_frames: int, pixel_nm: float,
            "ambiguous": cols.get("ambiguous", np.zeros(n)),
            "gamma": cols.get("gamma", np.ones(n)), "crb_gamma": cols.get("crb_gamma", np.zeros(n)),
            "molecule_id": cols.get("molecule_id", np.full(n, -1)),
-           "net_gradient": cols.get("net_gradient", np.full(n, np.nan))}
+           "net_gradient": cols.get("net_gradient", np.full(n, np.nan)),
+           "group_size": cols.get("group_size", np.ones(n))}
     for k, _ in PICASSO_FIELDS:
         locs[k] = src[k]
     path = Path(path)
@@ -458,12 +461,12 @@ THUNDERSTORM_HEADER = ('"id","frame","x [nm]","y [nm]","z [nm]","sigma1 [nm]","s
                        '"intensity [photon]","offset [photon]","uncertainty_xy [nm]",'
                        '"uncertainty_z [nm]","p_value","theta [rad]","phi [rad]",'
                        '"uncertainty_theta [rad]","uncertainty_phi [rad]","gamma",'
-                       '"uncertainty_gamma"')
+                       '"uncertainty_gamma","group_size"')
 #: Fixed decimals per ThunderSTORM column: 0.01 nm for positions at any field size;
 #: angles to 1e-6 rad.
 THUNDERSTORM_FORMATS = ["%d", "%d", "%.2f", "%.2f", "%.2f", "%.2f", "%.2f", "%.2f", "%.4f",
                         "%.4f", "%.4f", "%.6g", "%.6f", "%.6f", "%.6f", "%.6f", "%.6f",
-                        "%.6f"]
+                        "%.6f", "%d"]
 
 
 def psf_sigma_nm(wavelength_nm: float, na: float) -> float:
@@ -476,7 +479,8 @@ def psf_sigma_nm(wavelength_nm: float, na: float) -> float:
 def write_thunderstorm(path, cols: dict, pixel_nm: float, sigma_nm: float) -> None:
     """ThunderSTORM CSV: 1-based frames, nm from the image corner (+0.5 px), fixed
     decimals, ``sigma1``/``sigma2`` = ``sigma_nm`` (:func:`psf_sigma_nm`); the orientation,
-    γ and their CRBs as in the native file (uncertainties 0 where not fitted)."""
+    γ and their CRBs as in the native file (uncertainties 0 where not fitted), and the
+    emitters fitted together (``group_size``)."""
     n = cols["frame"].size
     sigma = np.full(n, float(sigma_nm))
     data = np.column_stack([np.arange(1, n + 1), cols["frame"] + 1,
@@ -485,7 +489,8 @@ def write_thunderstorm(path, cols: dict, pixel_nm: float, sigma_nm: float) -> No
                             0.5 * (cols["crb_x_nm"] + cols["crb_y_nm"]), cols["crb_z_nm"],
                             cols["p_value"], cols["theta"], cols["phi"],
                             cols.get("crb_theta", np.zeros(n)), cols.get("crb_phi", np.zeros(n)),
-                            cols.get("gamma", np.ones(n)), cols.get("crb_gamma", np.zeros(n))])
+                            cols.get("gamma", np.ones(n)), cols.get("crb_gamma", np.zeros(n)),
+                            cols.get("group_size", np.ones(n))])
     with atomic_path(path) as tmp:
         np.savetxt(tmp, data, delimiter=",", header=THUNDERSTORM_HEADER, comments="",
                    fmt=THUNDERSTORM_FORMATS)

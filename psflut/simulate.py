@@ -259,11 +259,13 @@ def simulate_movie(optics: OpticalSystem | None, n_frames: int, shape=(256, 256)
                    per_frame: int = 20, photons=(5e4, 5e5), d_range_nm=(-400.0, 400.0),
                    background: float = 100.0, angle_noise_deg: float = 2.0,
                    camera: CameraMaps | None = None, patch: int = 25, min_separation_px=None,
-                   oversampling: int = 9, rng=None, model: DirectPSF | None = None):
+                   oversampling: int = 9, rng=None, model: DirectPSF | None = None,
+                   margin_px: float | None = None):
     """A movie of isolated fixed dipoles, in camera ADU, with its ground truth.
 
     Each frame holds ``per_frame`` emitters at random positions at least
-    ``min_separation_px`` apart (default ``patch``) and ``patch/2`` from the border,
+    ``min_separation_px`` apart (default ``patch``) and ``margin_px`` (default
+    ``patch/2 + 1``) from the border (a patch beyond the frame is cut off there),
     random orientations (uniform on the hemisphere), defocus uniform in ``d_range_nm``,
     photons log-uniform in ``photons``; each PSF is the direct model on a ``patch`` x
     ``patch`` pixel square (``oversampling`` sub-samples). Background: ``background``
@@ -281,6 +283,7 @@ def simulate_movie(optics: OpticalSystem | None, n_frames: int, shape=(256, 256)
     h, w = shape
     half = patch // 2
     sep = patch if min_separation_px is None else min_separation_px
+    edge = half + 1 if margin_px is None else float(margin_px)
     camera = CameraMaps.uniform(shape) if camera is None else camera
     frames, xs, ys = [], [], []
     for f in range(n_frames):
@@ -288,7 +291,7 @@ def simulate_movie(optics: OpticalSystem | None, n_frames: int, shape=(256, 256)
         for _ in range(200 * per_frame):
             if len(pts) == per_frame:
                 break
-            p = rng.uniform([half + 1, half + 1], [w - half - 2, h - half - 2])
+            p = rng.uniform([edge, edge], [w - edge - 1, h - edge - 1])
             if all((p[0] - q[0]) ** 2 + (p[1] - q[1]) ** 2 >= sep * sep for q in pts):
                 pts.append(p)
         frames += [f] * len(pts)
@@ -329,7 +332,8 @@ def render_movie(model: DirectPSF, n_frames: int, shape, frame, x_px, y_px, thet
     pix = model.optics.pixel_size_nm
     x_px, y_px = np.asarray(x_px, float), np.asarray(y_px, float)
     cx, cy = np.rint(x_px).astype(int), np.rint(y_px).astype(int)
-    expected = np.full((n_frames, h, w), float(background))
+    # padded by half a patch on each side, so that a patch beyond the frame is cut off
+    expected = np.full((n_frames, h + 2 * half, w + 2 * half), float(background))
     k = len(frame)
     for lo in range(0, k, 64):
         sl = slice(lo, lo + 64)
@@ -337,8 +341,8 @@ def render_movie(model: DirectPSF, n_frames: int, shape, frame, x_px, y_px, thet
                         (y_px[sl] - cy[sl]) * pix, d_nm[sl], roi=patch,
                         oversampling=oversampling)
         for j, i in enumerate(range(lo, min(lo + 64, k))):
-            expected[frame[i], cy[i] - half:cy[i] + half + 1,
-                     cx[i] - half:cx[i] + half + 1] += photons[i] * psf[j]
+            expected[frame[i], cy[i]:cy[i] + patch, cx[i]:cx[i] + patch] += photons[i] * psf[j]
+    expected = expected[:, half:half + h, half:half + w]
     counts = rng.poisson(expected).astype(float)
     return camera.adu(counts) + rng.normal(0.0, 1.0, counts.shape) * np.sqrt(
         camera.variance_adu2)

@@ -14,8 +14,11 @@ the reported CRBs, the fraction of fits with p < 10⁻³ and the figures of the 
 p ≥ 10⁻³ alone, the counts the pipeline dropped (close pairs, border), and
 localizations per second (after a warm-up run, which compiles or loads the kernels).
 
-The pipelines are listed in ``PIPELINES``: today the single-emitter pipeline (a ROI per
-candidate; candidates closer than the minimum separation are dropped as a close pair).
+The pipelines are listed in ``PIPELINES``, run on the same movies in the same process:
+the single-emitter pipeline (``--single-emitter``: a ROI per candidate; candidates closer
+than the minimum separation are dropped as a close pair) and the default multi-emitter
+pipeline (overlapping ROIs fitted together, an emitter added where a poor fit's residual
+asks for it).
 
     python scripts/bench_crowded.py [--densities 0.02,0.05,0.15,0.3,0.5] [--emitters 500]
                                     [--fit-orientation] [--seed 0] [--markdown]
@@ -41,11 +44,16 @@ from psflut.status import FitStatus
 from psflut.table import PSFTable, table_path
 
 SHAPE = (96, 96)
+#: Each PSF is rendered on this many pixels square (cut off at the frame's edge): a
+#: PSF's light reaches its neighbours' ROIs from ~2 µm away.
+PATCH_PX = 49
+#: Emitters lie at least this far from the frame's edge, px (inside the ROI margin).
+MARGIN_PX = 9
 MATCH_NM = 250.0
 POOR_P = 1e-3
 
 #: name -> LocalizeSettings keyword arguments (beside chunk_frames and params).
-PIPELINES = {"single-emitter": {}}
+PIPELINES = {"single-emitter": {"multi_emitter": False}, "multi-emitter": {}}
 
 
 def scene(optics, density_per_um2, n_emitters, rng):
@@ -58,7 +66,8 @@ def scene(optics, density_per_um2, n_emitters, rng):
     movie, truth = simulate_movie(optics, frames, SHAPE, per_frame=per_frame,
                                   photons=(3e4, 1.5e5), d_range_nm=(-350.0, 350.0),
                                   background=20.0, angle_noise_deg=0.0, camera=maps,
-                                  min_separation_px=1e-6, rng=rng)
+                                  min_separation_px=1e-6, patch=PATCH_PX,
+                                  margin_px=MARGIN_PX, rng=rng)
     return movie, truth, maps, per_frame
 
 
@@ -94,7 +103,10 @@ def run_pipeline(files, table, settings, orientations, out):
 
 def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--table", default="default", help="table file or built-in recipe name")
+    p.add_argument("--table", default="paper-na07-astig75-roi41",
+                   help="table file or built-in recipe name (default: the paper's optics in a "
+                   "table 41 px wide, whose PSFs cover their neighbours' ROIs)")
+    p.add_argument("--roi", type=int, default=17, help="ROI size, px")
     p.add_argument("--densities", default="0.02,0.05,0.15,0.3,0.5",
                    help="emitters per µm², comma-separated")
     p.add_argument("--emitters", type=int, default=500, help="emitters per density")
@@ -114,7 +126,8 @@ def main():
             files = write_movie_scene(Path(tmp), movie, truth, maps, noisy_orientations=False)
             orientations = None if args.fit_orientation else files["orientations"]
             for name, extra in PIPELINES.items():
-                settings = LocalizeSettings(chunk_frames=50, params=params, **extra)
+                settings = LocalizeSettings(chunk_frames=50, params=params, roi=args.roi,
+                                            **extra)
                 cols, summary, wall = run_pipeline(files, table, settings, orientations,
                                                    Path(tmp) / f"{name}.h5")
                 good = (cols["p_value"] >= POOR_P) & (cols["status"] == FitStatus.CONVERGED)
@@ -127,6 +140,7 @@ def main():
                     "p_ge_1e-3": figures(cols, truth, pix, good),
                     "dropped_close": summary["dropped_close"],
                     "dropped_border": summary["dropped_border"],
+                    "grouped": summary.get("grouped", 0), "added": summary.get("added", 0),
                     "localizations_per_s": round(cols["frame"].size / wall)})
     json.dump(rows, sys.stdout, indent=1)
     print()

@@ -219,10 +219,12 @@ def main():
         settings = LocalizeSettings(chunk_frames=100, params=params)
         orientations = None if fitted else files["orientations"]
         out["params"] = params
-        runs = {"in_process": None}
+        single = dataclasses.replace(settings, multi_emitter=False)
+        runs = {"in_process": (None, settings), "in_process_single_emitter": (None, single)}
         if args.workers:
-            runs[f"dask_{args.workers}_workers"] = args.workers
-        for name, workers in runs.items():
+            runs[f"dask_{args.workers}_workers"] = (args.workers, settings)
+        walls = {}
+        for name, (workers, settings) in runs.items():
             ex, close = dask_executor(workers) if workers else (None, None)
             try:
                 # warm-up: compile the kernels on two frames
@@ -233,6 +235,7 @@ def main():
                                    settings, orientation_path=orientations, executor=ex,
                                    progress=True, echo=lambda *_: None)
                 wall = time.perf_counter() - t0
+                walls[name] = wall
             finally:
                 if close:
                     close()
@@ -271,6 +274,14 @@ def main():
             pred = predicted_lateral_rmse(table, truth, t, 100.0, args.angle_noise)
             out[name]["predicted_lateral_rmse_nm"] = pred
             out[name]["rmse_over_predicted_lateral"] = out[name]["rmse_lateral_nm"] / pred
+        one, other = (read_localizations(d / f"{k}.h5")[0]
+                      for k in ("in_process", "in_process_single_emitter"))
+        out["single_emitter_identical"] = bool(
+            one.keys() - {"group_size"} == other.keys() - {"group_size"}
+            and all(np.array_equal(one[k], other[k], equal_nan=True)
+                    for k in other if k != "group_size"))
+        out["multi_over_single_emitter_time"] = round(
+            walls["in_process"] / walls["in_process_single_emitter"], 3)
         if not args.skip_compile_time:
             out["compile_s"] = round(first_call_seconds(files, cache=False), 1)
             out["cache_load_s"] = round(first_call_seconds(files, cache=True), 1)

@@ -18,7 +18,8 @@ from .._kernels import detect as _detect
 from ..camera import Camera
 from ..fit import best_of, fit_orientation, fit_rois
 from ..status import FitStatus
-from .detection import detect_frames, extract_rois, fill_missing
+from . import crowded
+from .detection import Candidates, detect_frames, extract_rois, fill_missing
 from .inputs import _camera_maps, _map_stamp, _open_movie, _open_orientations, _open_table
 from .orientations import _channel_photons, polarization_orientations
 from .settings import COLUMNS, LocalizeSettings
@@ -26,7 +27,7 @@ from .settings import COLUMNS, LocalizeSettings
 __all__ = ["process_chunk"]
 
 #: Integer columns of the native output.
-INT_COLUMNS = ("frame", "iterations", "status", "molecule_id", "ambiguous")
+INT_COLUMNS = ("frame", "iterations", "status", "molecule_id", "ambiguous", "group_size")
 
 
 def process_chunk(movie_path, table_path, camera: Camera, settings: LocalizeSettings,
@@ -65,14 +66,11 @@ def _detect_chunk(frames, maps, settings: LocalizeSettings, roi: int):
     """Candidates of a chunk's frames (camera counts), and the per-pixel temporal median
     of the photons with ``background="median"`` (else None). The candidates'
     ``missing_pixels`` counts the non-finite photon values either way."""
-    offset_gain = maps.arrays()[:2]
     if settings.background != "median":  # converted frame by frame inside the detection
         return detect_frames(frames, maps.read_variance_photons2, settings, roi,
-                             camera=offset_gain), None
+                             camera=maps.arrays()[:2]), None
     # the median of the photons, before missing pixels are filled
-    photons = np.empty(frames.shape)
-    n_missing = _detect.to_photons(frames, *(np.ascontiguousarray(np.broadcast_to(
-        a, frames.shape[1:]), float) for a in offset_gain), photons)
+    photons, n_missing = _photons(frames, maps)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # a pixel missing in every frame
         median = np.nan_to_num(np.nanmedian(photons, axis=0))
@@ -83,14 +81,22 @@ def _detect_chunk(frames, maps, settings: LocalizeSettings, roi: int):
     return cand._replace(missing_pixels=n_missing), median
 
 
+def _photons(frames, maps):
+    """A chunk's frames (camera counts) in photons, NaN where missing; and how many are."""
+    photons = np.empty(frames.shape)
+    n_missing = _detect.to_photons(frames, *(np.ascontiguousarray(np.broadcast_to(
+        a, frames.shape[1:]), float) for a in maps.arrays()[:2]), photons)
+    return photons, n_missing
+
+
 def _orientation_sources(cand, start, orient, pol, maps, settings, roi, counts) -> dict:
     """The candidates to fit with their orientation: matched from the file (unmatched
     ones dropped and counted), the two channels' brightness (``theta`` then holds both;
     the orientations follow in the fit), or the constants (for a fitted orientation
     without them, an uninformed start)."""
-    spots = {"local": cand.frame, "rows": cand.rows, "cols": cand.cols,
-             "ng": cand.net_gradient, "mol": np.full(cand.rows.size, -1, np.int64)}
     n = cand.rows.size
+    spots = {"local": cand.frame, "rows": cand.rows, "cols": cand.cols,
+             "ng": cand.net_gradient, "mol": np.full(n, -1, np.int64), "which": np.arange(n)}
     if pol is not None:
         spots["theta"] = np.stack([_channel_photons(c, maps, cand.frame, cand.rows, cand.cols,
                                                     roi) for c in pol])
@@ -109,15 +115,49 @@ def _orientation_sources(cand, start, orient, pol, maps, settings, roi, counts) 
 def _fit_spots(spots, start, frames, median, table, maps, orient, pol, settings, roi,
                counts) -> dict:
     """Fit the candidates' ROIs with the orientation source's rule, re-centre those that
-    hit the ROI's edge, and return the native columns."""
+    hit the ROI's edge, fit overlapping ones together and add emitters where the
+    residual asks for it (:mod:`.crowded`); return the native columns."""
     local, rows, cols = spots["local"], spots["rows"], spots["cols"]
-    theta, phi = spots["theta"], spots["phi"]
     rois = extract_rois(frames, rows, cols, roi, local)
     if counts["missing_pixels"]:
         counts["rois_with_missing_pixels"] = int(np.sum(~np.isfinite(rois).all(axis=(1, 2))))
     cam = maps.cutouts(rows, cols, roi)
     bg = (np.maximum(extract_rois(median, rows, cols, roi).mean(axis=(1, 2)), 0.0)
           if median is not None else None)
+    res, theta, phi = _fit_by_source(rois, cam, bg, spots["theta"], spots["phi"], table,
+                                     orient, pol, settings, counts)
+    spots = {**spots, "theta": theta, "phi": phi}
+    res = _recentre(res, spots, frames, bg, table, maps, orient if pol is None else pol,
+                    settings, roi, counts)
+    size = np.ones(res.x_nm.size, np.int64)
+    if settings.multi_emitter:
+        def fit_new(new_local, new_rows, new_cols, new_rois):
+            """Single-emitter fits of residual ROIs (photons) at new candidates."""
+            cand = Candidates(new_local, new_rows, new_cols, np.full(new_rows.size, np.nan),
+                              0, 0, 0, 0)
+            sp = _orientation_sources(cand, start, orient, pol, maps, settings, roi, {})
+            if not sp["which"].size:  # the orientation file knows none of them
+                return sp, None
+            var = maps.cutouts(sp["rows"], sp["cols"], roi).read_variance_photons2
+            r, th, ph = _fit_by_source(new_rois[sp["which"]], {"variance_adu2": var}, None,
+                                       sp["theta"], sp["phi"], table, orient, pol, settings,
+                                       {})
+            return {**sp, "theta": th, "phi": ph}, r
+
+        rematch = (None if orient is None or pol is not None or "theta" in settings.params
+                   else lambda f, x, y: orient.match_frames(start + f, x, y))
+        res, spots, size = crowded.refine(
+            res, spots, lambda k: _photons(frames[k], maps)[0], frames.shape[1:],
+            maps.read_variance_photons2, table, settings, roi, fit_new, counts, rematch)
+    return _columns(res, spots, start, table.optics.pixel_size_nm, "theta" in settings.params,
+                    size)
+
+
+def _fit_by_source(rois, cam, bg, theta, phi, table, orient, pol, settings, counts):
+    """Single-emitter fits of ``rois`` with the orientation source's rule: the
+    polarisation channels' candidates (``theta`` then holds both channels' photons), a
+    fitted orientation, or the one given (file or constants). Returns the FitResult and
+    the orientation used (θ, φ per ROI)."""
     orient_free = "theta" in settings.params
     if pol is not None:
         theta, phis = polarization_orientations(theta[0], theta[1],
@@ -135,10 +175,7 @@ def _fit_spots(spots, start, frames, median, table, maps, orient, pol, settings,
     else:
         res = fit_rois(table, rois, *_orientation_args(orient, settings, theta, phi),
                        params=settings.params, camera=cam, background=bg)
-    spots = {**spots, "theta": theta, "phi": phi}
-    res = _recentre(res, spots, frames, bg, table, maps, orient if pol is None else pol,
-                    settings, roi, counts)
-    return _columns(res, spots, start, table.optics.pixel_size_nm, orient_free)
+    return res, theta, phi
 
 
 def _recentre(res, spots, frames, bg, table, maps, source, settings, roi, counts):
@@ -171,7 +208,7 @@ def _recentre(res, spots, frames, bg, table, maps, source, settings, roi, counts
     return _replace_rows(res, take, again, better)
 
 
-def _columns(res, spots, start, pix, orient_free) -> dict:
+def _columns(res, spots, start, pix, orient_free, group_size) -> dict:
     """The native columns of a chunk's fits (:data:`COLUMNS`)."""
     x_px = spots["cols"] + res.x_nm / pix
     y_px = spots["rows"] + res.y_nm / pix
@@ -188,7 +225,8 @@ def _columns(res, spots, start, pix, orient_free) -> dict:
             "phi": res.phi if orient_free else spots["phi"],
             "crb_theta": crb.get("theta", zero), "crb_phi": crb.get("phi", zero),
             "ambiguous": res.ambiguous, "gamma": res.gamma, "crb_gamma": crb.get("gamma", zero),
-            "molecule_id": spots["mol"], "net_gradient": spots["ng"]}
+            "molecule_id": spots["mol"], "net_gradient": spots["ng"],
+            "group_size": group_size}
 
 
 def _orientation_args(source, settings, theta, phi):

@@ -76,7 +76,8 @@ def detect_frames(photons, read_var, settings: LocalizeSettings, roi: int,
         frame_buf = np.empty((1, h, w))
     r = settings.nms_radius_px
     half = roi // 2
-    sep = float(settings.min_separation_px or (roi + 1) / 2)
+    sep = float(settings.min_separation_px if settings.min_separation_px is not None
+                else 0.0 if settings.multi_emitter else (roi + 1) / 2)
     box = settings.box_px
     s1, s2 = settings.sigma_px
     w1, w2 = _gaussian_weights(s1), _gaussian_weights(s2)

@@ -6,6 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from scipy.optimize import linear_sum_assignment
 
 from ..camera import CameraMaps
 from ..errors import InputError
@@ -67,7 +68,11 @@ class OrientationTable:
         self.starts = {int(fr): (int(a), int(b)) for fr, a, b in zip(uniq, first, last)}
 
     def match(self, frame, x, y):
-        """(theta, phi, found, id) for candidates of one frame at pixel positions x, y."""
+        """(theta, phi, found, id) for candidates of one frame at pixel positions x, y:
+        one file entry per candidate and one candidate per entry, the pairs within the
+        radius that minimise the sum of squared distances (a candidate between two close
+        emitters would otherwise take its neighbour's orientation too; a second
+        candidate on one emitter gets none)."""
         n = len(x)
         theta, phi, found = np.zeros(n), np.zeros(n), np.zeros(n, bool)
         ids = np.full(n, -1, np.int64)
@@ -77,8 +82,18 @@ class OrientationTable:
         a, b = self.starts[key]
         fx, fy = self.cols["x"][a:b], self.cols["y"][a:b]
         d2 = (np.asarray(x)[:, None] - fx[None]) ** 2 + (np.asarray(y)[:, None] - fy[None]) ** 2
+        far = d2 > self.radius ** 2
         j = d2.argmin(axis=1)
-        found = d2[np.arange(n), j] <= self.radius ** 2
+        if np.any(np.bincount(j[~far[np.arange(n), j]], minlength=fx.size) > 1):
+            # an entry nearest to two candidates: assign one to one (costs beyond the
+            # radius are too large for any assignment to choose them over a nearer one)
+            rows, cols = linear_sum_assignment(np.where(far, 1e6 * (1.0 + d2.max()), d2))
+            j = np.zeros(n, np.int64)
+            j[rows] = cols
+            taken = np.zeros(n, bool)
+            taken[rows] = True
+            far[~taken] = True
+        found = ~far[np.arange(n), j]
         theta = self.cols["theta"][a:b][j]
         phi = self.cols["phi"][a:b][j]
         ids = np.where(found, self.cols["id"][a:b][j], -1).astype(np.int64)

@@ -29,6 +29,7 @@ COLUMNS = {
     "crb_gamma": "(0 when γ was not fitted)",
     "molecule_id": "id from the orientation file, or -1",
     "net_gradient": "Picasso's net gradient at the candidate (box_px), photons",
+    "group_size": "emitters fitted together with this one, itself included (1: alone)",
 }
 
 
@@ -48,7 +49,8 @@ class LocalizeSettings:
     nms_radius_px : int
         A candidate is the maximum within this radius (one per PSF, even an elongated one).
     min_separation_px : float or None
-        Candidates closer than this to another are dropped (default (roi + 1)/2).
+        Candidates closer than this to another are dropped (``dropped_close``; default
+        none with ``multi_emitter``, which fits them together, else (roi + 1)/2).
     roi : int or None
         ROI size, pixels (default the table's ``roi_max_px``).
     theta, phi : float or None
@@ -73,6 +75,10 @@ class LocalizeSettings:
         fingerprinted into the run's identity, so ``--resume`` refuses changed data.
     max_expansion : float
         A compressed movie may declare at most this many times its file size of frames.
+    multi_emitter : bool
+        Fit candidates whose ROIs overlap together and add an emitter where a poor fit's
+        residual asks for it (``psflut.localize.crowded``; needs N and bg fitted); False:
+        the single-emitter pipeline (``--single-emitter``).
     """
 
     chunk_frames: int = 200
@@ -91,6 +97,7 @@ class LocalizeSettings:
     min_net_gradient: float = 5000.0
     allow_external_data: bool = False
     max_expansion: float = MAX_EXPANSION
+    multi_emitter: bool = True
 
     def __post_init__(self):
         check_choice(self.detector, "detector", ("dog", "gradient"))
@@ -105,6 +112,8 @@ class LocalizeSettings:
         check_number(self.min_net_gradient, "min_net_gradient (--min-net-gradient, photons)",
                      0.0, low_open=True)
         check_number(self.max_expansion, "max_expansion (--max-expansion)", 1.0)
+        if not isinstance(self.multi_emitter, bool):
+            raise InputError(f"multi_emitter must be True or False, got {self.multi_emitter!r}")
         if self.polarization_max_photons is not None:
             check_number(self.polarization_max_photons,
                          "polarization_max_photons (--polarization-max-photons)", 0.0,
