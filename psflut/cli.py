@@ -134,6 +134,7 @@ def _cmd_localize(args) -> int:
         raise InputError(f"--workers must be >= 1, got {args.workers}")
     camera = Camera.from_toml(args.camera) if args.camera else None
     settings = LocalizeSettings(chunk_frames=args.chunk_frames, threshold=args.threshold,
+                                roi=args.roi,
                                 theta=args.theta, phi=args.phi, background=args.background,
                                 detector="dog" if args.min_net_gradient is None else "gradient",
                                 min_net_gradient=(5000.0 if args.min_net_gradient is None
@@ -643,6 +644,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "every fit with its status column (default: CONVERGED fits only)")
     lo.add_argument("--chunk-frames", type=int, default=200,
                     help="frames per work unit (default 200)")
+    lo.add_argument("--roi", type=int, help="odd ROI size, px (default: the table's "
+                    "roi_max_px; a wider table with --roi 17 models the light each PSF sends "
+                    "into its neighbours' ROIs: crowded fields)")
     lo.add_argument("--threshold", type=float, default=6.0,
                     help="detection threshold, in units of the filtered image's noise "
                     "(default 6)")

@@ -84,3 +84,18 @@ def test_close_pairs_are_fitted_together_and_a_missed_one_is_added(pairs, tmp_pa
     single, s1 = _localize(pairs, tmp_path / "single.h5", multi_emitter=False)
     assert s1["dropped_close"] > 0 and single["frame"].size < truth.frame.size / 2
     assert np.all(single["group_size"] == 1)
+
+
+def test_the_command_fits_groups_unless_single_emitter(pairs, tmp_path, capsys):
+    from psflut.cli import main
+    files, truth, table, _ = pairs
+    base = ["localize", str(files["movie"]), "--table", str(table), "--roi", str(ROI),
+            "--camera", str(files["camera"]), "--orientation", str(files["orientations"])]
+    assert main(base + ["-o", str(tmp_path / "m.h5")]) == 0
+    out = capsys.readouterr().out
+    assert "fitted in groups" in out and "added at a residual" in out, out
+    assert main(base + ["-o", str(tmp_path / "s.h5"), "--single-emitter"]) == 0
+    out = capsys.readouterr().out
+    assert "fitted in groups" not in out and " too close to another" in out, out
+    single, _ = read_localizations(tmp_path / "s.h5")
+    assert single["frame"].size < truth.frame.size / 2

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from psflut.localize import LocalizeSettings, detect_frames
+from psflut.localize.detection import separation_px
 from psflut.simulate import simulate_movie
 
 from reference import detect_scipy as ref
@@ -13,7 +14,7 @@ from reference import detect_scipy as ref
 
 def _twin(frames, read_var, st, roi):
     out = [ref.detect(f, read_var, st.threshold, st.sigma_px, st.nms_radius_px, roi,
-                      st.min_separation_px, detector=st.detector, box_px=st.box_px,
+                      separation_px(st, roi), detector=st.detector, box_px=st.box_px,
                       min_net_gradient=st.min_net_gradient) for f in frames]
     cat = [np.concatenate([o[i] for o in out]) for i in (0, 1, 4)]
     frame = np.concatenate([np.full(o[0].size, k) for k, o in enumerate(out)])
@@ -36,9 +37,10 @@ def frames():
 
 @pytest.mark.parametrize("settings", [
     LocalizeSettings(),
+    LocalizeSettings(multi_emitter=False),
     LocalizeSettings(threshold=3.0, nms_radius_px=2, min_separation_px=4.0),
     LocalizeSettings(detector="gradient", min_net_gradient=400.0, box_px=5),
-], ids=["dog", "dog-low-threshold", "gradient"])
+], ids=["dog", "dog-single-emitter", "dog-low-threshold", "gradient"])
 def test_kernels_find_what_the_scipy_twin_finds(frames, settings):
     read_var = np.random.default_rng(5).uniform(0.5, 4.0, frames.shape[1:])
     roi = 13

@@ -86,6 +86,29 @@ def test_end_to_end_recall_jaccard_and_rmse_at_the_crb(scene, tmp_path):
     assert np.all(np.diff(cols["frame"]) >= 0)  # sorted by frame
 
 
+def test_sparse_movies_localize_as_the_single_emitter_pipeline_does(scene, tmp_path):
+    """Nothing overlaps and no fit asks for another emitter (none is added): the
+    crowded-field stage changes nothing, bit for bit; every group_size is 1, in the
+    Picasso and ThunderSTORM files too."""
+    d, _, table = scene
+    summary = _run(scene, tmp_path / "multi.h5", formats=("native", "picasso", "thunderstorm"))
+    single = localize(d / "movie.npy", table, tmp_path / "single.h5",
+                      Camera.from_toml(d / "camera.toml"),
+                      LocalizeSettings(chunk_frames=8, multi_emitter=False),
+                      orientation_path=d / "orientations.csv", progress=False,
+                      echo=lambda *_: None)
+    a, _ = read_localizations(tmp_path / "multi.h5")
+    b, _ = read_localizations(tmp_path / "single.h5")
+    assert summary["added"] == summary["grouped"] == 0 and "added" not in single
+    assert np.all(a.pop("group_size") == 1) and np.all(b.pop("group_size") == 1)
+    _assert_same_localizations(a, b)
+    with h5py.File(tmp_path / "multi_locs.hdf5") as f:
+        assert np.all(f["locs"]["group_size"] == 1)
+    with open(tmp_path / "multi.csv") as fh:
+        header = fh.readline().strip().split(",")
+        assert header[-1] == '"group_size"'
+
+
 def test_net_gradient_detector_finds_the_same_emitters(scene, tmp_path):
     d, truth, table = scene
     localize(d / "movie.npy", table, tmp_path / "g.h5", Camera.from_toml(d / "camera.toml"),
@@ -263,10 +286,17 @@ def test_donuts_keep_their_orientation_with_the_default_match_radius(tmp_path,
             fh.write(",".join(map(str, row)) + "\n")
     s = localize(tmp_path / "m.npy", default_table_file, tmp_path / "o.h5",
                  orientation_path=tmp_path / "o.csv", progress=False, echo=lambda *_: None)
-    assert s["no_orientation"] == 0
-    # What is still lost: a donut detected as two peaks, dropped as a close pair (one here).
-    assert s["dropped_close"] <= 4
-    assert s["localizations"] == n_frames * per - s["dropped_close"] // 2
+    # A donut detected as two peaks (one here): the file has one entry for them, which
+    # goes to the nearer; the other gets none and is dropped, so every emitter is
+    # localized once.
+    assert s["no_orientation"] <= 2 and s["dropped_close"] == 0
+    assert s["localizations"] == n_frames * per
+    single = localize(tmp_path / "m.npy", default_table_file, tmp_path / "s.h5", None,
+                      LocalizeSettings(multi_emitter=False), orientation_path=tmp_path / "o.csv",
+                      progress=False, echo=lambda *_: None)
+    # one-emitter-per-ROI: the two peaks are dropped as a close pair, and the emitter
+    assert single["no_orientation"] == 0 and single["dropped_close"] <= 4
+    assert single["localizations"] == n_frames * per - single["dropped_close"] // 2
 
 
 def test_executors_and_chunking_give_identical_results(scene, tmp_path):

@@ -76,8 +76,7 @@ def detect_frames(photons, read_var, settings: LocalizeSettings, roi: int,
         frame_buf = np.empty((1, h, w))
     r = settings.nms_radius_px
     half = roi // 2
-    sep = float(settings.min_separation_px if settings.min_separation_px is not None
-                else 0.0 if settings.multi_emitter else (roi + 1) / 2)
+    sep = separation_px(settings, roi)
     box = settings.box_px
     s1, s2 = settings.sigma_px
     w1, w2 = _gaussian_weights(s1), _gaussian_weights(s2)
@@ -120,6 +119,15 @@ def detect_frames(photons, read_var, settings: LocalizeSettings, roi: int,
     cat = [np.concatenate(v) if v else np.zeros(0, t)
            for v, t in zip(out, (np.int64, np.int64, np.int64, float))]
     return Candidates(*cat, border, close, missing, float64_frames)
+
+
+def separation_px(settings, roi: int) -> float:
+    """Candidates closer than this to another are dropped as a close pair:
+    ``settings.min_separation_px``, by default none when overlapping ROIs are fitted
+    together (``multi_emitter``), else (roi + 1)/2."""
+    if settings.min_separation_px is not None:
+        return float(settings.min_separation_px)
+    return 0.0 if settings.multi_emitter else (roi + 1) / 2
 
 
 def fill_missing(img) -> None:

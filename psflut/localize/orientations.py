@@ -102,8 +102,6 @@ class OrientationTable:
     def match_frames(self, frames, x, y):
         """:meth:`match` for candidates of several frames: ``frames``, x, y (n,)."""
         frames = np.asarray(frames)
-        if self.by_id:
-            return self.match(0, x, y)
         n = frames.size
         theta, phi, found = np.zeros(n), np.zeros(n), np.zeros(n, bool)
         ids = np.full(n, -1, np.int64)

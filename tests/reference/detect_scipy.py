@@ -80,7 +80,7 @@ def detect(photons, read_var, threshold, sigma_px, nms_radius_px, roi, min_separ
     half = roi // 2
     h, w = photons.shape
     inside = (rows >= half) & (rows < h - half) & (cols >= half) & (cols < w - half)
-    sep = min_separation_px or (roi + 1) / 2
+    sep = (roi + 1) / 2 if min_separation_px is None else min_separation_px
     close = np.zeros(rows.size, bool)
     if rows.size > 1:
         pairs = cKDTree(np.stack([rows, cols], axis=1)).query_pairs(
