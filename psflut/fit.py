@@ -647,9 +647,7 @@ def _fit(table, rois, theta, phi, params="xydNb", background=None, photons=None,
     start[:, THETA] = theta
     start[:, PHI] = phi
     start[:, GAMMA] = 1.0
-    bounds = np.empty((n, 2, mle.N_PARAMS))
-    bounds[:, mle.LO] = (-lim, -lim, g.usable_d_min_nm, _PHOTONS_FLOOR, 0.0, -1e3, -1e3, 0.0)
-    bounds[:, mle.HI] = (lim, lim, g.usable_d_max_nm, np.inf, np.inf, 1e3, 1e3, 1.0)
+    bounds = fit_bounds(table, lim, n)
     free = np.zeros(mle.N_PARAMS, bool)
     free[list(idx)] = True
 
@@ -664,12 +662,7 @@ def _fit(table, rois, theta, phi, params="xydNb", background=None, photons=None,
         scan = np.linspace(g.usable_d_min_nm, g.usable_d_max_nm, steps + 1)
     else:
         scan = np.empty(0)
-    geom = np.empty(mle.N_GEOM)
-    geom[mle.G_S] = g.nodes_per_px
-    geom[mle.G_HALF] = g.half_nodes
-    geom[mle.G_PIXEL] = table.optics.pixel_size_nm
-    geom[mle.G_D0] = g.d0_nm
-    geom[mle.G_DD] = g.dd_nm
+    geom = geometry(table)
     if scan.size:
         if orient_free or not shared:
             scan_planes = table.defocus_planes(scan)
@@ -715,6 +708,29 @@ def _fit(table, rois, theta, phi, params="xydNb", background=None, photons=None,
                      p_value=np.where(bad, 0.0, gof.p_value(
                          info[:, mle.INFO_DEVIANCE], info[:, mle.INFO_DEV_MEAN],
                          info[:, mle.INFO_DEV_VAR], len(idx) + paper_mode)))
+
+
+def fit_bounds(table, lim_nm: float, n: int) -> np.ndarray:
+    """(n, 2, 8) bounds of the fit kernels: x, y within ±``lim_nm``, d in the table's
+    usable range, N above :data:`_PHOTONS_FLOOR`, bg >= 0, γ in [0, 1]."""
+    g = table.grid
+    bounds = np.empty((n, 2, mle.N_PARAMS))
+    bounds[:, mle.LO] = (-lim_nm, -lim_nm, g.usable_d_min_nm, _PHOTONS_FLOOR, 0.0, -1e3, -1e3,
+                         0.0)
+    bounds[:, mle.HI] = (lim_nm, lim_nm, g.usable_d_max_nm, np.inf, np.inf, 1e3, 1e3, 1.0)
+    return bounds
+
+
+def geometry(table) -> np.ndarray:
+    """The fit kernels' geometry vector of a table (``mle.G_*``)."""
+    g = table.grid
+    geom = np.empty(mle.N_GEOM)
+    geom[mle.G_S] = g.nodes_per_px
+    geom[mle.G_HALF] = g.half_nodes
+    geom[mle.G_PIXEL] = table.optics.pixel_size_nm
+    geom[mle.G_D0] = g.d0_nm
+    geom[mle.G_DD] = g.dd_nm
+    return geom
 
 
 def _ambiguous(theta, crb_theta, crb_phi, alt_margin, alt_angle):

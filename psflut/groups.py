@@ -20,7 +20,7 @@ from ._kernels import group as _group
 from ._kernels import mle
 from ._kernels.weights import canonical_orientation
 from .errors import InputError
-from .fit import _PHOTONS_FLOOR, FitResult, _ambiguous, _fit_banks
+from .fit import FitResult, _ambiguous, _fit_banks, fit_bounds, geometry
 from .params import BACKGROUND, GAMMA, PARAM_NAMES, PHI, PHOTONS, THETA, D, X, Y, param_indices
 from .table import PSFTable
 
@@ -121,29 +121,19 @@ def fit_groups(table: PSFTable, frames, group, frame, rows, cols, start, *, fitt
     if PHOTONS not in idx or BACKGROUND not in idx:
         raise InputError(f"fit_groups fits N and bg; params {params!r} do not")
     max_iter = check_int(max_iter, "max_iter", 1)
+    roi = table.config.roi_max_px if roi is None else check_int(roi, "roi", 3)
+    if roi % 2 == 0 or table.max_offset_nm(roi) < 0:
+        raise InputError(f"roi must be odd and served by the table, got {roi}")
     frames = np.asarray(frames, float)
     if frames.ndim == 2:
         frames = frames[None]
     if frames.ndim != 3:
         raise InputError(f"frames must have shape (f, h, w), got {frames.shape}")
-    m = np.size(group)
-    group, frame, rows, cols = (np.asarray(a, np.int64).reshape(-1) for a in
-                                (group, frame, rows, cols))
-    start = np.array(start, float).reshape(m, mle.N_PARAMS)
-    fitted = np.ones(m, bool) if fitted is None else np.asarray(fitted, bool).reshape(m)
-    in_mask = fitted.copy() if in_mask is None else np.asarray(in_mask, bool).reshape(m)
-    if any(a.size != m for a in (frame, rows, cols)):
-        raise InputError("group, frame, rows and cols must have one entry per member")
-    roi = table.config.roi_max_px if roi is None else check_int(roi, "roi", 3)
-    if roi % 2 == 0 or table.max_offset_nm(roi) < 0:
-        raise InputError(f"roi must be odd and served by the table, got {roi}")
+    group, frame, rows, cols, start, fitted, in_mask = _members(
+        frames, group, frame, rows, cols, start, fitted, in_mask, roi)
+    m = group.size
     window = model_window(table, roi)
-    half = roi // 2
-    f, h, w = frames.shape
-    inside = ((rows - half >= 0) & (rows + half < h) & (cols - half >= 0)
-              & (cols + half < w) & (frame >= 0) & (frame < f))
-    if not inside[in_mask].all():
-        raise InputError(f"the ROIs ({roi} px) of fitted members must lie inside the frames")
+    h, w = frames.shape[1:]
     # members in a canonical order (by position), so that a group's numbers do not
     # depend on the order it was given in
     order = np.lexsort((np.arange(m), cols, rows, group))
@@ -159,21 +149,18 @@ def fit_groups(table: PSFTable, frames, group, frame, rows, cols, start, *, fitt
         st[sel, BACKGROUND] = st[sel][own, BACKGROUND].mean() if own.any() else 0.0
     orient_free = THETA in idx
     _, banks, wts = _fit_banks(table, st[:, THETA], st[:, PHI], orient_free, False)
-    lim = min(table.max_offset_nm(roi), table.max_offset_nm(window))
-    g_ = table.grid
-    bounds = np.empty((m, 2, mle.N_PARAMS))
-    bounds[:, mle.LO] = (-lim, -lim, g_.usable_d_min_nm, _PHOTONS_FLOOR, 0.0, -1e3, -1e3, 0.0)
-    bounds[:, mle.HI] = (lim, lim, g_.usable_d_max_nm, np.inf, np.inf, 1e3, 1e3, 1.0)
+    bounds = fit_bounds(table, min(table.max_offset_nm(roi), table.max_offset_nm(window)), m)
     st = np.clip(st, bounds[:, mle.LO], bounds[:, mle.HI])  # a start outside: its bound
     free = np.zeros(mle.N_PARAMS, bool)
     free[list(idx)] = True
-    batch = _group.GroupBatch(z, v, mask, np.ascontiguousarray(boxes[:, 5:]), first, corner, fitted[order].copy(),
-                              banks, np.ascontiguousarray(wts), st, bounds)
+    batch = _group.GroupBatch(z, v, mask, np.ascontiguousarray(boxes[:, 5:]), first, corner,
+                              fitted[order].copy(), banks, np.ascontiguousarray(wts), st,
+                              bounds)
     opts = _group.GroupOptions(free, orient_free, bool(free[GAMMA]), max_iter,
                                gof.moments_table(), gof.kernel_grid())
     out = _group.GroupOutput(np.zeros((m, mle.N_PARAMS)), np.zeros((m, mle.N_PARAMS)),
                              np.zeros((m, mle.N_INFO)), np.zeros(z.size))
-    spline = (table.coefficients, table.P, _geometry(table))
+    spline = (table.coefficients, table.P, geometry(table))
     _group.fit_groups(batch, spline, table.node_map(window), opts, out)
     back = np.empty(m, np.int64)
     back[order] = np.arange(m)
@@ -186,15 +173,23 @@ def fit_groups(table: PSFTable, frames, group, frame, rows, cols, start, *, fitt
                     boxes[:, :5], labels, model, data)
 
 
-def _geometry(table):
-    g = table.grid
-    geom = np.empty(mle.N_GEOM)
-    geom[mle.G_S] = g.nodes_per_px
-    geom[mle.G_HALF] = g.half_nodes
-    geom[mle.G_PIXEL] = table.optics.pixel_size_nm
-    geom[mle.G_D0] = g.d0_nm
-    geom[mle.G_DD] = g.dd_nm
-    return geom
+def _members(frames, group, frame, rows, cols, start, fitted, in_mask, roi):
+    """The members' arrays, checked: one entry each, the fitted ROIs inside the frames."""
+    m = np.size(group)
+    group, frame, rows, cols = (np.asarray(a, np.int64).reshape(-1) for a in
+                                (group, frame, rows, cols))
+    if any(a.size != m for a in (frame, rows, cols)) or np.size(start) != m * mle.N_PARAMS:
+        raise InputError("group, frame, rows, cols and start must have one entry per member")
+    start = np.array(start, float).reshape(m, mle.N_PARAMS)
+    fitted = np.ones(m, bool) if fitted is None else np.asarray(fitted, bool).reshape(m)
+    in_mask = fitted.copy() if in_mask is None else np.asarray(in_mask, bool).reshape(m)
+    half = roi // 2
+    f, h, w = frames.shape
+    inside = ((rows - half >= 0) & (rows + half < h) & (cols - half >= 0)
+              & (cols + half < w) & (frame >= 0) & (frame < f))
+    if not inside[in_mask].all():
+        raise InputError(f"the ROIs ({roi} px) of fitted members must lie inside the frames")
+    return group, frame, rows, cols, start, fitted, in_mask
 
 
 def _boxes(frames, read_var, order, first, frame, rows, cols, in_mask, roi, window):

@@ -224,74 +224,44 @@ def _bound_vectors(batch, m0, k, idx, free_bg, lo_u, hi_u):
 
 
 @njit(**JIT)
-def _fit_group(batch, g, tab, nodes, opts, roi, out):
-    """Fit group ``g``; writes its members' rows of ``out`` and its box of ``out.mu``."""
-    off, h, w = batch.box[g, B_OFFSET], batch.box[g, B_HEIGHT], batch.box[g, B_WIDTH]
-    m0, m1 = batch.first[g], batch.first[g + 1]
-    k = m1 - m0
-    where = np.empty(h * w, np.int64)
-    pix = _member_pixels(batch, g, roi, where)
+def _free_indices(free):
+    """The free member parameters (all but bg) of mask ``free`` (8,), in layout order."""
     n = 0
-    for t in range(h * w):
-        n += batch.mask[off + t]
-    zm = np.empty(n)
-    vm = np.zeros(n)
-    for t in range(h * w):
-        if where[t] >= 0:
-            zm[where[t]] = batch.z[off + t]
-    free = opts.free
-    nidx = 0
     for q in range(N_PARAMS):
-        nidx += free[q] and q != BACKGROUND
-    idx = np.empty(nidx, np.int64)
+        n += free[q] and q != BACKGROUND
+    idx = np.empty(n, np.int64)
     a = 0
     for q in range(N_PARAMS):
         if free[q] and q != BACKGROUND:
             idx[a] = q
             a += 1
-    free_bg = free[BACKGROUND]
-    nfit = 0
-    for m in range(m0, m1):
-        nfit += batch.fitted[m]
-    nq = nidx * nfit + free_bg
-    p = np.empty((k, N_PARAMS))
-    for m in range(k):
-        for q in range(N_PARAMS):
-            p[m, q] = batch.start[m0 + m, q]
-    bg = batch.start[m0, BACKGROUND]
-    m_nodes = nodes.offs.shape[0]
-    nb = batch.banks.shape[1]
-    n_comb = 4 if opts.orient_free else batch.wts.shape[1]
-    bufs = (eval_scratch(m_nodes, roi, n_comb, nb), np.empty((3 + n_comb, roi, roi)),
-            np.empty((roi, roi)), np.zeros((N_PARAMS, roi, roi)), np.empty((4, 6)))
-    flags = (opts.orient_free, False, opts.gamma_free)
-    mu, mu2 = np.empty(n), np.empty(n)
-    jac, jac2 = np.zeros((nq, n)), np.zeros((nq, n))
-    span = _spans(pix, batch.fitted, m0, nidx, free_bg, n)
-    # the held members' light joins the camera term, evaluated once
-    st = _group_model(p, 0.0, vm, batch, m0, pix, idx, free_bg, tab, nodes, flags, bufs,
-                      False, mu2, jac2, True)
-    for t in range(h * w):
-        if where[t] >= 0:
-            vm[where[t]] = batch.v[off + t] + mu2[where[t]]
+    return idx
 
+
+@njit(**JIT)
+def _lm_group(p, bg, zm, vm, batch, m0, pix, idx, free_bg, tab, nodes, flags, bufs, span,
+              max_iter, mu, jac):
+    """Levenberg-Marquardt over the group's free parameters from members ``p`` (K, 8)
+    and background ``bg``, as ``mle._lm``: an active set for the bounds, convergence by
+    the Newton decrement (or every step below STEP_TOL), λ by the gain ratio. Returns
+    (p, bg, mu, jac, log-likelihood without ln z!, iterations, status), ``mu`` and
+    ``jac`` at the returned p."""
+    nq = jac.shape[0]
+    k = p.shape[0]
+    nidx = idx.shape[0]
+    mu2, jac2 = np.empty_like(mu), np.zeros_like(jac)
     grad, fisher, amat = np.empty(nq), np.empty((nq, nq)), np.empty((nq, nq))
-    work, step = np.empty((nq, nq)), np.empty(nq)
-    u, un = np.empty(nq), np.empty(nq)
+    work, step, u, un = np.empty((nq, nq)), np.empty(nq), np.empty(nq), np.empty(nq)
+    lo_u, hi_u, held, rhs = np.empty(nq), np.empty(nq), np.zeros(nq, np.bool_), np.empty(nq)
+    _bound_vectors(batch, m0, k, idx, free_bg, lo_u, hi_u)
     ptrial = p.copy()
-    status = CONVERGED
-    if st == OK:
-        st = _group_model(p, bg, vm, batch, m0, pix, idx, free_bg, tab, nodes, flags, bufs,
-                          True, mu, jac)
+    st = _group_model(p, bg, vm, batch, m0, pix, idx, free_bg, tab, nodes, flags, bufs,
+                      True, mu, jac)
     lcur = _loglik(zm, mu) if st == OK else -math.inf
     it = 0
     lam = 1e-3
-    status = MAX_ITERATIONS
-    lo_u, hi_u, held, rhs = np.empty(nq), np.empty(nq), np.zeros(nq, np.bool_), np.empty(nq)
-    _bound_vectors(batch, m0, k, idx, free_bg, lo_u, hi_u)
-    if not math.isfinite(lcur):
-        status = FAILED
-    while status != FAILED:  # as mle._lm: active set, Newton decrement, gain ratio
+    status = MAX_ITERATIONS if math.isfinite(lcur) else FAILED
+    while status != FAILED:
         _score_fisher(zm, mu, jac, span, grad, fisher)
         _to_vector(p, bg, batch.fitted, m0, idx, free_bg, u)
         for r in range(nq):
@@ -306,11 +276,12 @@ def _fit_group(batch, g, tab, nodes, opts, roi, out):
             if 0.5 * dec < LOGLIK_TOL:
                 status = CONVERGED
                 break
-        if it >= opts.max_iter:
+        if it >= max_iter:
             break
         it += 1
         accepted = small = False
         lnew = lcur
+        bgn = bg
         for _attempt in range(12):
             _damped(fisher, held, lam, amat)
             if not _cholesky_solve(amat, rhs, step, work):
@@ -356,6 +327,14 @@ def _fit_group(batch, g, tab, nodes, opts, roi, out):
         mu, mu2 = mu2, mu
         jac, jac2 = jac2, jac
         lcur = lnew
+    return p, bg, mu, jac, lcur, it, status
+
+
+@njit(**JIT)
+def _crbs(zm, mu, jac, span):
+    """sqrt(diag(F⁻¹)) of the joint Fisher matrix at μ (Q,), and whether F is regular."""
+    nq = jac.shape[0]
+    grad, fisher, work = np.empty(nq), np.empty((nq, nq)), np.empty((nq, nq))
     _score_fisher(zm, mu, jac, span, grad, fisher)
     crb = np.zeros(nq)
     e, col = np.empty(nq), np.empty(nq)
@@ -363,11 +342,17 @@ def _fit_group(batch, g, tab, nodes, opts, roi, out):
         e[:] = 0.0
         e[a] = 1.0
         if not _cholesky_solve(fisher, e, col, work) or not (col[a] > 0.0):
-            status = FAILED
-            break
+            return crb, False
         crb[a] = math.sqrt(col[a])
+    return crb, True
+
+
+@njit(**JIT)
+def _goodness(zm, mu, opts, info):
+    """Log-likelihood (with ln z!), Poisson deviance and its moments over the masked
+    pixels, into ``info``'s columns."""
     ll = dev = dev_mean = dev_var = 0.0
-    for t in range(n):
+    for t in range(mu.shape[0]):
         m_t = mu[t]
         zt = zm[t]
         lm = math.log(m_t) if m_t > 0.0 else -math.inf
@@ -376,10 +361,20 @@ def _fit_group(batch, g, tab, nodes, opts, roi, out):
         mean, var = _deviance_moments(m_t, lm, opts.gof_table, opts.gof_grid)
         dev_mean += mean
         dev_var += var
-    for t in range(h * w):
-        out.mu[off + t] = mu[where[t]] if where[t] >= 0 else 0.0
+    info[INFO_LOGLIK] = ll
+    info[INFO_DEVIANCE] = dev
+    info[INFO_DEV_MEAN] = dev_mean
+    info[INFO_DEV_VAR] = dev_var
+
+
+@njit(**JIT)
+def _write_members(batch, m0, p, bg, idx, free_bg, crb, status, it, info, out):
+    """The members' rows of ``out``: parameters (bg shared), CRBs of the fitted ones,
+    the group's info with each member's status (HIT_BOUND where its x, y, d or N is on a
+    bound)."""
     base = 0
-    for m in range(k):
+    nq = crb.shape[0]
+    for m in range(p.shape[0]):
         row = m0 + m
         st_m = status
         for q in range(N_PARAMS):
@@ -387,7 +382,7 @@ def _fit_group(batch, g, tab, nodes, opts, roi, out):
             out.crb[row, q] = 0.0
         out.params[row, BACKGROUND] = bg
         if batch.fitted[row]:
-            for a in range(nidx):
+            for a in range(idx.shape[0]):
                 q = idx[a]
                 out.crb[row, q] = crb[base + a]
                 lo, hi = batch.bounds[row, LO, q], batch.bounds[row, HI, q]
@@ -395,15 +390,68 @@ def _fit_group(batch, g, tab, nodes, opts, roi, out):
                             or p[m, q] >= hi - 1e-9 * (1.0 + abs(hi)))
                 if q <= PHOTONS and at_bound and st_m != FAILED:  # x, y, d and N
                     st_m = HIT_BOUND
-            base += nidx
+            base += idx.shape[0]
             if free_bg:
                 out.crb[row, BACKGROUND] = crb[nq - 1]
-        out.info[row, INFO_LOGLIK] = ll
+        for c in range(info.shape[0]):
+            out.info[row, c] = info[c]
         out.info[row, INFO_ITERATIONS] = it
         out.info[row, INFO_STATUS] = st_m
-        out.info[row, INFO_DEVIANCE] = dev
-        out.info[row, INFO_DEV_MEAN] = dev_mean
-        out.info[row, INFO_DEV_VAR] = dev_var
+
+
+@njit(**JIT)
+def _fit_group(batch, g, tab, nodes, opts, roi, out):
+    """Fit group ``g``; writes its members' rows of ``out`` and its box of ``out.mu``."""
+    off, h, w = batch.box[g, B_OFFSET], batch.box[g, B_HEIGHT], batch.box[g, B_WIDTH]
+    m0, m1 = batch.first[g], batch.first[g + 1]
+    k = m1 - m0
+    where = np.empty(h * w, np.int64)
+    pix = _member_pixels(batch, g, roi, where)
+    n = 0
+    for t in range(h * w):
+        n += batch.mask[off + t]
+    zm, vm = np.empty(n), np.zeros(n)
+    for t in range(h * w):
+        if where[t] >= 0:
+            zm[where[t]] = batch.z[off + t]
+    idx = _free_indices(opts.free)
+    free_bg = opts.free[BACKGROUND]
+    nfit = 0
+    for m in range(m0, m1):
+        nfit += batch.fitted[m]
+    nq = idx.shape[0] * nfit + free_bg
+    p = np.empty((k, N_PARAMS))
+    for m in range(k):
+        for q in range(N_PARAMS):
+            p[m, q] = batch.start[m0 + m, q]
+    n_comb = 4 if opts.orient_free else batch.wts.shape[1]
+    bufs = (eval_scratch(nodes.offs.shape[0], roi, n_comb, batch.banks.shape[1]),
+            np.empty((3 + n_comb, roi, roi)), np.empty((roi, roi)),
+            np.zeros((N_PARAMS, roi, roi)), np.empty((4, 6)))
+    flags = (opts.orient_free, False, opts.gamma_free)
+    mu, jac = np.empty(n), np.zeros((nq, n))
+    span = _spans(pix, batch.fitted, m0, idx.shape[0], free_bg, n)
+    # the held members' light joins the camera term, evaluated once
+    st = _group_model(p, 0.0, vm, batch, m0, pix, idx, free_bg, tab, nodes, flags, bufs,
+                      False, mu, jac, True)
+    for t in range(h * w):
+        if where[t] >= 0:
+            vm[where[t]] = batch.v[off + t] + mu[where[t]]
+    status = FAILED
+    it = 0
+    bg = batch.start[m0, BACKGROUND]
+    if st == OK:
+        p, bg, mu, jac, _, it, status = _lm_group(
+            p, bg, zm, vm, batch, m0, pix, idx, free_bg, tab, nodes, flags, bufs, span,
+            opts.max_iter, mu, jac)
+    crb, regular = _crbs(zm, mu, jac, span)
+    if not regular:
+        status = FAILED
+    info = np.zeros(N_INFO)
+    _goodness(zm, mu, opts, info)
+    for t in range(h * w):
+        out.mu[off + t] = mu[where[t]] if where[t] >= 0 else 0.0
+    _write_members(batch, m0, p, bg, idx, free_bg, crb, status, it, info, out)
 
 
 @njit(**PARALLEL_JIT)

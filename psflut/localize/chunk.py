@@ -89,6 +89,20 @@ def _photons(frames, maps):
     return photons, n_missing
 
 
+def _photons_of(frames, maps):
+    """``region(f, r0, r1, c0, c1)``: that part of frame ``f`` (camera counts) in photons,
+    NaN where missing, as :func:`_photons` converts."""
+    offset, gain = (np.broadcast_to(a, frames.shape[1:]) for a in maps.arrays()[:2])
+
+    def region(f, r0, r1, c0, c1):
+        sl = (slice(r0, r1), slice(c0, c1))
+        out = np.empty((1, r1 - r0, c1 - c0))
+        _detect.to_photons(np.ascontiguousarray(frames[f:f + 1, r0:r1, c0:c1]),
+                           *(np.ascontiguousarray(a[sl], float) for a in (offset, gain)), out)
+        return out[0]
+    return region
+
+
 def _orientation_sources(cand, start, orient, pol, maps, settings, roi, counts) -> dict:
     """The candidates to fit with their orientation: matched from the file (unmatched
     ones dropped and counted), the two channels' brightness (``theta`` then holds both;
@@ -131,11 +145,20 @@ def _fit_spots(spots, start, frames, median, table, maps, orient, pol, settings,
                     settings, roi, counts)
     size = np.ones(res.x_nm.size, np.int64)
     if settings.multi_emitter:
-        def fit_new(new_local, new_rows, new_cols, new_rois):
-            """Single-emitter fits of residual ROIs (photons) at new candidates."""
+        def fit_new(new_local, new_rows, new_cols, new_rois, taken):
+            """Single-emitter fits of residual ROIs (photons) at new candidates; from an
+            orientation file, only the entries that none of the emitters ``taken``
+            (local frames, x_px, y_px) is matched to."""
             cand = Candidates(new_local, new_rows, new_cols, np.full(new_rows.size, np.nan),
                               0, 0, 0, 0)
             sp = _orientation_sources(cand, start, orient, pol, maps, settings, roi, {})
+            if orient is not None and pol is None and sp["which"].size:
+                k = taken[0].size
+                th, ph, found, _ = orient.match_frames(
+                    start + np.r_[taken[0], sp["local"]], np.r_[taken[1], sp["cols"]],
+                    np.r_[taken[2], sp["rows"]])
+                free = found[k:] & (th[k:] == sp["theta"]) & (ph[k:] == sp["phi"])
+                sp = {key: v[free] for key, v in sp.items()}
             if not sp["which"].size:  # the orientation file knows none of them
                 return sp, None
             var = maps.cutouts(sp["rows"], sp["cols"], roi).read_variance_photons2
@@ -147,7 +170,7 @@ def _fit_spots(spots, start, frames, median, table, maps, orient, pol, settings,
         rematch = (None if orient is None or pol is not None or "theta" in settings.params
                    else lambda f, x, y: orient.match_frames(start + f, x, y))
         res, spots, size = crowded.refine(
-            res, spots, lambda k: _photons(frames[k], maps)[0], frames.shape[1:],
+            res, spots, _photons_of(frames, maps), frames.shape[1:],
             maps.read_variance_photons2, table, settings, roi, fit_new, counts, rematch)
     return _columns(res, spots, start, table.optics.pixel_size_nm, "theta" in settings.params,
                     size)

@@ -69,11 +69,11 @@ def clusters(frame, rows, cols, roi: int, max_group: int = MAX_GROUP) -> np.ndar
         idx = order[lo:hi]
         r, c = rows[idx], cols[idx]
         near = (np.abs(r[:, None] - r[None]) < roi) & (np.abs(c[:, None] - c[None]) < roi)
-        _, comp = connected_components(near, directed=False)
-        if comp.max() + 1 == idx.size:  # nothing overlaps
+        if near.sum() == idx.size:  # nothing overlaps (the diagonal alone)
             labels[idx] = nxt + np.arange(idx.size)
             nxt += idx.size
             continue
+        _, comp = connected_components(near, directed=False)
         for s in np.unique(comp):
             mem = np.flatnonzero(comp == s)
             while mem.size:
@@ -101,16 +101,18 @@ def refine(res: FitResult, spots: dict, photons, shape, read_var, table, setting
         Single-emitter fits of the candidates ``spots`` (``local``, ``rows``, ``cols``,
         ``theta``, ``phi``, ...; the orientation used where it is not fitted).
     photons : callable
-        ``photons(frames)``: those frames of the chunk (local indices, (k,) int) in
-        photons (NaN where missing), (k, h, w); called only for frames with a group to
-        fit.
+        ``photons(f, r0, r1, c0, c1)``: frame ``f`` of the chunk (local index), rows
+        r0 … r1 − 1 and columns c0 … c1 − 1, in photons (NaN where missing); called for
+        the pixels of the groups to fit alone.
     shape : (h, w)
         The frames' shape.
     read_var : float or (h, w) ndarray
         The camera term, photons².
     fit_new : callable
-        ``fit_new(local, rows, cols, rois) -> (spots, res)``: single-emitter fits of
-        residual ROIs (photons) at new candidates with the orientation source's rule;
+        ``fit_new(local, rows, cols, rois, taken) -> (spots, res)``: single-emitter fits
+        of residual ROIs (photons) at new candidates with the orientation source's rule
+        (an orientation file's entries that the fitted emitters ``taken`` = (local,
+        x_px, y_px) are matched to are not given to them);
         ``spots["which"]`` names the candidates it could fit (an orientation file may
         not know one; ``res`` is None when it knows none).
     counts : dict
@@ -155,19 +157,8 @@ def refine(res: FitResult, spots: dict, photons, shape, read_var, table, setting
         poor = np.unique(st.labels[(st.labels >= 0) & (st.res.p_value < POOR_FIT_P)])
         if not poor.size or not st.add_emitters(poor, fit_new):
             break
-    if counts_added := st.res.x_nm.size - n:  # the groups again, with their neighbours'
-        lab = st.labels                        # final estimates held
-        valid = lab >= 0
-        per = np.bincount(lab[valid])
-        first = {g: i for i, g in reversed(list(enumerate(lab))) if g >= 0}
-        again = [g for g in first if per[g] > 1 or (
-            st.res.p_value[first[g]] < POOR_FIT_P
-            and st.neighbours(np.array([first[g]])).size)]
-        if again:
-            st.joint(sorted(again))
-        if rematch is not None:
-            counts["rematched"] += st.rematch(rematch)
-        st.prune(n)
+    if st.res.x_nm.size > n:
+        counts["rematched"] += st.final_pass(n, rematch)
     counts["added"] = st.res.x_nm.size - n
     size = np.ones(st.res.x_nm.size, np.int64)
     valid = st.labels >= 0
@@ -184,7 +175,9 @@ class _State:
         n_frames = int(spots["local"].max()) + 1
         self.res = res
         self.spots = {k: np.array(v) for k, v in spots.items()}
-        self._convert, self._frames = photons, {}
+        self._convert = photons
+        # only the pixels :meth:`convert` fills are read (the boxes of the groups
+        # fitted, the residual ROIs): left unset elsewhere, not allocated page by page
         self.photons = np.empty((n_frames, *shape))
         self.read_var = read_var
         self.table, self.settings, self.roi = table, settings, roi
@@ -193,14 +186,14 @@ class _State:
         self.h, self.w = shape
         self.window = model_window(table, roi)
 
-    def frame(self, f) -> np.ndarray:
-        """Frame ``f`` in photons, (h, w), converted on first use into the chunk's
-        photon array (:attr:`photons`; frames not used stay unconverted)."""
-        if f not in self._frames:
-            todo = np.array([f])
-            self.photons[todo] = self._convert(todo)
-            self._frames[f] = True
-        return self.photons[f]
+    def convert(self, f, rows, cols) -> None:
+        """The bounding box of the ROIs centred at ``rows``, ``cols`` of frame ``f`` into
+        the chunk's photon array (:attr:`photons`): what fit_groups reads of a group
+        whose in-mask members these are."""
+        half = self.roi // 2
+        r0, r1 = max(int(np.min(rows)) - half, 0), min(int(np.max(rows)) + half + 1, self.h)
+        c0, c1 = max(int(np.min(cols)) - half, 0), min(int(np.max(cols)) + half + 1, self.w)
+        self.photons[f, r0:r1, c0:c1] = self._convert(int(f), r0, r1, c0, c1)
 
     def estimates(self) -> np.ndarray:
         """(n, 8) parameter rows of the current fits (the orientation used or fitted)."""
@@ -228,8 +221,8 @@ class _State:
             lab.append(np.full(r.size, g))
             rr.append(r), cc.append(c), start.append(s), fit.append(fi), msk.append(ma)
         cat = np.concatenate
-        for g in groups:
-            self.frame(g[0])
+        for f, r, c, _, _, own in groups:
+            self.convert(f, r[own], c[own])
         fr = [np.full(g[1].size, g[0]) for g in groups]
         gf = fit_groups(self.table, self.photons, cat(lab), cat(fr), cat(rr), cat(cc),
                         cat(start), fitted=cat(fit), in_mask=cat(msk),
@@ -289,6 +282,23 @@ class _State:
             if not mems:
                 break
 
+    def final_pass(self, n, rematch) -> int:
+        """After emitters were added (rows from ``n``): the groups (and the poor lone
+        fits with neighbours) fitted again with their neighbours' final estimates held,
+        the orientations matched again, the added emitters tested again
+        (:meth:`prune`). Returns how many orientations changed."""
+        lab = self.labels
+        per = np.bincount(lab[lab >= 0])
+        first = {g: i for i, g in reversed(list(enumerate(lab))) if g >= 0}
+        again = [g for g in first if per[g] > 1 or (
+            self.res.p_value[first[g]] < POOR_FIT_P
+            and self.neighbours(np.array([first[g]])).size)]
+        if again:
+            self.joint(sorted(again))
+        changed = self.rematch(rematch) if rematch is not None else 0
+        self.prune(n)
+        return changed
+
     def rematch(self, rematch) -> int:
         """Match every fit in the orientation file again at its fitted position; refit
         the groups of two or more whose orientations changed. Returns how many
@@ -341,7 +351,11 @@ class _State:
         rr = np.array([where[i][0] for i in found])
         cc = np.array([where[i][1] for i in found])
         rois = np.stack([where[i][2] for i in found])
-        sp_new, res_new = fit_new(fr, rr, cc, rois)
+        sp, pix = self.spots, self.table.optics.pixel_size_nm
+        near = np.flatnonzero(np.isin(sp["local"], fr) & (self.labels >= 0))
+        taken = (sp["local"][near], sp["cols"][near] + self.res.x_nm[near] / pix,
+                 sp["rows"][near] + self.res.y_nm[near] / pix)
+        sp_new, res_new = fit_new(fr, rr, cc, rois, taken)
         if res_new is None:
             return False
         usable = res_new.status <= FitStatus.HIT_BOUND
@@ -450,15 +464,16 @@ class _State:
             smooth[np.hypot(xx - x, yy - y) < MIN_NEW_SEPARATION_PX] = -np.inf
         k = int(np.argmax(smooth))
         # in noise units: the box mean of Poisson residuals has variance ≈ mean μ / box²
-        noise = np.sqrt(np.maximum(uniform_filter(np.nan_to_num(mu), RESIDUAL_BOX_PX,
-                                                  mode="constant").flat[k], 1e-12)
-                        ) / RESIDUAL_BOX_PX
+        i, j, b = k // ww, k % ww, RESIDUAL_BOX_PX // 2
+        window = mu[max(i - b, 0):i + b + 1, max(j - b, 0):j + b + 1]
+        noise = np.sqrt(max(np.nansum(window) / RESIDUAL_BOX_PX ** 2, 1e-12)) / RESIDUAL_BOX_PX
         if not smooth.flat[k] > RESIDUAL_SIGMA * noise:
             return None
         half = self.roi // 2
         r = int(np.clip(r0 + k // ww, half, self.h - half - 1))
         c = int(np.clip(c0 + k % ww, half, self.w - half - 1))
-        roi = self.frame(fr)[r - half:r + half + 1, c - half:c + half + 1].copy()
+        self.convert(fr, [r], [c])
+        roi = self.photons[fr, r - half:r + half + 1, c - half:c + half + 1].copy()
         # the group's own light (μ − camera term − bg) where the ROI overlaps its box
         rv = np.broadcast_to(self.read_var, (self.h, self.w))
         a0, a1 = max(r - half, r0), min(r + half + 1, r0 + hh)
