@@ -15,7 +15,7 @@ import dataclasses
 import numpy as np
 
 from . import gof
-from ._checks import check_int
+from ._checks import check_int, read_only_view
 from ._kernels import group as _group
 from ._kernels import mle
 from ._kernels.weights import canonical_orientation
@@ -154,8 +154,8 @@ def fit_groups(table: PSFTable, frames, group, frame, rows, cols, start, *, fitt
     free = np.zeros(mle.N_PARAMS, bool)
     free[list(idx)] = True
     batch = _group.GroupBatch(z, v, mask, np.ascontiguousarray(boxes[:, 5:]), first, corner,
-                              fitted[order].copy(), banks, np.ascontiguousarray(wts), st,
-                              bounds)
+                              fitted[order].copy(), read_only_view(banks),
+                              np.ascontiguousarray(wts), st, bounds)
     opts = _group.GroupOptions(free, orient_free, bool(free[GAMMA]), max_iter,
                                gof.moments_table(), gof.kernel_grid())
     out = _group.GroupOutput(np.zeros((m, mle.N_PARAMS)), np.zeros((m, mle.N_PARAMS)),

@@ -236,6 +236,8 @@ def main():
                                    progress=True, echo=lambda *_: None)
                 wall = time.perf_counter() - t0
                 walls[name] = wall
+                if name == "in_process":
+                    summary_multi = summary
             finally:
                 if close:
                     close()
@@ -276,10 +278,14 @@ def main():
             out[name]["rmse_over_predicted_lateral"] = out[name]["rmse_lateral_nm"] / pred
         one, other = (read_localizations(d / f"{k}.h5")[0]
                       for k in ("in_process", "in_process_single_emitter"))
-        out["single_emitter_identical"] = bool(
-            one.keys() - {"group_size"} == other.keys() - {"group_size"}
-            and all(np.array_equal(one[k], other[k], equal_nan=True)
-                    for k in other if k != "group_size"))
+        # the localizations both pipelines give bit for bit (every column but group_size)
+        rows = [set(zip(*(c[k].tolist() for k in sorted(other) if k != "group_size")))
+                for c in (one, other)]
+        out["single_emitter"] = {"identical": len(rows[0] & rows[1]),
+                                 "only_multi_emitter": len(rows[0] - rows[1]),
+                                 "only_single_emitter": len(rows[1] - rows[0]),
+                                 "added": summary_multi.get("added", 0),
+                                 "grouped": summary_multi.get("grouped", 0)}
         out["multi_over_single_emitter_time"] = round(
             walls["in_process"] / walls["in_process_single_emitter"], 3)
         if not args.skip_compile_time:

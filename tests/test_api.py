@@ -164,6 +164,10 @@ def test_warm_up_covers_what_the_timed_runs_call(default_table_file):
             psflut.fit_orientation(table, rois)
             psflut.fit_orientation(table, rois, params="xydNb+thetaphi+gamma")
             psflut.crb_table(table, theta, phi, 0.0, 0.0, -100.0, 5e4, 20.0)
+            start = np.zeros((n, 8))
+            start[:, 3:7] = np.stack([np.full(n, 5e4), np.full(n, 20.0), theta, phi], 1)
+            c = np.full(n, 8)
+            psflut.fit_groups(table, rois, np.arange(n) // 2, np.arange(n) // 2, c, c, start)
     assert out["compiled"] == 0 and out["loaded"] == 0 and not lines, out
 
 

@@ -58,7 +58,7 @@ def pairs(tmp_path_factory):
 def _localize(pairs, out, **kw):
     files, _, table, _ = pairs
     summary = localize(files["movie"], table, out, Camera.from_toml(files["camera"]),
-                       LocalizeSettings(roi=ROI, chunk_frames=kw.pop("chunk", 200), **kw), orientation_path=files["orientations"],
+                       LocalizeSettings(roi=ROI, **kw), orientation_path=files["orientations"],
                        progress=False, echo=lambda *_: None)
     return read_localizations(out)[0], summary
 

@@ -26,7 +26,7 @@ from scipy.ndimage import uniform_filter
 from scipy.sparse.csgraph import connected_components
 from scipy.stats import chi2
 
-from ..fit import FitResult
+from ..fit import _PHOTONS_FLOOR, FitResult
 from ..groups import fit_groups, model_window
 from ..params import BACKGROUND, GAMMA, PHI, PHOTONS, THETA, D, X, Y, param_indices
 from ..status import FitStatus
@@ -117,7 +117,8 @@ def refine(res: FitResult, spots: dict, photons, shape, read_var, table, setting
         not know one; ``res`` is None when it knows none).
     counts : dict
         Gains ``grouped`` (emitters fitted in a group of two or more), ``added`` and
-        ``rematched``.
+        ``rematched``; ``dropped_close`` grows by the members a group's fit gives no
+        light (N on its floor: a second candidate on one emitter), which are dropped.
     rematch : callable, optional
         With an orientation file: ``rematch(local, x_px, y_px) -> (theta, phi, found,
         molecule_id)``, its one-to-one match at positions. A tilted dipole's brightest
@@ -159,7 +160,8 @@ def refine(res: FitResult, spots: dict, photons, shape, read_var, table, setting
             break
     if st.res.x_nm.size > n:
         counts["rematched"] += st.final_pass(n, rematch)
-    counts["added"] = st.res.x_nm.size - n
+    counts["dropped_close"] += st.drop_empty()
+    counts["added"] = int(np.isnan(st.spots["ng"]).sum())  # an added emitter has no net gradient
     size = np.ones(st.res.x_nm.size, np.int64)
     valid = st.labels >= 0
     per = np.bincount(st.labels[valid])
@@ -398,6 +400,22 @@ class _State:
             self._append(new, sp_new, k, r[-1], c[-1], self.labels[m[0]])
         return kept
 
+    def drop_empty(self) -> int:
+        """Remove the members of groups whose joint fit gives them no light (N on its
+        floor): a second candidate on one emitter, or a ripple; returns how many."""
+        empty = np.flatnonzero((self.labels >= 0) & (self.res.status == FitStatus.HIT_BOUND)
+                               & (self.res.photons <= _PHOTONS_FLOOR * (1 + 1e-9)))
+        if empty.size:
+            self._remove(empty)
+        return int(empty.size)
+
+    def _remove(self, idx):
+        """Rows ``idx`` of the fits, their spots and labels removed."""
+        keep = np.setdiff1d(np.arange(self.res.x_nm.size), idx)
+        self.res = self.res.rows(keep)
+        self.spots = {key: v[keep] for key, v in self.spots.items()}
+        self.labels = self.labels[keep]
+
     def prune(self, first_added) -> int:
         """Test each added emitter again at the final fits: one whose group, fitted
         without it over the same pixels, loses no more likelihood than the test's limit
@@ -420,10 +438,7 @@ class _State:
                 gone.append(k)
                 self._replace(others, without, e[1], e[2])
         if gone:
-            keep = np.setdiff1d(np.arange(self.res.x_nm.size), gone)
-            self.res = self.res.rows(keep)
-            self.spots = {key: v[keep] for key, v in self.spots.items()}
-            self.labels = self.labels[keep]
+            self._remove(np.array(gone))
         return len(gone)
 
     def _append(self, new, sp_new, k, row, col, label):
