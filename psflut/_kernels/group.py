@@ -28,7 +28,8 @@ from ._flags import JIT, PARALLEL_JIT
 from .mle import (BACKGROUND, CONVERGED, FAILED, HI, HIT_BOUND, INFO_DEV_MEAN,
                   INFO_DEV_VAR, INFO_DEVIANCE, INFO_ITERATIONS, INFO_LOGLIK, INFO_STATUS,
                   LO, LOGLIK_TOL, MAX_ITERATIONS, N_INFO, N_PARAMS, PHOTONS, STEP_TOL,
-                  _cholesky_solve, _damped, _deviance_moments, _model)
+                  _cholesky_solve, _damped, _deviance_moments, _model, damping_after,
+                  predicted_gain)
 from .spline import OK, eval_scratch
 
 #: ``box`` columns: offset of the group's first pixel in the flat arrays, height, width.
@@ -293,11 +294,7 @@ def _lm_group(p, bg, zm, vm, batch, m0, pix, idx, free_bg, tab, nodes, flags, bu
             small = _small_step(u, un, idx, nidx, free_bg)
             if small:
                 break
-            pred = 0.0
-            for r in range(nq):
-                pred += step[r] * grad[r]
-                for c in range(nq):
-                    pred -= 0.5 * step[r] * fisher[r, c] * step[c]
+            pred = predicted_gain(step, grad, fisher)
             for m in range(k):
                 for q in range(N_PARAMS):
                     ptrial[m, q] = p[m, q]
@@ -309,11 +306,7 @@ def _lm_group(p, bg, zm, vm, batch, m0, pix, idx, free_bg, tab, nodes, flags, bu
             lnew = _loglik(zm, mu2) if st == OK else -math.inf
             if lnew >= lcur - 1e-12 * abs(lcur):
                 accepted = True
-                rho = (lnew - lcur) / pred if pred > 0.0 else 1.0
-                if rho > 0.75:
-                    lam = max(lam / 3.0, 1e-9)
-                elif rho < 0.25:
-                    lam *= 2.0
+                lam = damping_after(lam, lnew - lcur, pred)
                 break
             lam *= 10.0
         if small:

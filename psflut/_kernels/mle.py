@@ -535,6 +535,32 @@ def _crb(fisher, out, work, e, col):
 
 
 @njit(**NO_REFCOUNT_JIT)
+def predicted_gain(step, g, fisher):
+    """The log-likelihood gain the quadratic model (score g, Fisher matrix) predicts
+    for ``step`` (k,)."""
+    k = step.shape[0]
+    pred = 0.0
+    for r in range(k):
+        pred += step[r] * g[r]
+        for c in range(k):
+            pred -= 0.5 * step[r] * fisher[r, c] * step[c]
+    return pred
+
+
+@njit(**NO_REFCOUNT_JIT)
+def damping_after(lam, gain, pred):
+    """Marquardt-Nielsen: λ after an accepted step that gained ``gain`` where the
+    quadratic model predicted ``pred``; damp more when the model overshot (that is what
+    stops zig-zagging across a curved ridge)."""
+    rho = gain / pred if pred > 0.0 else 1.0
+    if rho > 0.75:
+        return max(lam / 3.0, 1e-9)
+    if rho < 0.25:
+        return lam * 2.0
+    return lam
+
+
+@njit(**NO_REFCOUNT_JIT)
 def _refresh(p, roi, tab, opts, s):
     """Model, derivatives and expected counts at ``p`` into the scratch; its status."""
     st = _evaluate(p, tab, roi.banks, roi.wts, opts, tab.nodes, True, s, s.psf)
@@ -618,24 +644,13 @@ def _lm(p, lcur, idx, max_iter, roi, tab, opts, s):
                     small = False
             if small:
                 break
-            # Gain a quadratic model predicts for this (projected) step.
-            pred = 0.0
-            for r in range(k):
-                pred += step[r] * g[r]
-                for c in range(k):
-                    pred -= 0.5 * step[r] * fisher[r, c] * step[c]
+            pred = predicted_gain(step, g, fisher)
             at_p = False
             if _refresh(trial, roi, tab, opts, s) == OK:
                 lnew = _loglik(z, mu, s.lx, s.ly, s.le)
                 if lnew >= lcur - 1e-12 * abs(lcur):
                     accepted = True
-                    # Marquardt-Nielsen: damp more when the quadratic model overshot
-                    # (that is what stops zig-zagging across a curved ridge).
-                    rho = (lnew - lcur) / pred if pred > 0.0 else 1.0
-                    if rho > 0.75:
-                        lam = max(lam / 3.0, 1e-9)
-                    elif rho < 0.25:
-                        lam *= 2.0
+                    lam = damping_after(lam, lnew - lcur, pred)
                     break
             lam *= 10.0
         if small:
