@@ -145,28 +145,7 @@ def _fit_spots(spots, start, frames, median, table, maps, orient, pol, settings,
                     settings, roi, counts)
     size = np.ones(res.x_nm.size, np.int64)
     if settings.multi_emitter:
-        def fit_new(new_local, new_rows, new_cols, new_rois, taken):
-            """Single-emitter fits of residual ROIs (photons) at new candidates; from an
-            orientation file, only the entries that none of the emitters ``taken``
-            (local frames, x_px, y_px) is matched to."""
-            cand = Candidates(new_local, new_rows, new_cols, np.full(new_rows.size, np.nan),
-                              0, 0, 0, 0)
-            sp = _orientation_sources(cand, start, orient, pol, maps, settings, roi, {})
-            if orient is not None and pol is None and sp["which"].size:
-                k = taken[0].size
-                th, ph, found, _ = orient.match_frames(
-                    start + np.r_[taken[0], sp["local"]], np.r_[taken[1], sp["cols"]],
-                    np.r_[taken[2], sp["rows"]])
-                free = found[k:] & (th[k:] == sp["theta"]) & (ph[k:] == sp["phi"])
-                sp = {key: v[free] for key, v in sp.items()}
-            if not sp["which"].size:  # the orientation file knows none of them
-                return sp, None
-            var = maps.cutouts(sp["rows"], sp["cols"], roi).read_variance_photons2
-            r, th, ph = _fit_by_source(new_rois[sp["which"]], {"variance_adu2": var}, None,
-                                       sp["theta"], sp["phi"], table, orient, pol, settings,
-                                       {})
-            return {**sp, "theta": th, "phi": ph}, r
-
+        fit_new = _new_emitter_fits(start, table, maps, orient, pol, settings, roi)
         rematch = (None if orient is None or pol is not None or "theta" in settings.params
                    else lambda f, x, y: orient.match_frames(start + f, x, y))
         res, spots, size = crowded.refine(
@@ -174,6 +153,34 @@ def _fit_spots(spots, start, frames, median, table, maps, orient, pol, settings,
             maps.read_variance_photons2, table, settings, roi, fit_new, counts, rematch)
     return _columns(res, spots, start, table.optics.pixel_size_nm, "theta" in settings.params,
                     size)
+
+
+def _new_emitter_fits(start, table, maps, orient, pol, settings, roi):
+    """The crowded stage's ``fit_new`` (:func:`.crowded.refine`) for this chunk's
+    orientation source."""
+    def fit_new(new_local, new_rows, new_cols, new_rois, taken):
+        """Single-emitter fits of residual ROIs (photons) at new candidates; from an
+        orientation file, only the entries that none of the emitters ``taken``
+        (local frames, x_px, y_px) is matched to."""
+        cand = Candidates(new_local, new_rows, new_cols, np.full(new_rows.size, np.nan),
+                          0, 0, 0, 0)
+        sp = _orientation_sources(cand, start, orient, pol, maps, settings, roi, {})
+        if orient is not None and pol is None and sp["which"].size:
+            k = taken[0].size
+            th, ph, found, _ = orient.match_frames(
+                start + np.r_[taken[0], sp["local"]], np.r_[taken[1], sp["cols"]],
+                np.r_[taken[2], sp["rows"]])
+            free = found[k:] & (th[k:] == sp["theta"]) & (ph[k:] == sp["phi"])
+            sp = {key: v[free] for key, v in sp.items()}
+        if not sp["which"].size:  # the orientation file knows none of them
+            return sp, None
+        var = maps.cutouts(sp["rows"], sp["cols"], roi).read_variance_photons2
+        r, th, ph = _fit_by_source(new_rois[sp["which"]], {"variance_adu2": var}, None,
+                                   sp["theta"], sp["phi"], table, orient, pol, settings,
+                                   {})
+        return {**sp, "theta": th, "phi": ph}, r
+
+    return fit_new
 
 
 def _fit_by_source(rois, cam, bg, theta, phi, table, orient, pol, settings, counts):

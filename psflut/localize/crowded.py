@@ -5,15 +5,23 @@ After the single-emitter fits of a chunk, :func:`refine`
 
 1. groups the candidates of each frame whose ROIs overlap (connected components, split
    into groups of at most :data:`MAX_GROUP` nearest neighbours) and fits every group of
-   two or more jointly (:func:`psflut.groups.fit_groups`), with the neighbours outside
-   the group whose ROIs overlap its pixels held at their estimates;
-2. tries, for each group (or lone emitter) whose fit is poor (p < ``POOR_FIT_P``), one
-   more emitter at the largest residual: its start is a single-emitter fit of the
-   residual there (with the orientation source's rule), then the group is fitted with
-   and without it over the same pixels; it is kept when the likelihood ratio
-   2 Δln L exceeds the χ² quantile of :data:`LR_ALPHA` for the parameters it adds, and
-   it lies farther than :data:`MIN_NEW_SEPARATION_PX` from the others. At most
-   :data:`MAX_ADDED` per group.
+   two or more jointly (:func:`psflut.groups.fit_groups`), with the emitters outside the
+   group whose model windows reach its pixels held at their estimates (and so the lone
+   emitters whose fit is poor and whose neighbours' light reaches them);
+2. with an orientation file, matches every emitter again at its fitted position and
+   fits again the groups whose orientations change (a close pair's candidates can take
+   each other's);
+3. tries, for each group (or lone emitter) whose fit is poor (p < ``POOR_FIT_P``), one
+   more emitter at the largest smoothed residual at least
+   :data:`MIN_NEW_SEPARATION_PX` from its emitters and above :data:`RESIDUAL_SIGMA`
+   times its noise: its start is a single-emitter fit of the residual there (with the
+   orientation source's rule), then the group is fitted with and without it over the
+   same pixels; it is kept when the likelihood ratio 2 Δln L exceeds the χ² quantile of
+   :data:`LR_ALPHA` for the parameters it adds. Up to :data:`MAX_ADDED` rounds;
+4. after additions, fits the groups again with their neighbours' final estimates,
+   matches orientations again, and tests each added emitter again against the final
+   fit (removed if it no longer passes);
+5. drops the members a group's fit gives no light (counted as ``dropped_close``).
 
 Lone emitters whose fit is good are not touched: on sparse data the results are those
 of the single-emitter path, bit for bit.
@@ -102,8 +110,8 @@ def refine(res: FitResult, spots: dict, photons, shape, read_var, table, setting
         ``theta``, ``phi``, ...; the orientation used where it is not fitted).
     photons : callable
         ``photons(f, r0, r1, c0, c1)``: frame ``f`` of the chunk (local index), rows
-        r0 … r1 − 1 and columns c0 … c1 − 1, in photons (NaN where missing); called for
-        the pixels of the groups to fit alone.
+        r0 … r1 − 1 and columns c0 … c1 − 1, in photons (NaN where missing); called only
+        for the pixels the group fits read.
     shape : (h, w)
         The frames' shape.
     read_var : float or (h, w) ndarray
@@ -125,6 +133,7 @@ def refine(res: FitResult, spots: dict, photons, shape, read_var, table, setting
         pixel lies off the emitter, so the candidates of a close pair can take each
         other's orientations; after the joint fits every emitter is matched again at
         its fitted position, and the groups whose orientations change are fitted again.
+
     Returns
     -------
     res, spots, group_size
