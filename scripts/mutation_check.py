@@ -71,6 +71,16 @@ MUTATIONS = [
      "m = np.maximum(np.asarray(mean, float) - 0, 1e-12)\n"
      "    v = np.maximum(np.asarray(var, float) - 0, 1e-12)",
      ["tests/test_gof.py::test_p_values_count_the_fitted_parameters"]),
+    ("held members' light left out of a group's model", "psflut/_kernels/group.py",
+     "vm[where[t]] = batch.v[off + t] + mu[where[t]]", "vm[where[t]] = batch.v[off + t]",
+     ["tests/test_groups.py::test_noise_free_data_give_the_truth_and_a_held_neighbour_is_needed"]),
+    ("group Fisher information weights 1/μ x 1.05 (kernel)", "psflut/_kernels/group.py",
+     "acc += jac[a, t] * jac[b, t] / mu[t]", "acc += 1.05 * jac[a, t] * jac[b, t] / mu[t]",
+     ["tests/test_groups.py::"
+      "test_two_overlapping_emitters_agree_with_the_direct_models_joint_fit"]),
+    ("orientations not matched again after the joint fits", "psflut/localize/crowded.py",
+     "    if rematch is not None and multi:", "    if False:",
+     ["tests/test_crowded.py::test_close_pairs_are_fitted_together_and_a_missed_one_is_added"]),
 ]
 
 
