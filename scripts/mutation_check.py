@@ -78,8 +78,9 @@ MUTATIONS = [
      "acc += jac[a, t] * jac[b, t] / mu[t]", "acc += 1.05 * jac[a, t] * jac[b, t] / mu[t]",
      ["tests/test_groups.py::"
       "test_two_overlapping_emitters_agree_with_the_direct_models_joint_fit"]),
-    ("orientations not matched again after the joint fits", "psflut/localize/crowded.py",
-     "    if rematch is not None and multi:", "    if False:",
+    ("orientations never matched again after the joint fits", "psflut/localize/chunk.py",
+     "        rematch = (None if orient is None",
+     "        rematch = None and (None if orient is None",
      ["tests/test_crowded.py::test_close_pairs_are_fitted_together_and_a_missed_one_is_added"]),
 ]
 
