@@ -29,7 +29,7 @@ from .mle import (BACKGROUND, CONVERGED, FAILED, HI, HIT_BOUND, INFO_DEV_MEAN,
                   INFO_DEV_VAR, INFO_DEVIANCE, INFO_ITERATIONS, INFO_LOGLIK, INFO_STATUS,
                   LO, LOGLIK_TOL, MAX_ITERATIONS, N_INFO, N_PARAMS, PHOTONS, STEP_TOL,
                   _cholesky_solve, _damped, _deviance_moments, _model, damping_after,
-                  predicted_gain)
+                  newton_decrement, predicted_gain)
 from .spline import OK, eval_scratch
 
 #: ``box`` columns: offset of the group's first pixel in the flat arrays, height, width.
@@ -269,14 +269,9 @@ def _lm_group(p, bg, zm, vm, batch, m0, pix, idx, free_bg, tab, nodes, flags, bu
             held[r] = ((u[r] <= lo_u[r] and grad[r] < 0.0) or (u[r] >= hi_u[r] and grad[r] > 0.0)
                        or not (fisher[r, r] > 1e-300))
             rhs[r] = 0.0 if held[r] else grad[r]
-        _damped(fisher, held, 0.0, amat)
-        if _cholesky_solve(amat, rhs, step, work):
-            dec = 0.0
-            for r in range(nq):
-                dec += rhs[r] * step[r]
-            if 0.5 * dec < LOGLIK_TOL:
-                status = CONVERGED
-                break
+        if newton_decrement(fisher, held, rhs, amat, step, work) < LOGLIK_TOL:
+            status = CONVERGED
+            break
         if it >= max_iter:
             break
         it += 1

@@ -535,6 +535,21 @@ def _crb(fisher, out, work, e, col):
 
 
 @njit(**NO_REFCOUNT_JIT)
+def newton_decrement(fisher, held, rhs, a, step, work):
+    """½ gᵀF⁻¹g over the parameters not ``held`` (``rhs`` the score with the held ones
+    0): the log-likelihood a full Newton step would still gain; a fit is converged when
+    it is below LOGLIK_TOL. inf when F is not positive definite. ``a``, ``step`` and
+    ``work`` are scratch of F's shape."""
+    _damped(fisher, held, 0.0, a)
+    if not _cholesky_solve(a, rhs, step, work):
+        return math.inf
+    dec = 0.0
+    for r in range(rhs.shape[0]):
+        dec += rhs[r] * step[r]
+    return 0.5 * dec
+
+
+@njit(**NO_REFCOUNT_JIT)
 def predicted_gain(step, g, fisher):
     """The log-likelihood gain the quadratic model (score g, Fisher matrix) predicts
     for ``step`` (k,)."""
@@ -611,16 +626,9 @@ def _lm(p, lcur, idx, max_iter, roi, tab, opts, s):
             out_hi = p[q] >= hi[q] and g[r] > 0.0
             held[r] = out_lo or out_hi or not (fisher[r, r] > 1e-300)
             rhs[r] = 0.0 if held[r] else g[r]
-        # Converged when the full Newton step would gain less than LOGLIK_TOL:
-        # ½ gᵀF⁻¹g is the log-likelihood still to be had (the Newton decrement).
-        _damped(fisher, held, 0.0, a)
-        if _cholesky_solve(a, rhs, step, work):
-            dec = 0.0
-            for r in range(k):
-                dec += rhs[r] * step[r]
-            if 0.5 * dec < LOGLIK_TOL:
-                status = CONVERGED
-                break
+        if newton_decrement(fisher, held, rhs, a, step, work) < LOGLIK_TOL:
+            status = CONVERGED
+            break
         if it >= max_iter:
             break
         it += 1
