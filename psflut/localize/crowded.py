@@ -206,9 +206,16 @@ class _State:
         c0, c1 = max(int(np.min(cols)) - half, 0), min(int(np.max(cols)) + half + 1, self.w)
         self.photons[f, r0:r1, c0:c1] = self._convert(int(f), r0, r1, c0, c1)
 
-    def estimates(self) -> np.ndarray:
-        """(n, 8) parameter rows of the current fits (the orientation used or fitted)."""
-        return _rows(self.res, self.spots, self.orient_free)
+    def estimates(self, idx) -> np.ndarray:
+        """(k, 8) parameter rows of the current fits ``idx`` (the orientation used or
+        fitted)."""
+        return _rows(self.res, self.spots, self.orient_free, idx)
+
+    def positions(self, idx):
+        """Fitted camera-pixel positions (x_px, y_px) of fits ``idx``."""
+        pix = self.table.optics.pixel_size_nm
+        return (self.spots["cols"][idx] + self.res.x_nm[idx] / pix,
+                self.spots["rows"][idx] + self.res.y_nm[idx] / pix)
 
     def neighbours(self, members, skip=()):
         """Fitted emitters outside ``members`` (one frame) and ``skip`` whose model
@@ -227,14 +234,13 @@ class _State:
     def _fit(self, groups):
         """fit_groups of ``groups``, a list of :meth:`_group` entries (frame, rows, cols,
         start rows, fitted, in_mask), as labels 0, 1, ...; and each group's first row."""
-        lab, rr, cc, start, fit, msk = [], [], [], [], [], []
-        for g, (_, r, c, s, fi, ma) in enumerate(groups):
+        lab, fr, rr, cc, start, fit, msk = [], [], [], [], [], [], []
+        for g, (f, r, c, s, fi, ma) in enumerate(groups):
+            self.convert(f, r[ma], c[ma])
             lab.append(np.full(r.size, g))
+            fr.append(np.full(r.size, f))
             rr.append(r), cc.append(c), start.append(s), fit.append(fi), msk.append(ma)
         cat = np.concatenate
-        for f, r, c, _, _, own in groups:
-            self.convert(f, r[own], c[own])
-        fr = [np.full(g[1].size, g[0]) for g in groups]
         gf = fit_groups(self.table, self.photons, cat(lab), cat(fr), cat(rr), cat(cc),
                         cat(start), fitted=cat(fit), in_mask=cat(msk),
                         params=self.settings.params, read_var=self.read_var, roi=self.roi)
@@ -256,14 +262,15 @@ class _State:
                 s[-1, PHOTONS] = 0.0
             fit = np.r_[fit, extra_fitted]
         msk = fit.copy()
-        msk[-1] |= extra is not None
+        if extra is not None:  # its pixels count, fitted or not
+            msk[-1] = True
         return sp["local"][members[0]], r, c, s, fit, msk
 
     def centred(self, idx):
         """ROI centres (rows, cols) at the rounded fitted positions of fits ``idx``,
         inside the frame, and their parameter rows with x, y from those centres."""
         return self._recentred(self.spots["rows"][idx], self.spots["cols"][idx],
-                               self.estimates()[idx])
+                               self.estimates(idx))
 
     def _recentred(self, rows, cols, est):
         """:meth:`centred` of parameter rows ``est`` (x, y from ``rows``, ``cols``)."""
@@ -314,11 +321,9 @@ class _State:
         """Match every fit in the orientation file again at its fitted position; refit
         the groups of two or more whose orientations changed. Returns how many
         emitters changed."""
-        sp, pix = self.spots, self.table.optics.pixel_size_nm
+        sp = self.spots
         ok = np.flatnonzero(self.labels >= 0)
-        x = sp["cols"][ok] + self.res.x_nm[ok] / pix
-        y = sp["rows"][ok] + self.res.y_nm[ok] / pix
-        theta, phi, found, mol = rematch(sp["local"][ok], x, y)
+        theta, phi, found, mol = rematch(sp["local"][ok], *self.positions(ok))
         changed = found & ((theta != sp["theta"][ok]) | (phi != sp["phi"][ok]))
         k = ok[changed]
         per = np.bincount(self.labels[ok])
@@ -362,10 +367,8 @@ class _State:
         rr = np.array([where[i][0] for i in found])
         cc = np.array([where[i][1] for i in found])
         rois = np.stack([where[i][2] for i in found])
-        sp, pix = self.spots, self.table.optics.pixel_size_nm
-        near = np.flatnonzero(np.isin(sp["local"], fr) & (self.labels >= 0))
-        taken = (sp["local"][near], sp["cols"][near] + self.res.x_nm[near] / pix,
-                 sp["rows"][near] + self.res.y_nm[near] / pix)
+        near = np.flatnonzero(np.isin(self.spots["local"], fr) & (self.labels >= 0))
+        taken = (self.spots["local"][near], *self.positions(near))
         sp_new, res_new = fit_new(fr, rr, cc, rois, taken)
         if res_new is None:
             return False
@@ -480,12 +483,9 @@ class _State:
         mu, data = models.model[i], models.data[i]
         smooth = uniform_filter(np.nan_to_num(data - mu), RESIDUAL_BOX_PX, mode="constant")
         smooth[np.isnan(mu)] = -np.inf
-        pix = self.table.optics.pixel_size_nm
         yy, xx = np.mgrid[r0:r0 + hh, c0:c0 + ww]
-        for m in members:  # not on an emitter already fitted: a misfit's residual
-            x = self.spots["cols"][m] + self.res.x_nm[m] / pix
-            y = self.spots["rows"][m] + self.res.y_nm[m] / pix
-            smooth[np.hypot(xx - x, yy - y) < MIN_NEW_SEPARATION_PX] = -np.inf
+        for x, y in zip(*self.positions(members)):  # not on an emitter already fitted:
+            smooth[np.hypot(xx - x, yy - y) < MIN_NEW_SEPARATION_PX] = -np.inf  # a misfit
         k = int(np.argmax(smooth))
         # in noise units: the box mean of Poisson residuals has variance ≈ mean μ / box²
         i, j, b = k // ww, k % ww, RESIDUAL_BOX_PX // 2
@@ -508,10 +508,10 @@ class _State:
         return r, c, np.nan_to_num(roi)
 
 
-def _rows(res, spots, orient_free) -> np.ndarray:
-    """(n, 8) parameter rows of fits ``res`` of candidates ``spots``."""
+def _rows(res, spots, orient_free, idx=slice(None)) -> np.ndarray:
+    """(k, 8) parameter rows of fits ``res`` (rows ``idx``) of candidates ``spots``."""
     th = res.theta if orient_free else spots["theta"]
     ph = res.phi if orient_free else spots["phi"]
     cols = {X: res.x_nm, Y: res.y_nm, D: res.d_nm, PHOTONS: res.photons,
             BACKGROUND: res.background, THETA: th, PHI: ph, GAMMA: res.gamma}
-    return np.stack([cols[q] for q in range(len(cols))], axis=1)
+    return np.stack([cols[q][idx] for q in range(len(cols))], axis=1)
