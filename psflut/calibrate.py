@@ -90,9 +90,13 @@ class BeadModel:
         fields = dipole_pupil_fields(optics.replace(zernike=fixed), grid)  # (3, 2, N, N)
         self._fields = fields.reshape(6, *fields.shape[2:])
         n_in = grid.mask.sum()
-        power = np.sum(np.abs(self._fields) ** 2) / n_in  # trace of P
+        f = fields.reshape(3, -1)
+        #: Pupil-power matrix P (docs/physics.md §6): a dipole μ collects μᵀPμ.
+        self.P = np.real(f @ f.conj().T) / n_in
         p = optics.pixel_size_nm
-        self._scale = (p * grid.dk_per_nm / (2 * math.pi)) ** 2 / n_in / power
+        #: Pixel value per unit intensity density and unit pupil power.
+        self.pixel_scale = (p * grid.dk_per_nm / (2 * math.pi)) ** 2 / n_in
+        self._scale = self.pixel_scale / np.trace(self.P)
         self._kdef = defocus_phase_per_nm(optics, grid)
         self._zern = np.zeros((len(self.noll),) + grid.rho.shape)
         for i, j in enumerate(self.noll):
@@ -131,41 +135,67 @@ class BeadModel:
         x, y, d = (np.atleast_1d(np.asarray(v, float)) for v in (x_nm, y_nm, d_nm))
         phase = np.exp(1j * np.tensordot(c, self._zern, axes=1)) if c.size else 1.0
         base = self._fields * phase  # (6, N, N)
-        k = self.grid.k_per_nm
         n, r, q = x.size, self.roi, self.q
         img = np.empty((n, r, r))
         grads = np.empty((n, 3 + c.size, r, r)) if derivatives else None
-        sub = self._sub
-        pows = range(self.degree + 1) if derivatives else range(1)
         for i in range(n):
             _stop.check()
             pupil = base * np.exp(1j * d[i] * self._kdef)  # (6, N, N)
-            ay = np.exp(-1j * (sub[:, None] - y[i]) * k[None, :])  # (M, N)
-            ax = np.exp(-1j * (sub[:, None] - x[i]) * k[None, :])
-            # rows: Y_n = (A_y · u_y^n) @ P for each power n of the pupil's y coordinate
-            yn = {pw: (ay * self._u[None, :] ** pw) @ pupil for pw in pows}  # (6, M, N)
-            e = yn[0] @ ax.T  # (6, M, M)
-            inten = np.sum(np.abs(e) ** 2, axis=0)
-            img[i] = _pix(inten, r, q) * self._scale
-            if not derivatives:
-                continue
-            # Moment transforms M_mn = Σ A_y u_y^n P A_x^T u_x^m (u = k / (k0 NA)): the
-            # Zernike derivatives are combinations of them, and so are ∂E/∂x0 = i k0 NA M_10
-            # and ∂E/∂y0 = i k0 NA M_01 (the rows Y_n are shared, not recomputed).
-            moments = {(0, 0): e}
-            for (m, pw) in self._monomials:
-                if (m, pw) != (0, 0):
-                    moments[m, pw] = yn[pw] @ (ax * self._u[None, :] ** m).T
-            kna = 1j * self.optics.k0_per_nm * self.optics.na
-            ed = (ay @ (pupil * (1j * self._kdef))) @ ax.T
-            for slot, de in enumerate((kna * moments[1, 0], kna * moments[0, 1], ed)):
-                grads[i, slot] = _pix(_dint(e, de), r, q) * self._scale
-            for jj in range(c.size):
-                de = sum(self._zmono[jj, t] * moments[mn]
-                         for t, mn in enumerate(self._monomials)
-                         if self._zmono[jj, t] != 0.0) * 1j
-                grads[i, 3 + jj] = _pix(_dint(e, de), r, q) * self._scale
+            ay, ax = self._dft_rows(x[i], y[i])
+            e, de = self._transforms(pupil, ay, ax, derivatives)
+            img[i] = _pix(np.sum(np.abs(e) ** 2, axis=0), r, q) * self._scale
+            for slot, one in enumerate(de):
+                grads[i, slot] = _pix(_dint(e, one), r, q) * self._scale
         return (img, grads) if derivatives else img
+
+
+    def _dft_rows(self, x_nm, y_nm):
+        """The DFT matrices (M, N) from the pupil to the sub-sampled ROI rows and columns of
+        an emitter at (x_nm, y_nm) (the position enters as a phase ramp)."""
+        k = self.grid.k_per_nm
+        ay = np.exp(-1j * (self._sub[:, None] - y_nm) * k[None, :])
+        ax = np.exp(-1j * (self._sub[:, None] - x_nm) * k[None, :])
+        return ay, ax
+
+    def _transforms(self, pupil, ay, ax, derivatives: bool):
+        """Image fields of pupil fields and their exact derivative fields.
+
+        Parameters
+        ----------
+        pupil : (F, N, N) complex ndarray
+            Pupil fields (defocus and aberration phase applied).
+        ay, ax : (M, N) complex ndarray
+            From :meth:`_dft_rows`.
+        derivatives : bool
+
+        Returns
+        -------
+        e : (F, M, M) complex ndarray
+        de : list of (F, M, M) complex ndarrays
+            ∂e/∂x, ∂e/∂y, ∂e/∂d (per nm), then ∂e/∂c_j (per rad); empty without
+            ``derivatives``.
+        """
+        pows = range(self.degree + 1) if derivatives else range(1)
+        # rows: Y_n = (A_y · u_y^n) @ P for each power n of the pupil's y coordinate
+        yn = {pw: (ay * self._u[None, :] ** pw) @ pupil for pw in pows}  # (F, M, N)
+        e = yn[0] @ ax.T  # (F, M, M)
+        if not derivatives:
+            return e, []
+        # Moment transforms M_mn = Σ A_y u_y^n P A_x^T u_x^m (u = k / (k0 NA)): the Zernike
+        # derivatives are combinations of them, and so are ∂E/∂x0 = i k0 NA M_10 and
+        # ∂E/∂y0 = i k0 NA M_01 (the rows Y_n are shared, not recomputed).
+        moments = {(0, 0): e}
+        for (m, pw) in self._monomials:
+            if (m, pw) != (0, 0):
+                moments[m, pw] = yn[pw] @ (ax * self._u[None, :] ** m).T
+        kna = 1j * self.optics.k0_per_nm * self.optics.na
+        de = [kna * moments[1, 0], kna * moments[0, 1],
+              (ay @ (pupil * (1j * self._kdef))) @ ax.T]
+        for jj in range(self._zmono.shape[0]):
+            de.append(sum(self._zmono[jj, t] * moments[mn]
+                          for t, mn in enumerate(self._monomials)
+                          if self._zmono[jj, t] != 0.0) * 1j)
+        return e, de
 
 
 def _pix(a, r, q):

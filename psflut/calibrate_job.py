@@ -220,9 +220,15 @@ def _saturated(raw, rows, cols, roi):
     as high as the brightest bead's. Judged bead by bead, so a hot pixel brighter than
     the ceiling elsewhere in the stack does not hide saturated beads."""
     half = roi // 2
-    patches = [raw[:, r - half:r + half + 1, c - half:c + half + 1] for r, c in zip(rows, cols)]
-    tops = np.array([p.max() for p in patches]) if patches else np.zeros(0)
-    out = np.zeros(rows.size, bool)
+    return _saturated_patches([raw[:, r - half:r + half + 1, c - half:c + half + 1]
+                               for r, c in zip(rows, cols)])
+
+
+def _saturated_patches(patches):
+    """Per patch (raw counts): its largest value repeats and is as high as the brightest
+    patch's (see :func:`_saturated`)."""
+    tops = np.array([p.max() for p in patches]) if len(patches) else np.zeros(0)
+    out = np.zeros(len(patches), bool)
     for i, p in enumerate(patches):
         out[i] = (np.count_nonzero(p == tops[i]) >= SATURATION_REPEATS
                   and tops[i] >= SATURATION_LEVEL * tops.max())

@@ -311,13 +311,26 @@ def _cmd_calibrate(args) -> int:
     camera = Camera.from_toml(args.camera) if args.camera else None
     if args.roi < 5 or args.roi % 2 == 0:
         raise InputError(f"--roi must be an odd number of pixels >= 5, got {args.roi}")
+    stack_only = [f"--{k.replace('_', '-')}" for k in ("z_first_nm", "z_step_nm")
+                  if getattr(args, k) is not None]
+    common = dict(camera=camera, noll=parse_noll_range(args.zernike), report=args.report,
+                  roi=args.roi, overwrite=args.overwrite,
+                  echo=lambda *a: print(*a, file=sys.stderr),
+                  accept_poor_fit=args.accept_poor_fit,
+                  allow_external=args.allow_external_data, max_expansion=args.max_expansion)
+    if args.in_situ:
+        if stack_only:
+            raise InputError(f"{' and '.join(stack_only)}: for bead stacks only; --in-situ "
+                             "fits each molecule's defocus")
+        return _calibrate_in_situ(args, common)
+    if args.max_molecules is not None or args.fit_mobility:
+        raise InputError("--max-molecules and --fit-mobility need --in-situ")
+    missing = [k for k in ("--z-first-nm", "--z-step-nm") if k not in stack_only]
+    if missing:
+        raise InputError(f"a bead stack needs {' and '.join(missing)} (or --in-situ for a "
+                         "movie of molecules)")
     out = run_calibration(args.beads, args.recipe, args.z_first_nm, args.z_step_nm,
-                          args.output, camera=camera, noll=parse_noll_range(args.zernike),
-                          report=args.report, roi=args.roi, overwrite=args.overwrite,
-                          echo=lambda *a: print(*a, file=sys.stderr),
-                          accept_poor_fit=args.accept_poor_fit,
-                          allow_external=args.allow_external_data,
-                          max_expansion=args.max_expansion)
+                          args.output, **common)
     res = out["result"]
     print(f"calibrated {len(res.noll)} coefficients from {res.data.shape[0]} beads in "
           f"{out['seconds']:.1f} s ({res.iterations} iterations"
@@ -327,6 +340,29 @@ def _cmd_calibrate(args) -> int:
     p = res.plane_p_values
     print(f"per-plane goodness of fit: p {p.min():.2g} … {p.max():.2g}; wrote {args.output}"
           + (f" and {args.report}" if args.report else ""))
+    return 0
+
+
+def _calibrate_in_situ(args, common) -> int:
+    import numpy as np
+
+    from .insitu_job import DEFAULT_MAX_MOLECULES, run_in_situ_calibration
+
+    out = run_in_situ_calibration(
+        args.beads, args.recipe, args.output, fit_mobility=args.fit_mobility,
+        max_molecules=DEFAULT_MAX_MOLECULES if args.max_molecules is None
+        else args.max_molecules, **common)
+    res = out["result"]
+    print(f"calibrated {len(res.noll)} coefficients in situ from {res.p_values.size} "
+          f"molecules in {out['seconds']:.1f} s ({res.iterations} iterations"
+          f"{'' if res.converged else ', NOT converged'}; localizing them with the base "
+          f"recipe's table took {out['localize_seconds']:.1f} s):")
+    for j, c, se in zip(res.noll, res.coefficients, res.standard_errors):
+        print(f"  Z{j:<3d} {c:+.4f} ± {se:.4f} rad")
+    for label, p in (("base recipe", res.p_values_start), ("calibrated", res.p_values)):
+        print(f"goodness of fit, {label}: median p {np.median(p):.2g}, "
+              f"{np.mean(p < 1e-3):.1%} of molecules below 1e-3")
+    print(f"wrote {args.output}" + (f" and {args.report}" if args.report else ""))
     return 0
 
 
@@ -492,24 +528,37 @@ def build_parser() -> argparse.ArgumentParser:
                    "is not a table of this recipe")
     b.set_defaults(func=_cmd_build_tables)
 
-    c = sub.add_parser("calibrate", help="fit the microscope's aberrations to a bead z-stack",
+    c = sub.add_parser("calibrate", help="fit the microscope's aberrations to a bead z-stack "
+                       "or, --in-situ, to the molecules of a movie",
                        description="Find isolated beads in a z-stack, fit the vectorial "
                        "model's Zernike coefficients to all of them jointly (Poisson maximum "
                        "likelihood) and write the base recipe with the fitted "
-                       "[optics.zernike], ready for build-tables (docs/calibration.md).")
-    c.add_argument("beads", help="bead z-stack (TIFF, OME-TIFF, .npy, HDF5)")
+                       "[optics.zernike], ready for build-tables; with --in-situ the same from "
+                       "the isolated molecules of a movie (docs/calibration.md).")
+    c.add_argument("beads", metavar="STACK_OR_MOVIE", help="bead z-stack (TIFF, OME-TIFF, "
+                   ".npy, HDF5), or with --in-situ a movie of fixed-dipole molecules")
     c.add_argument("--recipe", default="default", help="base recipe: a TOML file (optics "
                    "and table) or a built-in recipe's name (default: default, the paper's "
                    "NA 0.7 system)")
-    c.add_argument("--z-first-nm", type=float, required=True,
-                   help="defocus of the first plane, nm (psflut's convention: negative "
-                   "moves the focus into the sample)")
-    c.add_argument("--z-step-nm", type=float, required=True,
-                   help="defocus step between planes, nm (may be negative)")
+    c.add_argument("--z-first-nm", type=float,
+                   help="bead stacks: defocus of the first plane, nm (psflut's convention: "
+                   "negative moves the focus into the sample)")
+    c.add_argument("--z-step-nm", type=float,
+                   help="bead stacks: defocus step between planes, nm (may be negative)")
+    c.add_argument("--in-situ", action="store_true",
+                   help="calibrate from the molecules of a movie instead of a bead stack: "
+                   "each molecule's position, defocus, photons, background and orientation "
+                   "are fitted with the shared coefficients (docs/calibration.md, In situ)")
+    c.add_argument("--max-molecules", type=int, metavar="N",
+                   help="--in-situ: use the N brightest isolated molecules (default 1500)")
+    c.add_argument("--fit-mobility", action="store_true",
+                   help="--in-situ: fit each molecule's rotational constraint γ (wobbling "
+                   "dipoles)")
     c.add_argument("--camera", metavar="TOML", help="camera file, as for localize")
     c.add_argument("--zernike", default="5-15",
                    help="Noll indices to fit, e.g. 5-15 (default) or 5,6,11")
-    c.add_argument("--roi", type=int, default=15, help="ROI around each bead, px (default 15)")
+    c.add_argument("--roi", type=int, default=15, help="ROI around each bead or molecule, px "
+                   "(default 15)")
     c.add_argument("-o", "--output", required=True, help="calibrated recipe TOML")
     c.add_argument("--report", help="PNG: data vs model for one bead, residuals, "
                    "coefficients with error bars")

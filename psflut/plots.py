@@ -200,3 +200,55 @@ def plot_calibration(res, path, bead: int = 0, planes: int = 7):
     fig.tight_layout()
     fig.savefig(path, dpi=110, format="png")
     plt.close(fig)
+
+
+def plot_in_situ(res, path, molecules: int = 7):
+    """In-situ calibration report: data, model and residual of ``molecules`` molecules
+    across the defocus range, the fitted coefficients with error bars, and the molecules'
+    p-values with the base recipe and calibrated (docs/calibration.md, "In situ").
+
+    Parameters
+    ----------
+    res : psflut.insitu.InSituResult
+    path : path of the PNG
+    """
+    plt = _pyplot()
+    d = res.local["d"]
+    order = np.argsort(d, kind="stable")
+    show = order[np.unique(np.linspace(0, d.size - 1, min(molecules, d.size)).round()
+                           .astype(int))]
+    fig = plt.figure(figsize=(1.6 * len(show) + 0.5, 8.4))
+    grid = fig.add_gridspec(5, len(show), height_ratios=(1, 1, 1, 1.3, 1.3))
+    for col, i in enumerate(show):
+        data, model = res.data[i], res.model[i]
+        vmax = max(data.max(), model.max())
+        for row, (img, label, kw) in enumerate((
+                (data, "data", dict(vmin=0, vmax=vmax, cmap="magma")),
+                (model, "model", dict(vmin=0, vmax=vmax, cmap="magma")),
+                ((data - model) / np.sqrt(model), "residual / √model",
+                 dict(vmin=-4, vmax=4, cmap="RdBu_r")))):
+            ax = fig.add_subplot(grid[row, col])
+            ax.imshow(img, **kw)
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if col == 0:
+                ax.set_ylabel(label, fontsize=8)
+            if row == 0:
+                ax.set_title(f"d = {d[i]:.0f} nm\nθ = {res.local['theta'][i]:.2f}",
+                             fontsize=8)
+    ax = fig.add_subplot(grid[3, :])
+    ax.errorbar([f"Z{j}" for j in res.noll], res.coefficients, yerr=res.standard_errors,
+                fmt="o", capsize=3)
+    ax.axhline(0, color="0.7", lw=0.8)
+    ax.set_ylabel("coefficient (rad RMS)")
+    ax.set_title(f"{d.size} molecules", fontsize=9)
+    ax = fig.add_subplot(grid[4, :])
+    bins = np.linspace(0, 1, 21)
+    for p, label in ((res.p_values_start, "base recipe"), (res.p_values, "calibrated")):
+        ax.hist(p, bins=bins, histtype="step", label=label)
+    ax.set_xlabel("p-value per molecule (uniform when the model is right)")
+    ax.set_ylabel("molecules")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110, format="png")
+    plt.close(fig)
