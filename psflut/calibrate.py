@@ -157,7 +157,7 @@ class BeadModel:
         ax = np.exp(-1j * (self._sub[:, None] - x_nm) * k[None, :])
         return ay, ax
 
-    def _transforms(self, pupil, ay, ax, derivatives: bool):
+    def _transforms(self, pupil, ay, ax, derivatives: bool, rows=None):
         """Image fields of pupil fields and their exact derivative fields.
 
         Parameters
@@ -167,6 +167,8 @@ class BeadModel:
         ay, ax : (M, N) complex ndarray
             From :meth:`_dft_rows`.
         derivatives : bool
+        rows : (F, M, N) complex ndarray, optional
+            ``ay @ pupil`` when the caller has it already.
 
         Returns
         -------
@@ -177,7 +179,10 @@ class BeadModel:
         """
         pows = range(self.degree + 1) if derivatives else range(1)
         # rows: Y_n = (A_y · u_y^n) @ P for each power n of the pupil's y coordinate
-        yn = {pw: (ay * self._u[None, :] ** pw) @ pupil for pw in pows}  # (F, M, N)
+        yn = {pw: (ay * self._u[None, :] ** pw) @ pupil for pw in pows
+              if pw or rows is None}  # (F, M, N)
+        if rows is not None:
+            yn[0] = rows
         e = yn[0] @ ax.T  # (F, M, M)
         if not derivatives:
             return e, []

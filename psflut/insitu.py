@@ -37,8 +37,20 @@ from .gof import deviance, deviance_moments, p_value
 from .optics import OpticalSystem
 from .orientation import dipole_vector
 
-__all__ = ["MoleculeModel", "InSituResult", "calibrate_molecules", "LOCAL_NAMES"]
+__all__ = ["MoleculeModel", "InSituResult", "calibrate_molecules", "select_molecules",
+           "reflect", "LOCAL_NAMES", "OUTLIER_P"]
 
+#: Converged when a near-Gauss-Newton step (damping ≤ STEP_DAMPING_MAX) moves every
+#: coefficient by at most this fraction of its standard error: a molecule or two still
+#: walking out of a poor start (dropped afterwards at p < 1e-6) cannot hold the fit.
+STEP_TOL_SE = 0.05
+STEP_DAMPING_MAX = 1e-4
+#: Molecules whose fit has p below this near the optimum are dropped from the fit:
+#: ~1 in 10⁶ molecules the model describes would be.
+OUTLIER_P = 1e-6
+#: ... once a near-Gauss-Newton step moves no coefficient by more than this many
+#: standard errors.
+DROP_AFTER_SE = 0.5
 #: Per-molecule parameters, in the order of the fit's local blocks.
 LOCAL_NAMES = ("x", "y", "d", "N", "b", "theta", "phi")
 
@@ -104,9 +116,10 @@ class MoleculeModel(BeadModel):
                 e6, de6 = self._transforms(pupil6, ay, ax, derivatives)
                 e = _combine(e6, mu[i])
                 de = [_combine(v, mu[i]) for v in de6]
-            else:
-                e, de = self._transforms(_combine(pupil6, mu[i]), ay, ax, derivatives)
-                e6 = (ay @ pupil6) @ ax.T if derivatives else None
+            else:  # its own two fields; θ and φ through the rows of all six
+                rows6 = ay @ pupil6 if derivatives else None
+                e, de = self._transforms(_combine(pupil6, mu[i]), ay, ax, derivatives,
+                                         None if rows6 is None else _combine(rows6, mu[i]))
             fixed = np.sum(np.abs(e) ** 2, axis=0)
             power = mu[i] @ self.P @ mu[i]
             inten = g[i] * fixed
@@ -125,8 +138,9 @@ class MoleculeModel(BeadModel):
                 if mobile:
                     di = di + (1.0 - g[i]) * _dint(e6, de6[k]) / 3.0
                 parts.append((di, 0.0))
-            angles = [(g[i] * _dint(e, _combine(e6, dmu)), g[i] * 2.0 * (mu[i] @ self.P @ dmu))
-                      for dmu in (mu_t[i], mu_p[i])]
+            angles = [(g[i] * _dint(e, _combine(e6, dmu) if mobile
+                                    else _combine(rows6, dmu) @ ax.T),
+                       g[i] * 2.0 * (mu[i] @ self.P @ dmu)) for dmu in (mu_t[i], mu_p[i])]
             if mobile:
                 angles.append((fixed - iso, power - trace3))
             parts[3:3] = angles
@@ -144,10 +158,12 @@ class InSituResult:
     noll : tuple of int
     coefficients, standard_errors : (J,) ndarray, rad
     local : dict of str to (n,) ndarray
-        Per molecule, :data:`LOCAL_NAMES` (and ``gamma`` when fitted): x, y relative to
+        Per molecule used, :data:`LOCAL_NAMES` (and ``gamma`` when fitted): x, y relative to
         the ROI's central pixel centre and d, nm; N, b photons; θ, φ rad.
-    p_values_start, p_values : (n,) ndarray
-        Goodness of fit of each molecule at the start and at the end.
+    p_values_start : (n,) ndarray
+        Goodness of fit of every molecule given, at the start.
+    p_values : (m,) ndarray
+        Goodness of fit of each molecule used, at the end.
     undetermined : list of int
         Noll indices whose standard error exceeds ``UNDETERMINED_SE_RAD``.
     reflected : bool
@@ -156,8 +172,11 @@ class InSituResult:
         astigmatism has the base recipe's sign.
     iterations : int
     converged : bool
-    data, model : (n, R, R) ndarray
-        ROIs (photons, read-noise term included) and the fitted model.
+    data, model : (m, R, R) ndarray
+        ROIs of the molecules used (photons, read-noise term included) and the model.
+    used : (n,) bool ndarray
+        The molecules that stayed in the fit (the others were dropped at ``outlier_p``);
+        ``local``, ``p_values``, ``data`` and ``model`` are theirs.
     """
 
     noll: tuple
@@ -172,6 +191,7 @@ class InSituResult:
     converged: bool
     data: np.ndarray
     model: np.ndarray
+    used: np.ndarray
 
     @property
     def deviance(self) -> float:
@@ -222,16 +242,30 @@ class _Problem:
         return a, b, cc, np.einsum("nip,np->ni", jl, r), np.einsum("nip,np->i", jc, r)
 
 
-def _schur_step(a, b, cc, gl, gc, lam):
-    """The damped joint step (δ local (n, L), δc (J,)) with the local blocks eliminated."""
-    da = a + lam * np.einsum("nii->ni", a)[:, :, None] * np.eye(a.shape[1])
-    dc = cc + lam * np.diag(np.diag(cc))
+def _schur_step(a, b, cc, gl, gc, lam_local, lam_c):
+    """The damped joint step (δ local (n, L), δc (J,)) with the local blocks eliminated.
+
+    Each molecule's block has its own damping ``lam_local`` (n,), the coefficients'
+    ``lam_c``: a molecule far from its optimum damps its own step, not everyone's."""
+    eye = np.eye(a.shape[1])
+    da = a + lam_local[:, None, None] * np.einsum("nii->ni", a)[:, :, None] * eye
+    dc = cc + lam_c * np.diag(np.diag(cc))
     ainv_b = np.linalg.solve(da, b)  # (n, L, J)
     ainv_g = np.linalg.solve(da, gl[..., None])[..., 0]
     s = dc - np.einsum("nli,nlj->ij", b, ainv_b)
     step_c = np.linalg.solve(s, gc - np.einsum("nli,nl->i", b, ainv_g))
     step_l = ainv_g - np.einsum("nlj,j->nl", ainv_b, step_c)
     return step_l, step_c
+
+
+def _standard_errors(a, b, cc):
+    """The coefficients' standard errors: the diagonal of the inverse Schur complement
+    (the molecules' parameters eliminated, their uncertainty included)."""
+    try:
+        s = cc - np.einsum("nli,nlj->ij", b, np.linalg.solve(a, b))
+        return np.sqrt(np.maximum(np.diag(np.linalg.inv(s)), 0.0))
+    except np.linalg.LinAlgError:
+        return np.full(cc.shape[0], np.inf)
 
 
 def _p_values(data, mu, n_params):
@@ -261,7 +295,8 @@ def reflect(coefficients, noll, local):
 def calibrate_molecules(rois, read_var, optics: OpticalSystem, start: dict, noll=DEFAULT_NOLL,
                         fit_mobility: bool = False, max_iterations: int = 40,
                         progress: Callable | None = None, oversampling: int = OVERSAMPLING,
-                        start_coefficients: dict | None = None) -> InSituResult:
+                        start_coefficients: dict | None = None,
+                        outlier_p: float | None = OUTLIER_P) -> InSituResult:
     """Fit the Zernike coefficients ``noll`` to images of single molecules.
 
     Parameters
@@ -290,6 +325,11 @@ def calibrate_molecules(rois, read_var, optics: OpticalSystem, start: dict, noll
         Sub-samples per pixel and axis of the model.
     start_coefficients : mapping of int to float, optional
         Start values of the coefficients instead of the optics' own.
+    outlier_p : float or None
+        Once the coefficients are within a standard error of their optimum, molecules
+        whose fit has a p-value below this are dropped (two molecules in one ROI, a
+        start in a wrong optimum, a cosmic ray) and the fit goes on without them; None
+        keeps every molecule.
 
     Returns
     -------
@@ -310,64 +350,103 @@ def calibrate_molecules(rois, read_var, optics: OpticalSystem, start: dict, noll
     if not (np.all(np.isfinite(data)) and np.all(np.isfinite(p))):
         raise InputError("rois and start values must be finite")
     rv = np.broadcast_to(np.asarray(read_var, float), data.shape)
-    data = data + rv
     model = MoleculeModel(optics, noll, roi, oversampling)
-    prob = _Problem(model, data, rv, fit_mobility)
+    fit = _Fit(_Problem(model, data + rv, rv, fit_mobility), p)
     c = np.array([(start_coefficients or optics.zernike).get(j, 0.0) for j in noll], float)
-    n_params = len(names) + len(noll) / n
-    mu, jl, jc = prob.mean(c, p, True)
-    p_start = _p_values(data, mu, len(names))
-    dev = float(deviance(data, mu))
-    lam, converged, it = 1e-3, False, 0
-    floor = -rv.min(axis=(1, 2))
+    mu, jl, jc = fit.prob.mean(c, p, True)
+    p_start = _p_values(fit.prob.data, mu, len(names))
+    dev_m = deviance(fit.prob.data, mu, axis=(1, 2))
+    lam_m, lam_c, converged, it = np.full(n, 1e-3), 1e-3, False, 0
     for it in range(1, max_iterations + 1):
         _stop.check()
-        a, b, cc, gl, gc = prob.normal_equations(mu, jl, jc)
-        accepted = False
-        for _ in range(12):
-            try:
-                step_l, step_c = _schur_step(a, b, cc, gl, gc, lam)
-            except np.linalg.LinAlgError:
-                lam *= 10.0
-                continue
-            p_new, c_new = p + step_l, c + step_c
-            if fit_mobility:
-                p_new[:, 7] = np.clip(p_new[:, 7], 0.0, 1.0)
-            if np.any(p_new[:, 3] <= 0) or np.any(p_new[:, 4] <= floor):
-                lam *= 10.0
-                continue
-            mu_new = prob.mean(c_new, p_new, False)[0]
-            dev_new = float(deviance(data, mu_new)) if np.all(mu_new > 0) else math.inf
-            if dev_new <= dev:
-                accepted = True
-                break
-            lam *= 10.0
-        if not accepted:
+        a, b, cc, gl, gc = fit.prob.normal_equations(mu, jl, jc)
+        step = fit.step(a, b, cc, gl, gc, c, dev_m, lam_m, lam_c)
+        if step is None:
             converged = True  # no improving step: at the optimum to working precision
             break
-        change = dev - dev_new
-        p, c, dev = p_new, c_new, dev_new
-        lam = max(lam / 10.0, 1e-7)
-        mu, jl, jc = prob.mean(c, p, True)
+        p_new, c, dev_new, lam_m, lam_c, damped = step
+        change = float(dev_m.sum() - dev_new.sum())
+        fit.p, dev_m = p_new, dev_new
+        mu, jl, jc = fit.prob.mean(c, fit.p, True)
         if progress is not None:
-            progress(it, dev)
-        if change < 1e-6 * max(1.0, dev) and np.max(np.abs(step_c)) < 1e-5:
+            progress(it, float(dev_m.sum()))
+        se = _standard_errors(a, b, cc)
+        moved = float(np.max(np.abs(fit.last_c) / np.maximum(se, 1e-300)))
+        if outlier_p is not None and damped <= STEP_DAMPING_MAX and moved <= DROP_AFTER_SE:
+            poor = _p_values(fit.prob.data, mu, len(names) + len(noll) / fit.p.shape[0]) \
+                < outlier_p
+            if poor.any() and poor.sum() < fit.p.shape[0] - 1:
+                keep = ~poor
+                fit.drop(keep)
+                mu, jl, jc, dev_m, lam_m = mu[keep], jl[keep], jc[keep], dev_m[keep], \
+                    lam_m[keep]
+                continue
+        if (damped <= STEP_DAMPING_MAX and moved <= STEP_TOL_SE) or (
+                change < 1e-6 * max(1.0, float(dev_m.sum()))
+                and np.max(np.abs(fit.last_c)) < 1e-5):
             converged = True
             break
-    a, b, cc, _, _ = prob.normal_equations(mu, jl, jc)
-    try:
-        s = cc - np.einsum("nli,nlj->ij", b, np.linalg.solve(a, b))
-        se = np.sqrt(np.maximum(np.diag(np.linalg.inv(s)), 0.0))
-    except np.linalg.LinAlgError:
-        se = np.full(len(noll), np.inf)
+    a, b, cc, _, _ = fit.prob.normal_equations(mu, jl, jc)
+    se = _standard_errors(a, b, cc)
+    p = fit.p
     reflected = _astigmatism_flipped(c, noll, optics)
     if reflected:
         c, p = reflect(c, noll, p)
     undetermined = [j for j, s_ in zip(noll, se) if not s_ <= UNDETERMINED_SE_RAD]
     local = {k: p[:, i].copy() for i, k in enumerate(names)}
     local["theta"], local["phi"] = _canonical_angles(local["theta"], local["phi"])
-    return InSituResult(noll, c, se, local, p_start, _p_values(data, mu, n_params),
-                        undetermined, reflected, it, converged, data, mu)
+    used = np.zeros(n, bool)
+    used[fit.index] = True
+    n_params = len(names) + len(noll) / used.sum()
+    return InSituResult(noll, c, se, local, p_start, _p_values(fit.prob.data, mu, n_params),
+                        undetermined, reflected, it, converged, fit.prob.data, mu, used)
+
+
+class _Fit:
+    """The molecules still in the fit, their parameters, and one damped step."""
+
+    def __init__(self, prob: _Problem, p):
+        self.prob, self.p = prob, p
+        self.index = np.arange(p.shape[0])
+        self.floor = -prob.rv.min(axis=(1, 2))
+        self.last_c = np.zeros(0)
+
+    def drop(self, keep):
+        """Only the molecules ``keep`` (bool over those still in) from now on."""
+        prob = self.prob
+        self.prob = _Problem(prob.model, prob.data[keep], prob.rv[keep], prob.mobile)
+        self.p, self.index, self.floor = self.p[keep], self.index[keep], self.floor[keep]
+
+    def step(self, a, b, cc, gl, gc, c, dev_m, lam_m, lam_c):
+        """The first damped step that lowers the total deviance (up to 12 tries).
+
+        Returns None when none does, else (p, c, per-molecule deviance, next lam_m, next
+        lam_c, the lam_c used)."""
+        lam_m = lam_m.copy()
+        for _ in range(12):
+            try:
+                step_l, step_c = _schur_step(a, b, cc, gl, gc, lam_m, lam_c)
+            except np.linalg.LinAlgError:
+                lam_m, lam_c = lam_m * 10.0, lam_c * 10.0
+                continue
+            p_new, c_new = self.p + step_l, c + step_c
+            if self.prob.mobile:
+                p_new[:, 7] = np.clip(p_new[:, 7], 0.0, 1.0)
+            outside = (p_new[:, 3] <= 0) | (p_new[:, 4] <= self.floor)
+            if outside.any():
+                lam_m[outside] *= 10.0
+                continue
+            mu_new = self.prob.mean(c_new, p_new, False)[0]
+            dev_new = np.where(np.all(mu_new > 0, axis=(1, 2)),
+                               deviance(self.prob.data, mu_new, axis=(1, 2)), math.inf)
+            worse = dev_new > dev_m
+            if dev_new.sum() <= dev_m.sum():
+                self.last_c = step_c
+                lam_next = np.clip(np.where(worse, lam_m * 10.0, lam_m / 10.0), 1e-7, 1e8)
+                return p_new, c_new, dev_new, lam_next, max(lam_c / 10.0, 1e-7), lam_c
+            lam_c *= 10.0
+            lam_m[worse] *= 10.0
+        return None
 
 
 def _astigmatism_flipped(c, noll, optics) -> bool:

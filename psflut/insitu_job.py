@@ -2,9 +2,8 @@
 
 Localizes the movie with the base recipe's table (orientation free), keeps isolated,
 bright, unsaturated molecules, fits the coefficients jointly with every molecule's
-parameters (:func:`psflut.insitu.calibrate_molecules`), drops the molecules the model
-cannot describe (p below :data:`OUTLIER_P`: two emitters in one ROI, a cosmic ray) and
-fits again, then writes the calibrated recipe (and the report) atomically. Nothing is
+parameters (:func:`psflut.insitu.calibrate_molecules`, which drops the molecules the
+model cannot describe on the way: two emitters in one ROI, a cosmic ray), then writes the calibrated recipe (and the report) atomically. Nothing is
 written when anything fails. See docs/calibration.md, "In situ".
 """
 
@@ -24,21 +23,17 @@ from .calibrate import DEFAULT_NOLL, UNDETERMINED_SE_RAD
 from .calibrate_job import POOR_FIT_P, _saturated_patches
 from .camera import Camera
 from .errors import InputError
-from .insitu import calibrate_molecules, select_molecules
+from .insitu import OUTLIER_P, calibrate_molecules, select_molecules
 from .movie import open_movie
 from .recipe import Recipe
 
-__all__ = ["run_in_situ_calibration", "DEFAULT_MAX_MOLECULES", "MIN_MOLECULES", "OUTLIER_P"]
+__all__ = ["run_in_situ_calibration", "DEFAULT_MAX_MOLECULES", "MIN_MOLECULES"]
 
 #: Molecules used by default (the brightest isolated ones).
 DEFAULT_MAX_MOLECULES = 1500
 #: Fewer isolated molecules than this are refused: too few to pin 11 coefficients down
 #: next to 7 parameters each (docs/calibration.md, "How many molecules").
 MIN_MOLECULES = 30
-#: Molecules whose fit has p below this after the first joint fit are dropped and the
-#: fit repeated: ~1 in 10⁶ molecules the model describes would be.
-OUTLIER_P = 1e-6
-
 
 def run_in_situ_calibration(movie_path, recipe, output, camera: Camera | None = None,
                             noll=None, report=None, roi: int = 15,
@@ -130,33 +125,23 @@ def run_in_situ_calibration(movie_path, recipe, output, camera: Camera | None = 
                          "calibration.md, \"In situ\")")
     start = _start(cols, pick, base.optics.pixel_size_nm, fit_mobility)
     bar = tqdm(desc="calibrate in situ", unit="iteration", disable=not progress, leave=False)
-
-    def fit(rois, rv, start, coefficients=None):
-        return calibrate_molecules(rois, rv, base.optics, start, noll=noll,
-                                   fit_mobility=fit_mobility, start_coefficients=coefficients,
-                                   progress=lambda it, dev: (bar.update(1), bar.set_postfix(
-                                       deviance=f"{dev:.6g}")))
     t1 = time.perf_counter()
     try:
-        res = fit(rois, rv, start)
-        outliers = res.p_values < OUTLIER_P
-        if outliers.any() and (~outliers).sum() >= MIN_MOLECULES:
-            echo(f"{int(outliers.sum())} molecule(s) the model does not describe (p < "
-                 f"{OUTLIER_P:g}) dropped; fitting again")
-            keep = ~outliers
-            first = res
-            res = fit(rois[keep], rv[keep], {k: v[keep] for k, v in res.local.items()},
-                      dict(zip(res.noll, res.coefficients)))
-            res.p_values_start = first.p_values_start[keep]
-        else:
-            outliers[:] = False
+        res = calibrate_molecules(rois, rv, base.optics, start, noll=noll,
+                                  fit_mobility=fit_mobility,
+                                  progress=lambda it, dev: (bar.update(1), bar.set_postfix(
+                                      deviance=f"{dev:.6g}")))
     finally:
         bar.close()
+    outliers = int((~res.used).sum())
+    if outliers:
+        echo(f"{outliers} molecule(s) the model does not describe (p < {OUTLIER_P:g} near "
+             "the optimum) were dropped from the fit")
     seconds = time.perf_counter() - t1
     _report_checks(res, movie_path, accept_poor_fit, echo)
     calibrated = Recipe(base.optics.replace(zernike=res.zernike(base.optics.zernike)),
                         base.table)
-    text = _recipe_text(calibrated, res, movie_path, recipe, camera, int(outliers.sum()))
+    text = _recipe_text(calibrated, res, movie_path, recipe, camera, outliers)
     Recipe.from_toml_text(text, source=str(output))  # loadable as written
     figure = None
     if report:
@@ -169,7 +154,7 @@ def run_in_situ_calibration(movie_path, recipe, output, camera: Camera | None = 
                 figure(res, tmp_png)
     return {"result": res, "recipe": calibrated, "seconds": seconds,
             "localize_seconds": localize_seconds, "candidates": int(cols["frame"].size),
-            "saturated": int(saturated.sum()), "outliers": int(outliers.sum())}
+            "saturated": int(saturated.sum()), "outliers": outliers}
 
 
 def _rois(movie, camera, cols, pick, roi):

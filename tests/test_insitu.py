@@ -149,12 +149,15 @@ def test_wobbling_molecules_with_gamma_fitted():
     true = {5: -0.06, 6: 0.75, 11: 0.07}
     base = OpticalSystem(zernike={6: 0.7})
     data, start, _ = _molecules(base.replace(zernike=true), 80, seed=2, gamma=0.7)
-    res = calibrate_molecules(data, 0.0, base, start, noll=noll, fit_mobility=True)
+    res = calibrate_molecules(data, 0.0, base, start, noll=noll, fit_mobility=True,
+                              outlier_p=None)
     _within(res, true)
     assert abs(np.median(res.local["gamma"]) - 0.7) < 0.03
-    # The same molecules as fixed dipoles: the model is wrong, the fit says so.
+    # The same molecules as fixed dipoles: the model is wrong, the fit says so (every
+    # molecule kept, to compare the same ones).
     fixed = calibrate_molecules(data, 0.0, base, {k: v for k, v in start.items()
-                                                   if k != "gamma"}, noll=noll)
+                                                   if k != "gamma"}, noll=noll,
+                                outlier_p=None)
     # (measured: 32 % of the fixed-dipole fits at p < 1e-3; a right model gives ~0.1 %)
     assert np.mean(fixed.p_values < 1e-3) > 0.2 and np.mean(res.p_values < 1e-3) < 0.05
 
