@@ -114,6 +114,7 @@ class BeadModel:
         self._u = u
         step = p / self.q
         self._sub = (np.arange(self.roi * self.q) - (self.roi * self.q - 1) / 2) * step
+        self._dft0 = np.exp(-1j * self._sub[:, None] * grid.k_per_nm[None, :])  # (M, N)
 
     def images(self, coeffs, x_nm, y_nm, d_nm, derivatives: bool = True):
         """Pixel values of unit-photon beads and their derivatives.
@@ -144,8 +145,8 @@ class BeadModel:
             ay, ax = self._dft_rows(x[i], y[i])
             e, de = self._transforms(pupil, ay, ax, derivatives)
             img[i] = _pix(np.sum(np.abs(e) ** 2, axis=0), r, q) * self._scale
-            for slot, one in enumerate(de):
-                grads[i, slot] = _pix(_dint(e, one), r, q) * self._scale
+            if derivatives:
+                grads[i] = _pix(_dint(e, de), r, q) * self._scale
         return (img, grads) if derivatives else img
 
 
@@ -153,9 +154,8 @@ class BeadModel:
         """The DFT matrices (M, N) from the pupil to the sub-sampled ROI rows and columns of
         an emitter at (x_nm, y_nm) (the position enters as a phase ramp)."""
         k = self.grid.k_per_nm
-        ay = np.exp(-1j * (self._sub[:, None] - y_nm) * k[None, :])
-        ax = np.exp(-1j * (self._sub[:, None] - x_nm) * k[None, :])
-        return ay, ax
+        # exp(−i (s − y) k) = exp(−i s k) · exp(i y k): N exponentials per emitter, not M N
+        return self._dft0 * np.exp(1j * y_nm * k), self._dft0 * np.exp(1j * x_nm * k)
 
     def _transforms(self, pupil, ay, ax, derivatives: bool, rows=None):
         """Image fields of pupil fields and their exact derivative fields.
@@ -173,9 +173,9 @@ class BeadModel:
         Returns
         -------
         e : (F, M, M) complex ndarray
-        de : list of (F, M, M) complex ndarrays
-            ∂e/∂x, ∂e/∂y, ∂e/∂d (per nm), then ∂e/∂c_j (per rad); empty without
-            ``derivatives``.
+        de : (3 + J, F, M, M) complex ndarray
+            ∂e/∂x, ∂e/∂y, ∂e/∂d (per nm), then ∂e/∂c_j (per rad); empty (length 0)
+            without ``derivatives``.
         """
         pows = range(self.degree + 1) if derivatives else range(1)
         # rows: Y_n = (A_y · u_y^n) @ P for each power n of the pupil's y coordinate
@@ -185,34 +185,48 @@ class BeadModel:
             yn[0] = rows
         e = yn[0] @ ax.T  # (F, M, M)
         if not derivatives:
-            return e, []
+            return e, np.empty((0,) + e.shape, complex)
         # Moment transforms M_mn = Σ A_y u_y^n P A_x^T u_x^m (u = k / (k0 NA)): the Zernike
         # derivatives are combinations of them, and so are ∂E/∂x0 = i k0 NA M_10 and
         # ∂E/∂y0 = i k0 NA M_01 (the rows Y_n are shared, not recomputed).
-        moments = {(0, 0): e}
-        for (m, pw) in self._monomials:
-            if (m, pw) != (0, 0):
-                moments[m, pw] = yn[pw] @ (ax * self._u[None, :] ** m).T
+        moments = np.stack([e if (m, pw) == (0, 0) else yn[pw] @ (ax * self._u[None, :] ** m).T
+                            for m, pw in self._monomials])  # (T, F, M, M)
         kna = 1j * self.optics.k0_per_nm * self.optics.na
-        de = [kna * moments[1, 0], kna * moments[0, 1],
-              (ay @ (pupil * (1j * self._kdef))) @ ax.T]
-        for jj in range(self._zmono.shape[0]):
-            de.append(sum(self._zmono[jj, t] * moments[mn]
-                          for t, mn in enumerate(self._monomials)
-                          if self._zmono[jj, t] != 0.0) * 1j)
+        de = np.empty((3 + self._zmono.shape[0],) + e.shape, complex)
+        de[0] = kna * moments[self._monomials.index((1, 0))]
+        de[1] = kna * moments[self._monomials.index((0, 1))]
+        de[2] = (ay @ (pupil * (1j * self._kdef))) @ ax.T
+        de[3:] = 1j * np.tensordot(self._zmono, moments, axes=1)
         return e, de
 
 
 def _pix(a, r, q):
-    return a.reshape(r, q, r, q).mean(axis=(1, 3))
+    """Sub-samples (..., r q, r q) → pixel means (..., r, r)."""
+    return a.reshape(a.shape[:-2] + (r, q, r, q)).mean(axis=(-3, -1))
 
 
 def _dint(e, de):
-    return 2.0 * np.real(np.sum(e.conj() * de, axis=0))
+    """∂|e|² summed over the fields: 2 Re Σ_f conj(e_f) ∂e_f, for ∂e (..., F, M, M)."""
+    return 2.0 * np.real(np.einsum("fij,...fij->...ij", e.conj(), de))
+
+
+class FittedCoefficients:
+    """What every calibration result has: ``noll``, ``coefficients``, ``data``, ``model``."""
+
+    @property
+    def deviance(self) -> float:
+        """Poisson deviance of the fit over all its data."""
+        return float(deviance(self.data, self.model))
+
+    def zernike(self, base: dict) -> dict:
+        """``base`` with the fitted coefficients (zeros dropped) as an optics mapping."""
+        out = {int(k): float(v) for k, v in dict(base).items() if int(k) not in self.noll}
+        out.update({j: float(round(c, 5)) for j, c in zip(self.noll, self.coefficients)})
+        return {j: v for j, v in sorted(out.items()) if v != 0.0}
 
 
 @dataclasses.dataclass
-class CalibrationResult:
+class CalibrationResult(FittedCoefficients):
     """What :func:`calibrate_stack` found.
 
     Attributes
@@ -253,16 +267,6 @@ class CalibrationResult:
     defocus_nm: np.ndarray
     drift_nm: np.ndarray
 
-    @property
-    def deviance(self) -> float:
-        """Poisson deviance of the fit over every bead and plane."""
-        return float(deviance(self.data, self.model))
-
-    def zernike(self, base: dict) -> dict:
-        """``base`` with the fitted coefficients (zeros dropped) as an optics mapping."""
-        out = {int(k): float(v) for k, v in dict(base).items() if int(k) not in self.noll}
-        out.update({j: float(round(c, 5)) for j, c in zip(self.noll, self.coefficients)})
-        return {j: v for j, v in sorted(out.items()) if v != 0.0}
 
 
 def point_reflected(zernike: dict) -> dict:

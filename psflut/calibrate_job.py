@@ -171,10 +171,15 @@ def _check_direction(res, base, beads, z_first_nm, z_step_nm, echo):
             f"planes run the other way (--z-first-nm {z_last:g} --z-step-nm {-z_step_nm:g}) "
             f"or the microscope's astigmatism has the other sign (give a base recipe with "
             f"Z{j} {-b:+g}); the data cannot tell (docs/calibration.md); nothing written")
+    warn_undetermined(res, echo, "a longer defocus range or more beads help")
+
+
+def warn_undetermined(res, echo, hint: str) -> None:
+    """A warning per coefficient the data do not fix (``res.undetermined``)."""
     for j in res.undetermined:
         se = res.standard_errors[res.noll.index(j)]
         echo(f"warning: Z{j} is not determined by the data (standard error {se:.3f} rad > "
-             f"{UNDETERMINED_SE_RAD}); a longer defocus range or more beads help")
+             f"{UNDETERMINED_SE_RAD}); {hint}")
 
 
 def _flipped(res, base):
@@ -243,10 +248,7 @@ def _recipe_text(recipe, res, beads, base_path, camera, z_first, z_step) -> str:
              + (f", camera {Path(camera.source).name}" if camera else ", no camera file"),
              f"# {res.data.shape[0]} beads, {res.iterations} iterations"
              + ("" if res.converged else " (not converged)"),
-             "# Fitted Zernike coefficients (Noll, rad RMS) +- standard error (CRB):"]
-    for j, c, s in zip(res.noll, res.coefficients, res.standard_errors):
-        flag = "  NOT DETERMINED" if j in res.undetermined else ""
-        lines.append(f"#   Z{j:<3d} {c:+.4f} +- {s:.4f}{flag}")
+             *coefficient_lines(res)]
     p = res.plane_p_values
     lines.append(f"# Goodness of fit per plane: p-values {p.min():.2g} … {p.max():.2g} "
                  f"({int(np.sum(p < 1e-3))} of {p.size} below 1e-3)")
@@ -260,3 +262,12 @@ def _recipe_text(recipe, res, beads, base_path, camera, z_first, z_step) -> str:
                  "Zernikes (Z5, Z6, Z11, ...) come out negated (docs/calibration.md)")
     lines.append("")
     return "\n".join(lines) + "\n" + recipe.to_toml_text()
+
+
+def coefficient_lines(res) -> list:
+    """The recipe's comment lines listing each fitted coefficient ± its standard error."""
+    lines = ["# Fitted Zernike coefficients (Noll, rad RMS) +- standard error (CRB):"]
+    for j, c, s in zip(res.noll, res.coefficients, res.standard_errors):
+        flag = "  NOT DETERMINED" if j in res.undetermined else ""
+        lines.append(f"#   Z{j:<3d} {c:+.4f} +- {s:.4f}{flag}")
+    return lines

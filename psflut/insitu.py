@@ -30,8 +30,8 @@ from typing import Callable
 import numpy as np
 
 from . import _stop
-from .calibrate import (DEFAULT_NOLL, OVERSAMPLING, UNDETERMINED_SE_RAD, BeadModel, _dint,
-                        _pix, point_reflected)
+from .calibrate import (DEFAULT_NOLL, OVERSAMPLING, UNDETERMINED_SE_RAD, BeadModel,
+                        FittedCoefficients, _dint, _pix, point_reflected)
 from .errors import InputError
 from .gof import deviance, deviance_moments, p_value
 from .optics import OpticalSystem
@@ -58,7 +58,7 @@ LOCAL_NAMES = ("x", "y", "d", "N", "b", "theta", "phi")
 def _combine(fields, w):
     """Σ_a w_a f_a over the three dipole components of fields (6, ...) ordered (a, pol):
     the two polarisation fields (2, ...) of the dipole vector w."""
-    return np.tensordot(np.asarray(w), fields.reshape((3, 2) + fields.shape[1:]), axes=1)
+    return w[0] * fields[0:2] + w[1] * fields[2:4] + w[2] * fields[4:6]
 
 
 class MoleculeModel(BeadModel):
@@ -115,7 +115,7 @@ class MoleculeModel(BeadModel):
             if mobile:  # the isotropic part needs all six fields' moments
                 e6, de6 = self._transforms(pupil6, ay, ax, derivatives)
                 e = _combine(e6, mu[i])
-                de = [_combine(v, mu[i]) for v in de6]
+                de = _combine(de6.swapaxes(0, 1), mu[i]).swapaxes(0, 1)
             else:  # its own two fields; θ and φ through the rows of all six
                 rows6 = ay @ pupil6 if derivatives else None
                 e, de = self._transforms(_combine(pupil6, mu[i]), ay, ax, derivatives,
@@ -131,26 +131,26 @@ class MoleculeModel(BeadModel):
             img[i] = value
             if not derivatives:
                 continue
-            # (∂ intensity, ∂ norm) per parameter; the image is intensity / norm.
-            parts = []
-            for k, one in enumerate(de):
-                di = g[i] * _dint(e, one)
-                if mobile:
-                    di = di + (1.0 - g[i]) * _dint(e6, de6[k]) / 3.0
-                parts.append((di, 0.0))
-            angles = [(g[i] * _dint(e, _combine(e6, dmu) if mobile
-                                    else _combine(rows6, dmu) @ ax.T),
-                       g[i] * 2.0 * (mu[i] @ self.P @ dmu)) for dmu in (mu_t[i], mu_p[i])]
+            # ∂ intensity per parameter (the image is intensity / norm): x, y, d, θ, φ,
+            # (γ), c_j; ∂ norm only for θ, φ (and γ).
+            di = np.empty((n_local + c.size,) + fixed.shape)
+            dn = np.zeros(n_local + c.size)
+            di[:3], di[n_local:] = (g[i] * _dint(e, de[:3]), g[i] * _dint(e, de[3:]))
             if mobile:
-                angles.append((fixed - iso, power - trace3))
-            parts[3:3] = angles
-            for slot, (di, dn) in enumerate(parts):
-                grads[i, slot] = (_pix(di, r, q) * self.pixel_scale - value * dn) / norm
+                di[:3] += (1.0 - g[i]) / 3.0 * _dint(e6, de6[:3])
+                di[n_local:] += (1.0 - g[i]) / 3.0 * _dint(e6, de6[3:])
+            for k, dmu in ((3, mu_t[i]), (4, mu_p[i])):
+                de_mu = _combine(e6, dmu) if mobile else _combine(rows6, dmu) @ ax.T
+                di[k] = g[i] * _dint(e, de_mu)
+                dn[k] = g[i] * 2.0 * (mu[i] @ self.P @ dmu)
+            if mobile:
+                di[5], dn[5] = fixed - iso, power - trace3
+            grads[i] = (_pix(di, r, q) * self.pixel_scale - value * dn[:, None, None]) / norm
         return (img, grads) if derivatives else img
 
 
 @dataclasses.dataclass
-class InSituResult:
+class InSituResult(FittedCoefficients):
     """What :func:`calibrate_molecules` found.
 
     Attributes
@@ -192,17 +192,6 @@ class InSituResult:
     data: np.ndarray
     model: np.ndarray
     used: np.ndarray
-
-    @property
-    def deviance(self) -> float:
-        """Poisson deviance of the fit over every molecule."""
-        return float(deviance(self.data, self.model))
-
-    def zernike(self, base: dict) -> dict:
-        """``base`` with the fitted coefficients (zeros dropped) as an optics mapping."""
-        out = {int(k): float(v) for k, v in dict(base).items() if int(k) not in self.noll}
-        out.update({j: float(round(c, 5)) for j, c in zip(self.noll, self.coefficients)})
-        return {j: v for j, v in sorted(out.items()) if v != 0.0}
 
 
 class _Problem:

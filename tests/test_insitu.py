@@ -12,7 +12,7 @@ from psflut import DirectPSF, OpticalSystem
 from psflut.cli import main
 from psflut.insitu import MoleculeModel, calibrate_molecules, reflect
 from psflut.recipe import Recipe
-from psflut.simulate import simulate_movie
+from psflut.simulate import scmos_camera, simulate_movie
 
 #: Recovered coefficients within this many standard errors (CRBs) of the truth: seeded
 #: noise, so a fixed draw; 4 σ leaves ~1 in 3,000 per coefficient for chance and absorbs
@@ -165,19 +165,27 @@ def test_wobbling_molecules_with_gamma_fitted():
 @pytest.fixture(scope="module")
 def movie(tmp_path_factory):
     """A movie of 260 isolated fixed dipoles of a microscope with aberrations the default
-    recipe does not have (25-px patches, 96 × 96 frames)."""
+    recipe does not have (25-px patches, 96 × 96 frames), taken with an sCMOS camera
+    (per-pixel offset, gain and read noise)."""
     d = tmp_path_factory.mktemp("insitu")
     true = {5: 0.07, 6: 0.63, 7: -0.05, 8: 0.06, 11: 0.08}
+    cam = scmos_camera((96, 96), rng=7)
     mov, truth = simulate_movie(OpticalSystem(zernike=true), 65, (96, 96), per_frame=4,
-                                photons=(5e4, 2e5), background=20.0, patch=25, rng=5)
+                                photons=(5e4, 2e5), background=20.0, patch=25, camera=cam,
+                                rng=5)
     np.save(d / "movie.npy", mov)
+    for name, arr in (("offset", cam.offset_adu), ("var", cam.variance_adu2),
+                      ("ape", cam.adu_per_photon)):
+        np.save(d / f"{name}.npy", arr)
+    (d / "cam.toml").write_text('[camera]\noffset = "offset.npy"\nvariance = "var.npy"\n'
+                                'adu_per_electron = "ape.npy"\n')
     return d, true, truth
 
 
 def test_command_calibrates_in_situ_and_the_recipe_loads(movie, default_cache, capsys):
     d, true, truth = movie
     args = ["calibrate", str(d / "movie.npy"), "--in-situ", "--recipe", "default",
-            "--zernike", "5-8,11", "-o", str(d / "cal.toml")]
+            "--camera", str(d / "cam.toml"), "--zernike", "5-8,11", "-o", str(d / "cal.toml")]
     assert main([*args, "--report", str(d / "cal.png")]) == 0
     out = capsys.readouterr()
     assert "calibrated 5 coefficients in situ" in out.out
@@ -193,6 +201,21 @@ def test_command_calibrates_in_situ_and_the_recipe_loads(movie, default_cache, c
     assert (d / "cal.png").read_bytes()[:4] == b"\x89PNG"
     assert main(args) == 2  # exists: refused without --overwrite
     assert "exists" in capsys.readouterr().err
+
+
+def test_command_with_gamma_fitted_per_molecule(movie, default_cache, tmp_path, capsys):
+    """--fit-mobility: the table fits start γ, the joint fit fits it (fixed dipoles here:
+    γ near 1), the recipe says so. (With only Z5, Z6 fitted the command refuses: 98 % of
+    the molecules reject a model without the movie's Z7, Z8, Z11.)"""
+    d, true, _ = movie
+    assert main(["calibrate", str(d / "movie.npy"), "--in-situ", "--fit-mobility",
+                 "--camera", str(d / "cam.toml"), "--zernike", "5-8,11", "--max-molecules",
+                 "60", "-o", str(tmp_path / "m.toml")]) == 0
+    capsys.readouterr()
+    recipe = Recipe.from_toml(tmp_path / "m.toml")
+    for j in true:  # 60 molecules, 4 parameters more: the issue's worst-case bound
+        assert abs(recipe.optics.zernike[j] - true[j]) <= 0.04, (j, recipe.optics.zernike)
+    assert "γ fitted per molecule" in (tmp_path / "m.toml").read_text()
 
 
 @pytest.mark.parametrize("extra, message", [
