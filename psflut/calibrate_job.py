@@ -144,15 +144,8 @@ def run_calibration(beads, recipe, z_first_nm: float, z_step_nm: float, output,
                         base.table)
     text = _recipe_text(calibrated, res, beads, recipe, camera, z_first_nm, z_step_nm)
     Recipe.from_toml_text(text, source=str(output))  # loadable as written
-    figure = None
-    if report:
-        from .plots import plot_calibration
-        figure = plot_calibration
-    with atomic_path(output) as tmp:
-        tmp.write_text(text)
-        if figure:
-            with atomic_path(report) as tmp_png:
-                figure(res, tmp_png)
+    from .plots import plot_calibration
+    write_recipe(output, text, report, plot_calibration, res)
     return {"result": res, "recipe": calibrated, "seconds": seconds,
             "saturated": int(saturated.sum())}
 
@@ -210,14 +203,29 @@ def _check_fit(res, beads, accept, echo, pixel_nm):
     p = res.plane_p_values
     if not _poor(res):
         return
-    what = (f"the model does not fit the stack: {int(np.sum(p < 1e-3))} of {p.size} planes "
-            f"have p < 1e-3 (smallest {p.min():.2g}; beads larger than ~100 nm, two beads in "
-            "one ROI, a wrong --z-step-nm, pixel size or NA, or aberrations beyond --zernike; "
-            "docs/calibration.md)")
+    refuse_poor_fit(beads, f"the model does not fit the stack: {int(np.sum(p < 1e-3))} of "
+                    f"{p.size} planes have p < 1e-3 (smallest {p.min():.2g}; beads larger than "
+                    "~100 nm, two beads in one ROI, a wrong --z-step-nm, pixel size or NA, or "
+                    "aberrations beyond --zernike; docs/calibration.md)", accept, echo)
+
+
+def refuse_poor_fit(source, what: str, accept: bool, echo) -> None:
+    """A fit the data reject: an :class:`InputError` (nothing written), or with
+    ``accept`` (``--accept-poor-fit``) a warning."""
     if not accept:
-        raise InputError(f"{beads}: {what}; nothing written (--accept-poor-fit writes the "
+        raise InputError(f"{source}: {what}; nothing written (--accept-poor-fit writes the "
                          "recipe anyway, --report shows the residuals)")
     echo(f"WARNING: {what}; the recipe is written because of --accept-poor-fit")
+
+
+def write_recipe(output, text: str, report, figure, res) -> None:
+    """The recipe ``text`` at ``output`` and, with ``report``, ``figure(res, png)`` there:
+    each written to a temporary file and renamed, both or neither."""
+    with atomic_path(output) as tmp:
+        tmp.write_text(text)
+        if report:
+            with atomic_path(report) as tmp_png:
+                figure(res, tmp_png)
 
 
 def _saturated(raw, rows, cols, roi):

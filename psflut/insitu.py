@@ -36,9 +36,10 @@ from .errors import InputError
 from .gof import deviance, deviance_moments, p_value
 from .optics import OpticalSystem
 from .orientation import dipole_vector
+from .pupil import noll_to_nm
 
 __all__ = ["MoleculeModel", "InSituResult", "calibrate_molecules", "select_molecules",
-           "reflect", "LOCAL_NAMES", "OUTLIER_P"]
+           "reflect", "astigmatism_flipped", "mirror_is_exact", "LOCAL_NAMES", "OUTLIER_P"]
 
 #: Converged when a near-Gauss-Newton step (damping ≤ STEP_DAMPING_MAX) moves every
 #: coefficient by at most this fraction of its standard error: a molecule or two still
@@ -51,6 +52,10 @@ OUTLIER_P = 1e-6
 #: ... once a near-Gauss-Newton step moves no coefficient by more than this many
 #: standard errors.
 DROP_AFTER_SE = 0.5
+#: γ is kept in [GAMMA_MIN, 1]: at γ = 0 the orientation leaves the image.
+GAMMA_MIN = 1e-3
+#: Ridge added to every molecule's damped block, relative to its largest diagonal.
+RIDGE = 1e-12
 #: Per-molecule parameters, in the order of the fit's local blocks.
 LOCAL_NAMES = ("x", "y", "d", "N", "b", "theta", "phi")
 
@@ -169,7 +174,8 @@ class InSituResult(FittedCoefficients):
     reflected : bool
         The fit's optimum was the point-reflected partner (even-m coefficients, every d
         and every θ → π − θ negated together), returned as its mirror so that the
-        astigmatism has the base recipe's sign.
+        astigmatism has the base recipe's sign (fitted again from there where the mirror
+        is not exact: :func:`mirror_is_exact`).
     iterations : int
     converged : bool
     data, model : (m, R, R) ndarray
@@ -237,7 +243,11 @@ def _schur_step(a, b, cc, gl, gc, lam_local, lam_c):
     Each molecule's block has its own damping ``lam_local`` (n,), the coefficients'
     ``lam_c``: a molecule far from its optimum damps its own step, not everyone's."""
     eye = np.eye(a.shape[1])
-    da = a + lam_local[:, None, None] * np.einsum("nii->ni", a)[:, :, None] * eye
+    diag = np.einsum("nii->ni", a)
+    # plus a ridge of RIDGE × the block's largest diagonal: a parameter the data do not
+    # touch (θ, φ of a freely rotating molecule) has a zero row, left unmoved
+    ridge = RIDGE * diag.max(axis=1, keepdims=True)
+    da = a + (lam_local[:, None] * diag + ridge)[:, :, None] * eye
     dc = cc + lam_c * np.diag(np.diag(cc))
     ainv_b = np.linalg.solve(da, b)  # (n, L, J)
     ainv_g = np.linalg.solve(da, gl[..., None])[..., 0]
@@ -315,7 +325,7 @@ def calibrate_molecules(rois, read_var, optics: OpticalSystem, start: dict, noll
     start_coefficients : mapping of int to float, optional
         Start values of the coefficients instead of the optics' own.
     outlier_p : float or None
-        Once the coefficients are within a standard error of their optimum, molecules
+        Once the coefficients are within half a standard error of their optimum, molecules
         whose fit has a p-value below this are dropped (two molecules in one ROI, a
         start in a wrong optimum, a cosmic ray) and the fit goes on without them; None
         keeps every molecule.
@@ -328,24 +338,60 @@ def calibrate_molecules(rois, read_var, optics: OpticalSystem, start: dict, noll
     if data.ndim != 3 or data.shape[1] != data.shape[2] or data.shape[1] % 2 == 0:
         raise InputError(f"rois must be (n, R, R) with an odd R, got {data.shape}")
     noll = tuple(int(j) for j in noll)
+    if not noll or min(noll) < 5 or len(set(noll)) != len(noll):
+        raise InputError(f"noll must list distinct Noll indices >= 5 (1-4 are absorbed by "
+                         f"each molecule's position and defocus), got {noll}")
     n, roi = data.shape[0], data.shape[1]
     names = LOCAL_NAMES + (("gamma",) if fit_mobility else ())
     missing = [k for k in names if k not in start]
     if missing:
         raise InputError(f"start needs {', '.join(missing)}")
-    p = np.stack([np.broadcast_to(np.asarray(start[k], float), (n,)) for k in names], axis=1)
+    try:
+        p = np.stack([np.broadcast_to(np.asarray(start[k], float), (n,)) for k in names], 1)
+        rv = np.broadcast_to(np.asarray(read_var, float), data.shape)
+    except ValueError as exc:
+        raise InputError(f"start values must be (n,) = ({n},) arrays and read_var "
+                         f"(n, R, R) or (R, R): {exc}") from None
     if n * roi * roi <= len(noll) + n * len(names):
         raise InputError(f"{n} molecules are too few for {len(noll)} Zernike coefficients")
-    if not (np.all(np.isfinite(data)) and np.all(np.isfinite(p))):
-        raise InputError("rois and start values must be finite")
-    rv = np.broadcast_to(np.asarray(read_var, float), data.shape)
+    if not (np.all(np.isfinite(data)) and np.all(np.isfinite(p)) and np.all(np.isfinite(rv))):
+        raise InputError("rois, read_var and start values must be finite")
+    if fit_mobility:
+        p[:, 7] = np.clip(p[:, 7], GAMMA_MIN, 1.0)
     model = MoleculeModel(optics, noll, roi, oversampling)
     fit = _Fit(_Problem(model, data + rv, rv, fit_mobility), p)
     c = np.array([(start_coefficients or optics.zernike).get(j, 0.0) for j in noll], float)
-    mu, jl, jc = fit.prob.mean(c, p, True)
-    p_start = _p_values(fit.prob.data, mu, len(names))
+    p_start = _p_values(fit.prob.data, fit.prob.mean(c, p, False)[0], len(names))
+    c, it, converged = _iterate(fit, c, max_iterations, progress, outlier_p)
+    reflected = astigmatism_flipped(c, noll, optics)
+    if reflected:
+        c, fit.p = reflect(c, noll, fit.p)
+        if not mirror_is_exact(optics, noll):  # only near an optimum there: fit again
+            c, more, converged = _iterate(fit, c, max_iterations, progress, None)
+            it += more
+    mu, jl, jc = fit.prob.mean(c, fit.p, True)
+    a, b, cc, _, _ = fit.prob.normal_equations(mu, jl, jc)
+    se = _standard_errors(a, b, cc)
+    p = fit.p
+    undetermined = [j for j, s_ in zip(noll, se) if not s_ <= UNDETERMINED_SE_RAD]
+    local = {k: p[:, i].copy() for i, k in enumerate(names)}
+    local["theta"], local["phi"] = _canonical_angles(local["theta"], local["phi"])
+    used = np.zeros(n, bool)
+    used[fit.index] = True
+    n_params = len(names) + len(noll) / used.sum()
+    return InSituResult(noll, c, se, local, p_start, _p_values(fit.prob.data, mu, n_params),
+                        undetermined, reflected, it, converged and not fit.failed,
+                        fit.prob.data, mu, used)
+
+
+def _iterate(fit, c, max_iterations, progress, outlier_p):
+    """Levenberg–Marquardt steps from ``c`` and ``fit.p`` until converged; molecules at p
+    below ``outlier_p`` near the optimum leave ``fit``. Returns (c, iterations,
+    converged)."""
+    names = fit.p.shape[1]
+    mu, jl, jc = fit.prob.mean(c, fit.p, True)
     dev_m = deviance(fit.prob.data, mu, axis=(1, 2))
-    lam_m, lam_c, converged, it = np.full(n, 1e-3), 1e-3, False, 0
+    lam_m, lam_c, converged, it = np.full(fit.p.shape[0], 1e-3), 1e-3, False, 0
     for it in range(1, max_iterations + 1):
         _stop.check()
         a, b, cc, gl, gc = fit.prob.normal_equations(mu, jl, jc)
@@ -362,8 +408,7 @@ def calibrate_molecules(rois, read_var, optics: OpticalSystem, start: dict, noll
         se = _standard_errors(a, b, cc)
         moved = float(np.max(np.abs(fit.last_c) / np.maximum(se, 1e-300)))
         if outlier_p is not None and damped <= STEP_DAMPING_MAX and moved <= DROP_AFTER_SE:
-            poor = _p_values(fit.prob.data, mu, len(names) + len(noll) / fit.p.shape[0]) \
-                < outlier_p
+            poor = _p_values(fit.prob.data, mu, names + c.size / fit.p.shape[0]) < outlier_p
             if poor.any() and poor.sum() < fit.p.shape[0] - 1:
                 keep = ~poor
                 fit.drop(keep)
@@ -375,20 +420,7 @@ def calibrate_molecules(rois, read_var, optics: OpticalSystem, start: dict, noll
                 and np.max(np.abs(fit.last_c)) < 1e-5):
             converged = True
             break
-    a, b, cc, _, _ = fit.prob.normal_equations(mu, jl, jc)
-    se = _standard_errors(a, b, cc)
-    p = fit.p
-    reflected = _astigmatism_flipped(c, noll, optics)
-    if reflected:
-        c, p = reflect(c, noll, p)
-    undetermined = [j for j, s_ in zip(noll, se) if not s_ <= UNDETERMINED_SE_RAD]
-    local = {k: p[:, i].copy() for i, k in enumerate(names)}
-    local["theta"], local["phi"] = _canonical_angles(local["theta"], local["phi"])
-    used = np.zeros(n, bool)
-    used[fit.index] = True
-    n_params = len(names) + len(noll) / used.sum()
-    return InSituResult(noll, c, se, local, p_start, _p_values(fit.prob.data, mu, n_params),
-                        undetermined, reflected, it, converged, fit.prob.data, mu, used)
+    return c, it, converged
 
 
 class _Fit:
@@ -399,6 +431,8 @@ class _Fit:
         self.index = np.arange(p.shape[0])
         self.floor = -prob.rv.min(axis=(1, 2))
         self.last_c = np.zeros(0)
+        #: Every try of a step met a singular system (the fit stopped short).
+        self.failed = False
 
     def drop(self, keep):
         """Only the molecules ``keep`` (bool over those still in) from now on."""
@@ -412,15 +446,16 @@ class _Fit:
         Returns None when none does, else (p, c, per-molecule deviance, next lam_m, next
         lam_c, the lam_c used)."""
         lam_m = lam_m.copy()
+        singular = 0
         for _ in range(12):
             try:
                 step_l, step_c = _schur_step(a, b, cc, gl, gc, lam_m, lam_c)
             except np.linalg.LinAlgError:
-                lam_m, lam_c = lam_m * 10.0, lam_c * 10.0
+                lam_m, lam_c, singular = lam_m * 10.0, lam_c * 10.0, singular + 1
                 continue
             p_new, c_new = self.p + step_l, c + step_c
             if self.prob.mobile:
-                p_new[:, 7] = np.clip(p_new[:, 7], 0.0, 1.0)
+                p_new[:, 7] = np.clip(p_new[:, 7], GAMMA_MIN, 1.0)
             outside = (p_new[:, 3] <= 0) | (p_new[:, 4] <= self.floor)
             if outside.any():
                 lam_m[outside] *= 10.0
@@ -435,18 +470,29 @@ class _Fit:
                 return p_new, c_new, dev_new, lam_next, max(lam_c / 10.0, 1e-7), lam_c
             lam_c *= 10.0
             lam_m[worse] *= 10.0
+        self.failed = singular == 12
         return None
 
 
-def _astigmatism_flipped(c, noll, optics) -> bool:
-    """The fitted astigmatism (the larger of Z5, Z6 in the base recipe) has the other
-    sign than the base recipe's."""
+def astigmatism_flipped(c, noll, optics) -> bool:
+    """The fitted astigmatism (the larger of the base recipe's Z5, Z6) has the other sign
+    than the base recipe's."""
     base = {j: optics.zernike.get(j, 0.0) for j in (5, 6) if j in noll}
     base = {j: v for j, v in base.items() if v != 0.0}
     if not base:
         return False
     j = max(base, key=lambda k: abs(base[k]))
     return bool(c[noll.index(j)] * base[j] < 0)
+
+
+def mirror_is_exact(optics: OpticalSystem, noll) -> bool:
+    """The mirror partner (:func:`reflect`) gives exactly the same images: no light above
+    the critical angle of any interface (the Fresnel coefficients real) and no even-m
+    coefficient held fixed outside ``noll`` (it would not be negated)."""
+    below = optics.na <= min(optics.n_sample, optics.n_intermediate)
+    fixed_even = any(v != 0.0 and noll_to_nm(j)[1] % 2 == 0
+                     for j, v in optics.zernike.items() if j not in noll)
+    return below and not fixed_even
 
 
 def _canonical_angles(theta, phi):

@@ -3,8 +3,9 @@
 Localizes the movie with the base recipe's table (orientation free), keeps isolated,
 bright, unsaturated molecules, fits the coefficients jointly with every molecule's
 parameters (:func:`psflut.insitu.calibrate_molecules`, which drops the molecules the
-model cannot describe on the way: two emitters in one ROI, a cosmic ray), then writes the calibrated recipe (and the report) atomically. Nothing is
-written when anything fails. See docs/calibration.md, "In situ".
+model cannot describe on the way: two emitters in one ROI, a cosmic ray), then writes
+the calibrated recipe (and the report) atomically. Nothing is written when anything
+fails. See docs/calibration.md, "In situ".
 """
 
 from __future__ import annotations
@@ -17,23 +18,28 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from ._files import atomic_path, check_outputs
+from ._files import check_outputs
 from ._version import __version__
 from .calibrate import DEFAULT_NOLL
-from .calibrate_job import POOR_FIT_P, _saturated_patches, coefficient_lines, warn_undetermined
+from .calibrate_job import (POOR_FIT_P, _saturated_patches, coefficient_lines,
+                            refuse_poor_fit, warn_undetermined, write_recipe)
 from .camera import Camera
 from .errors import InputError
-from .insitu import OUTLIER_P, calibrate_molecules, select_molecules
+from .insitu import OUTLIER_P, astigmatism_flipped, calibrate_molecules, select_molecules
 from .movie import open_movie
 from .recipe import Recipe
 
 __all__ = ["run_in_situ_calibration", "DEFAULT_MAX_MOLECULES", "MIN_MOLECULES"]
 
+#: A fit is refused when more than this fraction of its molecules have p < POOR_FIT_P or
+#: were dropped as outliers (a right model: ~0.1 %, measured).
+POOR_FRACTION = 0.05
 #: Molecules used by default (the brightest isolated ones).
 DEFAULT_MAX_MOLECULES = 1500
 #: Fewer isolated molecules than this are refused: too few to pin 11 coefficients down
-#: next to 7 parameters each (docs/calibration.md, "How many molecules").
+#: next to 7 parameters each (docs/calibration.md, "In situ": how many molecules).
 MIN_MOLECULES = 30
+
 
 def run_in_situ_calibration(movie_path, recipe, output, camera: Camera | None = None,
                             noll=None, report=None, roi: int = 15,
@@ -92,6 +98,7 @@ def run_in_situ_calibration(movie_path, recipe, output, camera: Camera | None = 
     check_outputs(outputs, inputs, overwrite)
     base = Recipe.from_toml(recipe)
     movie = open_movie(movie_path, allow_external, max_expansion)
+    maps = (camera or Camera()).maps(movie.shape)  # a camera of another shape: refused now
     # One candidate per molecule: a defocused astigmatic PSF has two maxima more than the
     # pipeline's 4 px apart (480 of 480 molecules found against 413 at 4 px, measured),
     # which would drop both as a close pair; the bead finder's radius.
@@ -110,14 +117,14 @@ def run_in_situ_calibration(movie_path, recipe, output, camera: Camera | None = 
             table = build_table(base, progress=progress).save(Path(tmp) / "base.h5")
         table_seconds = time.perf_counter() - t0
         summary = localize(movie_path, table, Path(tmp) / "locs.h5", camera, settings,
-                           progress=progress, echo=lambda *a: None)
+                           progress=progress, echo=echo)
         cols = read_localizations(Path(tmp) / "locs.h5")[0]
     localize_seconds = summary["seconds"]
     if summary["kernel_warm_up_s"] >= 1.0 or table_seconds >= 1.0:
         echo(f"one-time work: table {table_seconds:.1f} s, kernels "
              f"{summary['kernel_warm_up_s']:.1f} s (not in the times below)")
     pick = select_molecules(cols, movie.shape, roi, max_molecules)
-    rois, rv, raw = _rois(movie, camera, cols, pick, roi)
+    rois, rv, raw = _rois(movie, maps, cols, pick, roi)
     saturated = _saturated_patches(list(raw))
     pick, rois, rv = pick[~saturated], rois[~saturated], rv[~saturated]
     echo(f"{cols['frame'].size} localizations; {pick.size} isolated molecules used "
@@ -142,28 +149,20 @@ def run_in_situ_calibration(movie_path, recipe, output, camera: Camera | None = 
         echo(f"{outliers} molecule(s) the model does not describe (p < {OUTLIER_P:g} near "
              "the optimum) were dropped from the fit")
     seconds = time.perf_counter() - t1
-    _report_checks(res, movie_path, accept_poor_fit, echo)
+    _report_checks(res, base, movie_path, accept_poor_fit, echo)
     calibrated = Recipe(base.optics.replace(zernike=res.zernike(base.optics.zernike)),
                         base.table)
     text = _recipe_text(calibrated, res, movie_path, recipe, camera, outliers)
     Recipe.from_toml_text(text, source=str(output))  # loadable as written
-    figure = None
-    if report:
-        from .plots import plot_in_situ
-        figure = plot_in_situ
-    with atomic_path(output) as tmp:
-        tmp.write_text(text)
-        if figure:
-            with atomic_path(report) as tmp_png:
-                figure(res, tmp_png)
+    from .plots import plot_in_situ
+    write_recipe(output, text, report, plot_in_situ, res)
     return {"result": res, "recipe": calibrated, "seconds": seconds,
             "localize_seconds": localize_seconds, "candidates": int(cols["frame"].size),
             "saturated": int(saturated.sum()), "outliers": outliers}
 
 
-def _rois(movie, camera, cols, pick, roi):
+def _rois(movie, maps, cols, pick, roi):
     """Each picked molecule's ROI: photons (n, R, R), read variance (n, R, R), raw counts."""
-    maps = (camera or Camera()).maps(movie.shape)
     half = roi // 2
     frame = np.asarray(cols["frame"])[pick]
     r = np.rint(np.asarray(cols["y_px"])[pick]).astype(int)
@@ -190,11 +189,11 @@ def _start(cols, pick, pixel_nm, fit_mobility):
            "theta": np.asarray(cols["theta"], float)[pick],
            "phi": np.asarray(cols["phi"], float)[pick]}
     if fit_mobility:
-        out["gamma"] = np.clip(np.asarray(cols["gamma"], float)[pick], 0.0, 1.0)
+        out["gamma"] = np.asarray(cols["gamma"], float)[pick]  # the fit keeps it in range
     return out
 
 
-def _report_checks(res, movie_path, accept, echo):
+def _report_checks(res, base, movie_path, accept, echo):
     """Say which partner was chosen and which coefficients the data leave open; refuse
     (or, accepted, warn about) a fit most molecules reject."""
     echo("z direction: the even Zernikes and every molecule's defocus can change sign "
@@ -202,17 +201,20 @@ def _report_checks(res, movie_path, accept, echo):
          "recipe's sign" + (" (the fit's optimum was its mirror image)" if res.reflected
                             else ""))
     warn_undetermined(res, echo, "more molecules or a wider defocus range help")
-    p = res.p_values
-    poor = float(np.mean(p < POOR_FIT_P))
-    if poor <= 0.05:
-        return
-    what = (f"the model does not fit the molecules: {poor:.0%} have p < {POOR_FIT_P:g} "
-            "(aberrations beyond --zernike, a wrong pixel size or NA, or overlapping "
-            "molecules; docs/calibration.md)")
-    if not accept:
-        raise InputError(f"{movie_path}: {what}; nothing written (--accept-poor-fit writes "
-                         "the recipe anyway, --report shows the residuals)")
-    echo(f"WARNING: {what}; the recipe is written because of --accept-poor-fit")
+    if astigmatism_flipped(res.coefficients, res.noll, base.optics):
+        j = 5 if abs(base.optics.zernike.get(5, 0.0)) > abs(base.optics.zernike.get(6, 0.0)) \
+            else 6
+        raise InputError(f"{movie_path}: Z{j} comes out with the other sign than the base "
+                         f"recipe's {base.optics.zernike[j]:+g} even when fitted from its "
+                         "mirror partner (at this NA the mirror is not exact; give a base "
+                         "recipe with the microscope's sign of astigmatism); nothing written")
+    # the dropped molecules count as poor: dropping them must not hide a wrong model
+    poor = float((np.sum(res.p_values < POOR_FIT_P) + np.sum(~res.used)) / res.used.size)
+    if poor > POOR_FRACTION:
+        refuse_poor_fit(movie_path, f"the model does not fit the molecules: {poor:.0%} have "
+                        f"p < {POOR_FIT_P:g} or were dropped (aberrations beyond --zernike, "
+                        "a wrong pixel size or NA, wobbling molecules without --fit-mobility, "
+                        "or overlapping molecules; docs/calibration.md)", accept, echo)
 
 
 def _recipe_text(recipe, res, movie_path, base_path, camera, outliers) -> str:

@@ -60,13 +60,15 @@ def test_molecule_model_is_the_direct_model_with_exact_derivatives(name):
     want = num / (gamma * (mu @ P @ mu) + (1 - gamma) * np.trace(P) / 3)
     img_m, g_m = model.images(c, [x], [y], [d], [th], [ph], [gamma])
     assert np.max(np.abs(img_m[0] - want)) <= TWIN_REL * want.max()
-    for k, h in enumerate((1e-2, 1e-2, 1e-2, 1e-6, 1e-6, 1e-6)):
-        args = [x, y, d, th, ph, gamma]
+    # every derivative of it, against central differences of that (checked) image
+    args = [x, y, d, th, ph, gamma] + list(c)
+    for k, h in enumerate((1e-2, 1e-2, 1e-2) + (1e-6,) * 3 + (1e-5,) * len(noll)):
         hi, lo = list(args), list(args)
         hi[k] += h
         lo[k] -= h
-        num = (model.images(c, *[[v] for v in hi[:5]], [hi[5]], derivatives=False)
-               - model.images(c, *[[v] for v in lo[:5]], [lo[5]], derivatives=False))[0] / (2 * h)
+        num = (model.images(hi[6:], *[[v] for v in hi[:5]], [hi[5]], derivatives=False)
+               - model.images(lo[6:], *[[v] for v in lo[:5]], [lo[5]], derivatives=False)
+               )[0] / (2 * h)
         assert np.max(np.abs(g_m[0, k] - num)) <= DERIV_REL * np.abs(num).max(), k
 
 
@@ -130,11 +132,17 @@ def test_recovers_aberrations_from_molecules_and_picks_the_base_sign():
     true = {5: 0.08, 6: 0.62, 7: -0.06, 8: 0.05, 11: 0.09}
     base = OpticalSystem(zernike={6: 0.7})
     data, start, truth = _molecules(base.replace(zernike=true), 120, seed=1, read_var=4.0)
+    # molecule 7 gets a neighbour 4 px away in its ROI: the fit must drop it, only it
+    second = DirectPSF(base.replace(zernike=true)).roi(0.8, 1.9, 4 * 108.0, 60.0, 150.0,
+                                                        roi=13, oversampling=9)
+    data[7] += np.random.default_rng(11).poisson(8e4 * second)
     res = calibrate_molecules(data, 4.0, base, start, noll=noll)
     assert res.converged and not res.reflected
+    assert np.flatnonzero(~res.used).tolist() == [7] and res.p_values_start[7] < 1e-6
     _within(res, true)
     assert np.median(res.p_values) > 0.2 and np.median(res.p_values_start) < 1e-3
-    assert np.sqrt(np.mean((res.local["d"] - truth["d"]) ** 2)) < 10.0  # CRB ~ 3-8 nm
+    # each molecule's estimates are its own (d CRB ~ 3-8 nm)
+    assert np.sqrt(np.mean((res.local["d"] - truth["d"][res.used]) ** 2)) < 10.0
     # Started at the mirror partner (astigmatism of the other sign, every d and θ mirrored),
     # the fit converges there and is returned as the base recipe's side.
     flipped = dict(start, d=-start["d"], theta=math.pi - start["theta"])
@@ -216,6 +224,18 @@ def test_command_with_gamma_fitted_per_molecule(movie, default_cache, tmp_path, 
     for j in true:  # 60 molecules, 4 parameters more: the issue's worst-case bound
         assert abs(recipe.optics.zernike[j] - true[j]) <= 0.04, (j, recipe.optics.zernike)
     assert "γ fitted per molecule" in (tmp_path / "m.toml").read_text()
+
+
+def test_aberrations_beyond_zernike_are_refused(movie, default_cache, tmp_path, capsys):
+    """Only Z5, Z6 fitted to a movie with Z7, Z8, Z11 as well: most molecules reject the
+    fit (those dropped as outliers counted with them), nothing is written."""
+    d, _, _ = movie
+    code = main(["calibrate", str(d / "movie.npy"), "--in-situ", "--camera",
+                 str(d / "cam.toml"), "--zernike", "5,6", "--max-molecules", "80", "-o",
+                 str(tmp_path / "c.toml")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and "the model does not fit the molecules" in err[-1], err
+    assert not (tmp_path / "c.toml").exists()
 
 
 @pytest.mark.parametrize("extra, message", [
