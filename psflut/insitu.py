@@ -52,6 +52,9 @@ OUTLIER_P = 1e-6
 #: ... once a near-Gauss-Newton step moves no coefficient by more than this many
 #: standard errors.
 DROP_AFTER_SE = 0.5
+#: At most this fraction of the molecules is dropped; beyond it they stay (and the fit
+#: reports ``drop_limit_reached``): so many rejections are the model's fault.
+MAX_DROPPED = 0.2
 #: γ is kept in [GAMMA_MIN, 1]: at γ = 0 the orientation leaves the image.
 GAMMA_MIN = 1e-3
 #: Ridge added to every molecule's damped block, relative to its largest diagonal.
@@ -183,6 +186,9 @@ class InSituResult(FittedCoefficients):
     used : (n,) bool ndarray
         The molecules that stayed in the fit (the others were dropped at ``outlier_p``);
         ``local``, ``p_values``, ``data`` and ``model`` are theirs.
+    drop_limit_reached : bool
+        Dropping more would have left fewer than 1 − ``MAX_DROPPED`` of the molecules:
+        the model itself fits badly.
     """
 
     noll: tuple
@@ -198,6 +204,7 @@ class InSituResult(FittedCoefficients):
     data: np.ndarray
     model: np.ndarray
     used: np.ndarray
+    drop_limit_reached: bool = False
 
 
 class _Problem:
@@ -381,7 +388,7 @@ def calibrate_molecules(rois, read_var, optics: OpticalSystem, start: dict, noll
     n_params = len(names) + len(noll) / used.sum()
     return InSituResult(noll, c, se, local, p_start, _p_values(fit.prob.data, mu, n_params),
                         undetermined, reflected, it, converged and not fit.failed,
-                        fit.prob.data, mu, used)
+                        fit.prob.data, mu, used, fit.drop_limit_reached)
 
 
 def _iterate(fit, c, max_iterations, progress, outlier_p):
@@ -409,7 +416,9 @@ def _iterate(fit, c, max_iterations, progress, outlier_p):
         moved = float(np.max(np.abs(fit.last_c) / np.maximum(se, 1e-300)))
         if outlier_p is not None and damped <= STEP_DAMPING_MAX and moved <= DROP_AFTER_SE:
             poor = _p_values(fit.prob.data, mu, names + c.size / fit.p.shape[0]) < outlier_p
-            if poor.any() and poor.sum() < fit.p.shape[0] - 1:
+            if poor.any() and fit.index.size - poor.sum() < (1 - MAX_DROPPED) * fit.n_given:
+                fit.drop_limit_reached = True  # the model, not a few starts, is at fault
+            elif poor.any():
                 keep = ~poor
                 fit.drop(keep)
                 mu, jl, jc, dev_m, lam_m = mu[keep], jl[keep], jc[keep], dev_m[keep], \
@@ -429,6 +438,9 @@ class _Fit:
     def __init__(self, prob: _Problem, p):
         self.prob, self.p = prob, p
         self.index = np.arange(p.shape[0])
+        self.n_given = p.shape[0]
+        #: More than MAX_DROPPED of the molecules would have been dropped.
+        self.drop_limit_reached = False
         self.floor = -prob.rv.min(axis=(1, 2))
         self.last_c = np.zeros(0)
         #: Every try of a step met a singular system (the fit stopped short).
@@ -456,10 +468,11 @@ class _Fit:
             p_new, c_new = self.p + step_l, c + step_c
             if self.prob.mobile:
                 p_new[:, 7] = np.clip(p_new[:, 7], GAMMA_MIN, 1.0)
+            # a molecule whose step leaves N > 0, b > −read variance stays where it is
+            # (more damped from now on): one such molecule must not veto everyone's step
             outside = (p_new[:, 3] <= 0) | (p_new[:, 4] <= self.floor)
-            if outside.any():
-                lam_m[outside] *= 10.0
-                continue
+            p_new[outside] = self.p[outside]
+            lam_m[outside] *= 10.0
             mu_new = self.prob.mean(c_new, p_new, False)[0]
             dev_new = np.where(np.all(mu_new > 0, axis=(1, 2)),
                                deviance(self.prob.data, mu_new, axis=(1, 2)), math.inf)

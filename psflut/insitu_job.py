@@ -25,14 +25,16 @@ from .calibrate_job import (POOR_FIT_P, _saturated_patches, coefficient_lines,
                             refuse_poor_fit, warn_undetermined, write_recipe)
 from .camera import Camera
 from .errors import InputError
-from .insitu import OUTLIER_P, astigmatism_flipped, calibrate_molecules, select_molecules
+from .insitu import (MAX_DROPPED, OUTLIER_P, astigmatism_flipped, calibrate_molecules,
+                     select_molecules)
 from .movie import open_movie
 from .recipe import Recipe
 
 __all__ = ["run_in_situ_calibration", "DEFAULT_MAX_MOLECULES", "MIN_MOLECULES"]
 
-#: A fit is refused when more than this fraction of its molecules have p < POOR_FIT_P or
-#: were dropped as outliers (a right model: ~0.1 %, measured).
+#: A fit is refused when more than this fraction of the molecules it kept have p <
+#: POOR_FIT_P (a right model: ~0.1 %, measured), or when it would have dropped more than
+#: MAX_DROPPED of them.
 POOR_FRACTION = 0.05
 #: Molecules used by default (the brightest isolated ones).
 DEFAULT_MAX_MOLECULES = 1500
@@ -208,13 +210,16 @@ def _report_checks(res, base, movie_path, accept, echo):
                          f"recipe's {base.optics.zernike[j]:+g} even when fitted from its "
                          "mirror partner (at this NA the mirror is not exact; give a base "
                          "recipe with the microscope's sign of astigmatism); nothing written")
-    # the dropped molecules count as poor: dropping them must not hide a wrong model
-    poor = float((np.sum(res.p_values < POOR_FIT_P) + np.sum(~res.used)) / res.used.size)
-    if poor > POOR_FRACTION:
-        refuse_poor_fit(movie_path, f"the model does not fit the molecules: {poor:.0%} have "
-                        f"p < {POOR_FIT_P:g} or were dropped (aberrations beyond --zernike, "
-                        "a wrong pixel size or NA, wobbling molecules without --fit-mobility, "
-                        "or overlapping molecules; docs/calibration.md)", accept, echo)
+    # dropping is capped (MAX_DROPPED): a model most molecules reject cannot hide
+    poor = float(np.mean(res.p_values < POOR_FIT_P))
+    if poor > POOR_FRACTION or res.drop_limit_reached:
+        what = (f"more than {MAX_DROPPED:.0%} of the molecules at p < {OUTLIER_P:g}"
+                if res.drop_limit_reached else f"{poor:.0%} of the molecules at p < "
+                f"{POOR_FIT_P:g}")
+        refuse_poor_fit(movie_path, f"the model does not fit the molecules: {what} (aberrations "
+                        "beyond --zernike, a wrong pixel size or NA, wobbling molecules "
+                        "without --fit-mobility, or overlapping molecules; "
+                        "docs/calibration.md)", accept, echo)
 
 
 def _recipe_text(recipe, res, movie_path, base_path, camera, outliers) -> str:

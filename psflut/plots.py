@@ -176,27 +176,10 @@ def plot_calibration(res, path, bead: int = 0, planes: int = 7):
     data = res.data[bead]
     model = res.model[bead]
     for col, k in enumerate(ks):
-        vmax = max(data[k].max(), model[k].max())
-        resid = (data[k] - model[k]) / np.sqrt(model[k])
-        for row, (img, label, kw) in enumerate((
-                (data[k], "data", dict(vmin=0, vmax=vmax, cmap="magma")),
-                (model[k], "model", dict(vmin=0, vmax=vmax, cmap="magma")),
-                (resid, "residual / √model", dict(vmin=-4, vmax=4, cmap="RdBu_r")))):
-            ax = fig.add_subplot(grid[row, col])
-            ax.imshow(img, **kw)
-            ax.set_xticks([])
-            ax.set_yticks([])
-            if col == 0:
-                ax.set_ylabel(label, fontsize=8)
-            if row == 0:
-                ax.set_title(f"d = {res.defocus_nm[k] + res.focus_offsets_nm[bead]:.0f} nm",
-                             fontsize=8)
-    ax = fig.add_subplot(grid[3, :])
-    ax.errorbar([f"Z{j}" for j in res.noll], res.coefficients, yerr=res.standard_errors,
-                fmt="o", capsize=3)
-    ax.axhline(0, color="0.7", lw=0.8)
-    ax.set_ylabel("coefficient (rad RMS)")
-    ax.set_title(f"{res.data.shape[0]} beads; bead {bead} shown", fontsize=9)
+        _data_model_residual(fig, grid, col, data[k], model[k],
+                             f"d = {res.defocus_nm[k] + res.focus_offsets_nm[bead]:.0f} nm")
+    _coefficients(fig.add_subplot(grid[3, :]), res,
+                  f"{res.data.shape[0]} beads; bead {bead} shown")
     fig.tight_layout()
     fig.savefig(path, dpi=110, format="png")
     plt.close(fig)
@@ -220,28 +203,9 @@ def plot_in_situ(res, path, molecules: int = 7):
     fig = plt.figure(figsize=(1.6 * len(show) + 0.5, 8.4))
     grid = fig.add_gridspec(5, len(show), height_ratios=(1, 1, 1, 1.3, 1.3))
     for col, i in enumerate(show):
-        data, model = res.data[i], res.model[i]
-        vmax = max(data.max(), model.max())
-        for row, (img, label, kw) in enumerate((
-                (data, "data", dict(vmin=0, vmax=vmax, cmap="magma")),
-                (model, "model", dict(vmin=0, vmax=vmax, cmap="magma")),
-                ((data - model) / np.sqrt(model), "residual / √model",
-                 dict(vmin=-4, vmax=4, cmap="RdBu_r")))):
-            ax = fig.add_subplot(grid[row, col])
-            ax.imshow(img, **kw)
-            ax.set_xticks([])
-            ax.set_yticks([])
-            if col == 0:
-                ax.set_ylabel(label, fontsize=8)
-            if row == 0:
-                ax.set_title(f"d = {d[i]:.0f} nm\nθ = {res.local['theta'][i]:.2f}",
-                             fontsize=8)
-    ax = fig.add_subplot(grid[3, :])
-    ax.errorbar([f"Z{j}" for j in res.noll], res.coefficients, yerr=res.standard_errors,
-                fmt="o", capsize=3)
-    ax.axhline(0, color="0.7", lw=0.8)
-    ax.set_ylabel("coefficient (rad RMS)")
-    ax.set_title(f"{d.size} molecules", fontsize=9)
+        _data_model_residual(fig, grid, col, res.data[i], res.model[i],
+                             f"d = {d[i]:.0f} nm\nθ = {res.local['theta'][i]:.2f}")
+    _coefficients(fig.add_subplot(grid[3, :]), res, f"{d.size} molecules")
     ax = fig.add_subplot(grid[4, :])
     bins = np.linspace(0, 1, 21)
     for p, label in ((res.p_values_start, "base recipe"), (res.p_values, "calibrated")):
@@ -252,3 +216,30 @@ def plot_in_situ(res, path, molecules: int = 7):
     fig.tight_layout()
     fig.savefig(path, dpi=110, format="png")
     plt.close(fig)
+
+
+def _data_model_residual(fig, grid, col, data, model, title):
+    """Column ``col`` of a calibration report: data, model, residual / √model."""
+    vmax = max(data.max(), model.max())
+    for row, (img, label, kw) in enumerate((
+            (data, "data", dict(vmin=0, vmax=vmax, cmap="magma")),
+            (model, "model", dict(vmin=0, vmax=vmax, cmap="magma")),
+            ((data - model) / np.sqrt(model), "residual / √model",
+             dict(vmin=-4, vmax=4, cmap="RdBu_r")))):
+        ax = fig.add_subplot(grid[row, col])
+        ax.imshow(img, **kw)
+        ax.set_xticks([])
+        ax.set_yticks([])
+        if col == 0:
+            ax.set_ylabel(label, fontsize=8)
+        if row == 0:
+            ax.set_title(title, fontsize=8)
+
+
+def _coefficients(ax, res, title):
+    """The fitted coefficients with their standard errors as error bars."""
+    ax.errorbar([f"Z{j}" for j in res.noll], res.coefficients, yerr=res.standard_errors,
+                fmt="o", capsize=3)
+    ax.axhline(0, color="0.7", lw=0.8)
+    ax.set_ylabel("coefficient (rad RMS)")
+    ax.set_title(title, fontsize=9)

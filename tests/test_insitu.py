@@ -11,6 +11,7 @@ from tolerances import DERIV_REL, TWIN_REL
 from psflut import DirectPSF, OpticalSystem
 from psflut.cli import main
 from psflut.insitu import MoleculeModel, calibrate_molecules, reflect
+from psflut.io import write_movie_scene
 from psflut.recipe import Recipe
 from psflut.simulate import scmos_camera, simulate_movie
 
@@ -181,19 +182,14 @@ def movie(tmp_path_factory):
     mov, truth = simulate_movie(OpticalSystem(zernike=true), 65, (96, 96), per_frame=4,
                                 photons=(5e4, 2e5), background=20.0, patch=25, camera=cam,
                                 rng=5)
-    np.save(d / "movie.npy", mov)
-    for name, arr in (("offset", cam.offset_adu), ("var", cam.variance_adu2),
-                      ("ape", cam.adu_per_photon)):
-        np.save(d / f"{name}.npy", arr)
-    (d / "cam.toml").write_text('[camera]\noffset = "offset.npy"\nvariance = "var.npy"\n'
-                                'adu_per_electron = "ape.npy"\n')
+    write_movie_scene(d, mov, truth, cam)  # movie.npy, camera.toml and its maps
     return d, true, truth
 
 
 def test_command_calibrates_in_situ_and_the_recipe_loads(movie, default_cache, capsys):
     d, true, truth = movie
     args = ["calibrate", str(d / "movie.npy"), "--in-situ", "--recipe", "default",
-            "--camera", str(d / "cam.toml"), "--zernike", "5-8,11", "-o", str(d / "cal.toml")]
+            "--camera", str(d / "camera.toml"), "--zernike", "5-8,11", "-o", str(d / "cal.toml")]
     assert main([*args, "--report", str(d / "cal.png")]) == 0
     out = capsys.readouterr()
     assert "calibrated 5 coefficients in situ" in out.out
@@ -217,7 +213,7 @@ def test_command_with_gamma_fitted_per_molecule(movie, default_cache, tmp_path, 
     the molecules reject a model without the movie's Z7, Z8, Z11.)"""
     d, true, _ = movie
     assert main(["calibrate", str(d / "movie.npy"), "--in-situ", "--fit-mobility",
-                 "--camera", str(d / "cam.toml"), "--zernike", "5-8,11", "--max-molecules",
+                 "--camera", str(d / "camera.toml"), "--zernike", "5-8,11", "--max-molecules",
                  "60", "-o", str(tmp_path / "m.toml")]) == 0
     capsys.readouterr()
     recipe = Recipe.from_toml(tmp_path / "m.toml")
@@ -231,7 +227,7 @@ def test_aberrations_beyond_zernike_are_refused(movie, default_cache, tmp_path, 
     fit (those dropped as outliers counted with them), nothing is written."""
     d, _, _ = movie
     code = main(["calibrate", str(d / "movie.npy"), "--in-situ", "--camera",
-                 str(d / "cam.toml"), "--zernike", "5,6", "--max-molecules", "80", "-o",
+                 str(d / "camera.toml"), "--zernike", "5,6", "--max-molecules", "80", "-o",
                  str(tmp_path / "c.toml")])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and "the model does not fit the molecules" in err[-1], err
