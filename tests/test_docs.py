@@ -60,6 +60,10 @@ NOT_RUN = {
         "needs a real bead stack; docs/calibration.md's Python block runs the same on a "
         "simulated one, tests/test_calibrate.py the command",
     "psflut build-tables my-scope.toml": "follows the calibration above",
+    "psflut calibrate movie.tif --in-situ --recipe default --camera camera.toml "
+    "-o in-sample.toml --report in-sample.png":
+        "needs a real movie; tests/test_insitu.py runs the command on a simulated one",
+    "psflut build-tables in-sample.toml": "follows the in-situ calibration above",
 }
 
 
