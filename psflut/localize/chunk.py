@@ -146,13 +146,30 @@ def _fit_spots(spots, start, frames, median, table, maps, orient, pol, settings,
     size = np.ones(res.x_nm.size, np.int64)
     if settings.multi_emitter:
         fit_new = _new_emitter_fits(start, table, maps, orient, pol, settings, roi)
-        rematch = (None if orient is None or pol is not None or "theta" in settings.params
-                   else lambda f, x, y: orient.match_frames(start + f, x, y))
+        listed = not (orient is None or pol is not None or "theta" in settings.params)
         res, spots, size = crowded.refine(
             res, spots, _photons_of(frames, maps), frames.shape[1:],
-            maps.read_variance_photons2, table, settings, roi, fit_new, counts, rematch)
+            maps.read_variance_photons2, table, settings, roi, fit_new, counts,
+            _ChunkListing(orient, start) if listed else None)
     return _columns(res, spots, start, table.optics.pixel_size_nm, "theta" in settings.params,
                     size)
+
+
+class _ChunkListing:
+    """An orientation file seen from a chunk (frames by their index in it), as
+    :func:`.crowded.refine` asks for it."""
+
+    def __init__(self, orient, start: int):
+        self.orient, self.start = orient, start
+
+    def match(self, local, x, y):
+        return self.orient.match_frames(self.start + np.asarray(local), x, y)
+
+    def positions(self, local, x, y):
+        return self.orient.matched_positions(self.start + np.asarray(local), x, y)
+
+    def unmatched(self, local, x, y) -> dict:
+        return self.orient.unmatched(self.start + int(local), x, y)
 
 
 def _new_emitter_fits(start, table, maps, orient, pol, settings, roi):

@@ -74,12 +74,49 @@ class OrientationTable:
         emitters would otherwise take its neighbour's orientation too; a second
         candidate on one emitter gets none)."""
         n = len(x)
-        theta, phi, found = np.zeros(n), np.zeros(n), np.zeros(n, bool)
-        ids = np.full(n, -1, np.int64)
+        theta, phi = np.zeros(n), np.zeros(n)
+        j, found, entries = self._assign(frame, x, y)
+        if entries is None:
+            return theta, phi, found, np.full(n, -1, np.int64)
+        theta = self.cols["theta"][entries][j]
+        phi = self.cols["phi"][entries][j]
+        ids = np.where(found, self.cols["id"][entries][j], -1).astype(np.int64)
+        return theta, phi, found, ids
+
+    def matched_positions(self, frames, x, y):
+        """Positions (x, y, camera pixels) of the entries :meth:`match_frames` gives to
+        candidates ``frames``, x, y (n,), and whether each has one (n,)."""
+        frames, x, y = np.asarray(frames), np.asarray(x), np.asarray(y)
+        ex, ey, found = np.zeros(frames.size), np.zeros(frames.size), np.zeros(frames.size, bool)
+        for f in np.unique(frames):
+            sel = np.flatnonzero(frames == f)
+            j, found[sel], entries = self._assign(int(f), x[sel], y[sel])
+            if entries is not None and sel.size:
+                ex[sel], ey[sel] = self.cols["x"][entries][j], self.cols["y"][entries][j]
+        return ex, ey, found
+
+    def unmatched(self, frame, x, y) -> dict:
+        """The entries of one frame that :meth:`match` gives to none of the emitters at
+        pixel positions x, y: ``x``, ``y``, ``theta``, ``phi``, ``id`` (k,)."""
+        keys = ("x", "y", "theta", "phi", "id")
+        j, found, entries = self._assign(frame, x, y)
+        if entries is None:
+            return {k: np.zeros(0) for k in keys}
+        free = np.ones(entries.stop - entries.start, bool)
+        free[j[found]] = False
+        return {k: self.cols[k][entries][free] for k in keys}
+
+    def _assign(self, frame, x, y):
+        """The one-to-one assignment of :meth:`match`: for each position the index of its
+        entry among the frame's (n,), whether it has one (n,), and the slice of the
+        frame's entries (None: the file has none for that frame)."""
+        n = len(x)
         key = 0 if self.by_id else frame
-        if key not in self.starts or n == 0:
-            return theta, phi, found, ids
+        if key not in self.starts:
+            return np.zeros(n, np.int64), np.zeros(n, bool), None
         a, b = self.starts[key]
+        if n == 0:
+            return np.zeros(0, np.int64), np.zeros(0, bool), slice(a, b)
         fx, fy = self.cols["x"][a:b], self.cols["y"][a:b]
         d2 = (np.asarray(x)[:, None] - fx[None]) ** 2 + (np.asarray(y)[:, None] - fy[None]) ** 2
         far = d2 > self.radius ** 2
@@ -93,11 +130,7 @@ class OrientationTable:
             taken = np.zeros(n, bool)
             taken[rows] = True
             far[~taken] = True
-        found = ~far[np.arange(n), j]
-        theta = self.cols["theta"][a:b][j]
-        phi = self.cols["phi"][a:b][j]
-        ids = np.where(found, self.cols["id"][a:b][j], -1).astype(np.int64)
-        return theta, phi, found, ids
+        return j, ~far[np.arange(n), j], slice(a, b)
 
     def match_frames(self, frames, x, y):
         """:meth:`match` for candidates of several frames: ``frames``, x, y (n,)."""
