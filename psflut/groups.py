@@ -110,8 +110,6 @@ def fit_groups(table: PSFTable, frames, group, frame, rows, cols, start, *, fitt
     roi : int, optional
         ROI size R, px (default the table's ``roi_max_px``).
     max_iter : int
-        Levenberg-Marquardt steps at most; 0 evaluates the model at the start (status
-        MAX_ITERATIONS unless the start is converged).
 
     Returns
     -------
@@ -122,7 +120,7 @@ def fit_groups(table: PSFTable, frames, group, frame, rows, cols, start, *, fitt
     idx = param_indices(params)
     if PHOTONS not in idx or BACKGROUND not in idx:
         raise InputError(f"fit_groups fits N and bg; params {params!r} do not")
-    max_iter = check_int(max_iter, "max_iter", 0)
+    max_iter = check_int(max_iter, "max_iter", 1)
     roi = table.config.roi_max_px if roi is None else check_int(roi, "roi", 3)
     if roi % 2 == 0 or table.max_offset_nm(roi) < 0:
         raise InputError(f"roi must be odd and served by the table, got {roi}")

@@ -194,6 +194,18 @@ def refine(res: FitResult, spots: dict, photons, shape, read_var, table, setting
     for i in np.flatnonzero(quiet):  # a quiet candidate far from others stays unfitted
         if not st._crowded(np.flatnonzero(labels == labels[i])):
             labels[i] = -1
+    _stages(st, n, multi, quiet, fit_new, listing, counts)
+    size = np.ones(st.res.x_nm.size, np.int64)
+    valid = st.labels >= 0
+    per = np.bincount(st.labels[valid])
+    size[valid] = per[st.labels[valid]]
+    return st.res, st.spots, size
+
+
+def _stages(st, n, multi, quiet, fit_new, listing, counts) -> None:
+    """:func:`refine`'s steps on the state ``st`` of ``n`` fits, ``multi`` the labels of
+    the groups of two or more, ``quiet`` (n,) the candidates without signal."""
+    labels, res = st.labels, st.res
     ok = np.flatnonzero(labels >= 0)
     # groups of two or more, and lone emitters whose fit is poor and whose neighbours'
     # light reaches them (fitted alone, the neighbours held)
@@ -223,11 +235,6 @@ def refine(res: FitResult, spots: dict, photons, shape, read_var, table, setting
         counts["rematched"] += st.final_pass(n, listing, fit_new)
     counts["dropped_close"] += st.drop_empty()
     counts["added"] = int(np.isnan(st.spots["ng"]).sum())  # an added emitter has no net gradient
-    size = np.ones(st.res.x_nm.size, np.int64)
-    valid = st.labels >= 0
-    per = np.bincount(st.labels[valid])
-    size[valid] = per[st.labels[valid]]
-    return st.res, st.spots, size
 
 
 class _State:
@@ -297,10 +304,9 @@ class _State:
                 & (np.abs(sp["cols"][cand, None] - sp["cols"][members][None]) <= reach))
         return cand[near.any(axis=1)]
 
-    def _fit(self, groups, max_iter=50):
+    def _fit(self, groups):
         """fit_groups of ``groups``, a list of :meth:`_group` entries (frame, rows, cols,
-        start rows, fitted, in_mask), as labels 0, 1, ...; and each group's first row.
-        ``max_iter`` 0: the models at the starts (the current fits), nothing fitted."""
+        start rows, fitted, in_mask), as labels 0, 1, ...; and each group's first row."""
         lab, fr, rr, cc, start, fit, msk = [], [], [], [], [], [], []
         for g, (f, r, c, s, fi, ma) in enumerate(groups):
             self.convert(f, r[ma], c[ma])
@@ -310,8 +316,7 @@ class _State:
         cat = np.concatenate
         gf = fit_groups(self.table, self.photons, cat(lab), cat(fr), cat(rr), cat(cc),
                         cat(start), fitted=cat(fit), in_mask=cat(msk),
-                        params=self.settings.params, read_var=self.read_var, roi=self.roi,
-                        max_iter=max_iter)
+                        params=self.settings.params, read_var=self.read_var, roi=self.roi)
         return gf, np.cumsum([0] + [g[1].size for g in groups])
 
     def _group(self, members, extra=None, extra_fitted=True, skip=()):
@@ -602,7 +607,7 @@ class _State:
         if not found:
             return False
         mems = [m for m, _ in found]
-        models, first = self._fit([self._group(m) for m in mems], max_iter=0)
+        models, first = self._fit([self._group(m) for m in mems])
         new, far = [], []  # every entry started from its nearest member, ...
         for i, (m, entries) in enumerate(found):
             f = self.spots["local"][m[0]]
@@ -683,7 +688,7 @@ class _State:
         """One more emitter for each group of ``poor``, kept by the likelihood-ratio
         test; whether any was kept."""
         mems = [np.flatnonzero(self.labels == g) for g in poor]
-        models, first = self._fit([self._group(m) for m in mems], max_iter=0)
+        models, first = self._fit([self._group(m) for m in mems])
         where = [self._residual_peak(models, i, models.result.background[first[i]], m)
                  for i, m in enumerate(mems)]
         found = [i for i, w in enumerate(where) if w is not None]
