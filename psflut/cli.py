@@ -170,7 +170,7 @@ def _cmd_localize(args) -> int:
     fitted = sum(v for k, v in s["fits"].items() if k != "BAD_INPUT")
     crb = (f"median CRB x {s['median_crb_x_nm']:.2f} nm" if fitted
            else "no ROI could be fitted")
-    grouped = (f"; {s['grouped']} fitted in groups, {s['added']} added at a residual"
+    grouped = (f"; {s['grouped']} fitted in groups, {s['added']} added where a fit asked for one"
                if s.get("grouped") or s.get("added") else "")
     print(f"{s['frames']} frames, {s['candidates']} candidates ({s['dropped_border']} at the "
           f"border, {s['dropped_close']} too close to another{unmatched}{amb}{grouped}); fits: "

@@ -96,7 +96,7 @@ def test_the_command_fits_groups_unless_single_emitter(pairs, tmp_path, capsys):
             "--camera", str(files["camera"]), "--orientation", str(files["orientations"])]
     assert main(base + ["-o", str(tmp_path / "m.h5")]) == 0
     out = capsys.readouterr().out
-    assert "fitted in groups" in out and "added at a residual" in out, out
+    assert "fitted in groups" in out and "added where a fit asked for one" in out, out
     assert main(base + ["-o", str(tmp_path / "s.h5"), "--single-emitter"]) == 0
     out = capsys.readouterr().out
     assert "fitted in groups" not in out and " too close to another" in out, out

@@ -55,10 +55,12 @@ __all__ = ["refine", "clusters", "MAX_GROUP", "MAX_ADDED", "LR_ALPHA"]
 #: Emitters fitted together at most; a larger cluster of overlapping ROIs is split into
 #: groups of nearest neighbours (the others held at their estimates). Groups fitted with
 #: their neighbours held converge block by block, and a wrong optimum of one block
-#: holds the next: at 0.15 /µm² groups of at most 6 left the lateral RMSE at 2× the
-#: CRB, 16 at 1.0–1.2× (``scripts/bench_crowded.py``).
+#: holds the next: at 0.15 /µm² (``scripts/bench_crowded.py``, three seeds) groups of
+#: at most 6 left the lateral RMSE at 1.9–3.5× the CRB, 16 at 1.0–1.4×, and larger ones
+#: cost more time than they gained (32: 2.3× the time at 0.3 /µm²).
 MAX_GROUP = 16
-#: Emitters added to one group at most.
+#: Rounds of additions (each: the orientation file's entries, then one emitter at the
+#: residual, for every poor group).
 MAX_ADDED = 4
 #: Level of the likelihood-ratio test of an added emitter (χ² quantile for the
 #: parameters it adds; applied only to poor fits, see docs/localize.md for the
@@ -66,8 +68,8 @@ MAX_ADDED = 4
 LR_ALPHA = 1e-3
 #: An emitter is added no closer than this to another of its group, px: closer, the
 #: residual is a misfit of that emitter's PSF (an orientation off by 2° leaves one at
-#: 10⁵ photons), and two emitters that close are not told apart (0.32 µm, below the
-#: PSF core's width).
+#: 10⁵ photons), and the residual does not tell two emitters that close apart (0.32 µm,
+#: below the PSF core's width; an orientation file's entry does: :meth:`_State.add_listed`).
 MIN_NEW_SEPARATION_PX = 3.0
 #: A member that ends on its offset bound is re-centred and its group fitted again up to
 #: this many times: a candidate on another emitter's lobe that was given a neighbour's
@@ -298,7 +300,8 @@ class _State:
         windows reach their ROIs."""
         sp = self.spots
         cand = self.in_frame(sp["local"][members[0]])
-        cand = cand[(self.labels[cand] >= 0) & ~np.isin(cand, members) & ~np.isin(cand, skip)]
+        out = np.concatenate([np.asarray(members, np.int64), np.asarray(skip, np.int64)])
+        cand = cand[(self.labels[cand] >= 0) & ~(cand[:, None] == out[None]).any(axis=1)]
         reach = self.roi // 2 + self.window // 2
         near = ((np.abs(sp["rows"][cand, None] - sp["rows"][members][None]) <= reach)
                 & (np.abs(sp["cols"][cand, None] - sp["cols"][members][None]) <= reach))
