@@ -10,7 +10,7 @@ from ._kernels import detect as _kernels
 from .errors import InputError
 
 __all__ = ["NORMALIZATIONS", "DERIVATIVE_KEYS", "check_normalize", "check_oversampling",
-           "subsample_offsets", "broadcast_emitters", "finish_roi", "cut_out"]
+           "subsample_offsets", "broadcast_emitters", "finish_roi", "cut_out", "rim"]
 
 #: Normalisations of a ROI: the whole image plane (default) or the ROI (the paper's).
 NORMALIZATIONS = ("plane", "roi")
@@ -101,3 +101,10 @@ def cut_out(frames, rows, cols, roi: int, frame=None) -> np.ndarray:
     out = np.empty((rows.size, roi, roi))
     _kernels.cut_rois(stack, idx, rows, cols, half, out)
     return out
+
+
+def rim(rois) -> np.ndarray:
+    """The one-pixel rim of ROIs (..., R, R): (..., 4R − 4), the first row, the last,
+    then the first and last columns without the corners."""
+    return np.concatenate([rois[..., 0, :], rois[..., -1, :], rois[..., 1:-1, 0],
+                           rois[..., 1:-1, -1]], axis=-1)

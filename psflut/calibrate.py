@@ -24,6 +24,7 @@ from typing import Callable
 import numpy as np
 
 from . import _stop
+from ._roi import rim
 from .errors import InputError
 from .gof import deviance, deviance_moments, p_value
 from .optics import OpticalSystem
@@ -376,9 +377,7 @@ def calibrate_stack(stack_photons: np.ndarray, read_var: np.ndarray, optics: Opt
     # per plane from the ROI sum and its rim.
     pix = optics.pixel_size_nm
     ax = (np.arange(roi) - half) * pix
-    rim = np.concatenate([data[..., 0, :], data[..., -1, :], data[..., 1:-1, 0],
-                          data[..., 1:-1, -1]], axis=-1)
-    bg = np.maximum(np.median(rim, axis=-1) - rv.mean(axis=(1, 2))[:, None], 1e-3)
+    bg = np.maximum(np.median(rim(data), axis=-1) - rv.mean(axis=(1, 2))[:, None], 1e-3)
     net = np.maximum(data - bg[..., None, None] - rv[:, None], 0.0)
     if drift:  # per-plane centroids: the beads' mean path starts the drift
         per = np.maximum(net.sum(axis=(-2, -1)), 1e-9)

@@ -25,6 +25,7 @@ from tqdm import tqdm
 
 from . import gof
 from ._checks import check_int, check_roi_size, per_roi, read_only_view
+from ._roi import rim
 from ._kernels import _flags
 from ._kernels import detect as _detect
 from ._kernels import mle
@@ -258,9 +259,7 @@ def _axis(theta, phi):
 
 def estimate_background(rois: np.ndarray) -> np.ndarray:
     """Mean background per pixel from the one-pixel rim of each ROI, (n,) photons."""
-    rim = np.concatenate([rois[:, 0, :], rois[:, -1, :], rois[:, 1:-1, 0], rois[:, 1:-1, -1]],
-                         axis=1)
-    return rim.mean(axis=1)
+    return rim(rois).mean(axis=1)
 
 
 class _Problem:

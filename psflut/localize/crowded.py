@@ -44,7 +44,9 @@ from scipy.ndimage import uniform_filter
 from scipy.sparse.csgraph import connected_components
 from scipy.stats import chi2
 
+from .._roi import rim
 from ..fit import _PHOTONS_FLOOR, FitResult
+from ..gof import deviance
 from ..groups import fit_groups, model_window
 from ..params import BACKGROUND, GAMMA, PHI, PHOTONS, THETA, D, X, Y, param_indices
 from ..status import FitStatus
@@ -229,7 +231,7 @@ def _stages(st, n, multi, quiet, fit_new, listing, counts) -> None:
     for _ in range(MAX_ADDED):
         kept = False
         for add in adders:
-            poor = np.unique(st.labels[(st.labels >= 0) & (st.res.p_value < POOR_FIT_P)])
+            poor = st.poor()
             kept = (add(poor) if poor.size else False) or kept
         if not kept:
             break
@@ -281,6 +283,17 @@ class _State:
         pix = self.table.optics.pixel_size_nm
         return (self.spots["cols"][idx] + self.res.x_nm[idx] / pix,
                 self.spots["rows"][idx] + self.res.y_nm[idx] / pix)
+
+    def poor(self) -> np.ndarray:
+        """Labels of the groups (or lone emitters) whose fit is poor (p < POOR_FIT_P)."""
+        return np.unique(self.labels[(self.labels >= 0) & (self.res.p_value < POOR_FIT_P)])
+
+    def _taken(self, frames, exclude=()):
+        """(local, x_px, y_px) of the fitted emitters in ``frames`` but ``exclude``: the
+        ones an orientation file's entries are already matched to, for ``fit_new``."""
+        here = np.flatnonzero(np.isin(self.spots["local"], frames) & (self.labels >= 0))
+        here = np.setdiff1d(here, exclude)
+        return (self.spots["local"][here], *self.positions(here))
 
     def _crowded(self, members) -> bool:
         """Whether ``members`` are two or more or have neighbours."""
@@ -459,9 +472,7 @@ class _State:
         for _ in range(RESTART_ROUNDS):
             changed = 0
             for step in steps:
-                poor = [g for g in np.unique(self.labels[(self.labels >= 0)
-                                                         & (self.res.p_value < POOR_FIT_P)])
-                        if self._crowded(np.flatnonzero(self.labels == g))]
+                poor = [g for g in self.poor() if self._crowded(np.flatnonzero(self.labels == g))]
                 changed += step(poor) if poor else 0
             if not changed:
                 break
@@ -484,8 +495,9 @@ class _State:
             xs, ys = self.positions(m)
             q = at[m]
             far = found[q] & (np.hypot(ex[q] - xs, ey[q] - ys) > RELOCATE_PX)
+            if far.any():
+                f, r, c, st, _, _ = self._group(m)
             for j in np.flatnonzero(far):
-                f, r, c, st, fit, msk = self._group(m)
                 est = st[j].copy()
                 rn, cn = int(np.rint(ey[q[j]])), int(np.rint(ex[q[j]]))
                 est[X], est[Y] = (ex[q[j]] - cn) * pix, (ey[q[j]] - rn) * pix
@@ -528,14 +540,10 @@ class _State:
         gf, first = self._fit(entries)
         who, rois = self._restart_rois(mems, entries, gf, first)
         ii, jj = np.array([i for i, _ in who]), np.array([j for _, j in who])
-        members = np.concatenate(mems)
         fr = self.spots["local"][[mems[i][0] for i in ii]]
         rr = np.array([entries[i][1][j] for i, j in who])
         cc = np.array([entries[i][2][j] for i, j in who])
-        here = np.flatnonzero(np.isin(self.spots["local"], fr) & (self.labels >= 0))
-        here = np.setdiff1d(here, members)
-        sp_new, res_new = fit_new(fr, rr, cc, rois, (self.spots["local"][here],
-                                                    *self.positions(here)))
+        sp_new, res_new = fit_new(fr, rr, cc, rois, self._taken(fr, np.concatenate(mems)))
         if res_new is None:
             return 0
         est_new = _rows(res_new, sp_new, self.orient_free)
@@ -652,8 +660,8 @@ class _State:
             m = np.flatnonzero(self.labels == g)
             f = int(self.spots["local"][m[0]])
             if f not in by_frame:
-                here = np.flatnonzero((self.spots["local"] == f) & (self.labels >= 0))
-                by_frame[f] = unlisted(f, *self.positions(here))
+                here = self.in_frame(f)
+                by_frame[f] = unlisted(f, *self.positions(here[self.labels[here] >= 0]))
             free = by_frame[f]
             r, c = self.spots["rows"][m], self.spots["cols"][m]
             inside = ((np.abs(free["y"][:, None] - r[None]) <= half + 0.5)
@@ -673,9 +681,7 @@ class _State:
             return []
         rr, cc, rois, owner, slot = (np.array(v) for v in zip(*far))
         fr = self.spots["local"][[mems[i][0] for i in owner]]
-        near = np.flatnonzero(np.isin(self.spots["local"], fr) & (self.labels >= 0))
-        sp_new, res_new = fit_new(fr, rr, cc, rois, (self.spots["local"][near],
-                                                    *self.positions(near)))
+        sp_new, res_new = fit_new(fr, rr, cc, rois, self._taken(fr))
         if res_new is None:
             return []
         est_new = _rows(res_new, sp_new, self.orient_free)
@@ -701,9 +707,7 @@ class _State:
         rr = np.array([where[i][0] for i in found])
         cc = np.array([where[i][1] for i in found])
         rois = np.stack([where[i][2] for i in found])
-        near = np.flatnonzero(np.isin(self.spots["local"], fr) & (self.labels >= 0))
-        taken = (self.spots["local"][near], *self.positions(near))
-        sp_new, res_new = fit_new(fr, rr, cc, rois, taken)
+        sp_new, res_new = fit_new(fr, rr, cc, rois, self._taken(fr))
         if res_new is None:
             return False
         usable = res_new.status <= FitStatus.HIT_BOUND
@@ -829,7 +833,6 @@ class _State:
         :data:`MIN_NEW_SEPARATION_PX` from its members' fitted positions: (row, col) of a
         ROI centre inside the frame, and the residual ROI there (photons, the group's
         other light taken away); None when no residual is left there."""
-        i_group = i
         _, r0, c0, hh, ww = models.boxes[i]
         fr = self.spots["local"][members[0]]
         mu, data = models.model[i], models.data[i]
@@ -840,12 +843,12 @@ class _State:
             smooth[np.hypot(xx - x, yy - y) < MIN_NEW_SEPARATION_PX] = -np.inf  # a misfit
         k = int(np.argmax(smooth))
         # in noise units: the box mean of Poisson residuals has variance ≈ mean μ / box²
-        i, j, b = k // ww, k % ww, RESIDUAL_BOX_PX // 2
-        window = mu[max(i - b, 0):i + b + 1, max(j - b, 0):j + b + 1]
+        pi, pj, b = k // ww, k % ww, RESIDUAL_BOX_PX // 2
+        window = mu[max(pi - b, 0):pi + b + 1, max(pj - b, 0):pj + b + 1]
         noise = np.sqrt(max(np.nansum(window) / RESIDUAL_BOX_PX ** 2, 1e-12)) / RESIDUAL_BOX_PX
         if not smooth.flat[k] > RESIDUAL_SIGMA * noise:
             return None
-        return self._residual_roi(models, i_group, bg, fr, r0 + k // ww, c0 + k % ww)
+        return self._residual_roi(models, i, bg, fr, r0 + pi, c0 + pj)
 
     def _residual_roi(self, models, i, bg, fr, r, c):
         """The ROI centred at (r, c) of frame ``fr`` (moved inside the frame) with group
@@ -889,8 +892,7 @@ def _quiet_starts(res: FitResult, spots, photons, roi):
         if not np.isfinite(px).all():
             continue
         quiet[i] = True
-        rim = np.concatenate([px[0], px[-1], px[1:-1, 0], px[1:-1, -1]])
-        background[i] = float(np.median(rim)) if bg is None else bg
+        background[i] = float(np.median(rim(px))) if bg is None else bg
         photons_start[i] = max(float(px.sum()) - background[i] * px.size, 100.0)
     res = FitResult(**{**res.__dict__, "photons": photons_start, "background": background})
     return res, quiet
@@ -900,9 +902,7 @@ def _excess_deviance(data, model) -> float:
     """Poisson deviance of ``data`` (counts) under ``model`` (μ) less its pixel count
     (roughly its expectation), over the pixels where both are finite."""
     ok = np.isfinite(data) & np.isfinite(model) & (model > 0)
-    z, mu = data[ok], model[ok]
-    zlog = np.where(z > 0, z * np.log(np.where(z > 0, z, 1.0) / mu), 0.0)
-    return float(2.0 * np.sum(zlog - (z - mu)) - ok.sum())
+    return float(deviance(data[ok], model[ok]) - ok.sum())
 
 
 def _rows(res, spots, orient_free, idx=slice(None)) -> np.ndarray:

@@ -10,6 +10,7 @@ from scipy.optimize import linear_sum_assignment
 
 from ..camera import CameraMaps
 from ..errors import InputError
+from .._roi import rim
 from ..io import read_columns
 from .detection import extract_rois
 
@@ -169,6 +170,4 @@ def _channel_photons(frames_adu, camera: CameraMaps, frame, rows, cols, roi):
     """Background-corrected photons of each ROI (rim median as background); ROIs of
     frames ``frame`` of the (n, h, w) stack ``frames_adu``."""
     photons = extract_rois(camera.photons(frames_adu), rows, cols, roi, frame)
-    rim = np.concatenate([photons[:, 0], photons[:, -1], photons[:, 1:-1, 0],
-                          photons[:, 1:-1, -1]], axis=1)
-    return photons.sum(axis=(1, 2)) - np.median(rim, axis=1) * roi * roi
+    return photons.sum(axis=(1, 2)) - np.median(rim(photons), axis=1) * roi * roi
